@@ -1,0 +1,62 @@
+"""Random plans and parameters for tests (plain NumPy; shares nothing with the engine's sampler)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hhmm_jax.batch import Action, Plan
+from hhmm_jax.params import HHMMParams
+from hhmm_jax.spec import Spec
+
+
+def random_params(rng: np.random.Generator, spec: Spec, concentration: float = 1.0,
+                  structural_zeros: bool = False) -> HHMMParams:
+    """Dirichlet-drawn parameters for ``spec``; optionally with some structural zeros."""
+    G, C, V = len(spec.groups), spec.n_channels, spec.n_symbols_max
+    nsym = spec.n_symbols_table()[spec.group_failure_type()]
+
+    def rows(shape, n):
+        return rng.dirichlet(np.full(n, concentration), size=shape)
+
+    pi_up, A_up = rows((G,), 2), rows((G, 2), 2)
+    pi_low, A_low = rows((G, 2), 2), rows((G, 2, 2), 2)
+    if structural_zeros:
+        A_up[:, 1] = [0.0, 1.0]          # faults never heal
+        A_low[:, 0, 1] = [1.0, 0.0]      # under u=ok, a symptom never persists
+    emission = np.zeros((G, C, 2, V))
+    for g in range(G):
+        for c in range(C):
+            n = nsym[g, c]
+            if n:
+                emission[g, c, :, :n] = rows((2,), n)
+                if structural_zeros and n > 2:
+                    emission[g, c, 0, n - 1] = 0.0   # the worst symbol is impossible under z=ok
+                    emission[g, c, 0] /= emission[g, c, 0].sum()
+    return HHMMParams(pi_up, A_up, pi_low, A_low, emission,
+                      rng.uniform(0.2, 0.95, size=G), np.asarray(rng.uniform(0.0, 0.1)))
+
+
+def random_plan(rng: np.random.Generator, spec: Spec, max_objects: int = 2, max_actions: int = 5,
+                max_len: int = 4, missing: float = 0.1, params: HHMMParams | None = None) -> Plan:
+    """A random (not necessarily sensible) plan with random symbols; ``-1`` with rate ``missing``."""
+    n_obj = int(rng.integers(1, max_objects + 1))
+    objects = tuple((f"o{i}", str(rng.choice(spec.object_classes))) for i in range(n_obj))
+    n_act = int(rng.integers(1, max_actions + 1))
+    actions, t = [], 0
+    for k in range(n_act):
+        typ = str(rng.choice(spec.action_types))
+        target = objects[int(rng.integers(n_obj))][0] if typ != "move_to_loc" else "dest"
+        d = int(rng.integers(1, max_len + 1))
+        status = str(rng.choice(["success", "failure"]))
+        actions.append(Action(typ, target, t, t + d, status))
+        t += d
+    plan = Plan(objects, tuple(actions), np.zeros((0,)))
+    models = plan.models(spec)
+    nsym = spec.n_symbols_table()[[m.failure_type for m in models]]
+    sym = np.full((t, len(models), spec.n_channels), -1, np.int64)
+    for m in range(len(models)):
+        for c in range(spec.n_channels):
+            if nsym[m, c]:
+                draw = rng.integers(0, nsym[m, c], size=t)
+                sym[:, m, c] = np.where(rng.random(t) < missing, -1, draw)
+    return Plan(objects, tuple(actions), sym)
