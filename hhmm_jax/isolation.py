@@ -248,7 +248,8 @@ def _subset_posterior(prior, candidate, status, strength, leak, r_max: int):
     """Exact enumeration core (jit-able). Shapes as :func:`noisy_or_posterior`."""
     B, M = prior.shape
     dt = prior.dtype
-    order = jnp.argsort((~candidate).astype(jnp.int8), axis=1, stable=True)[:, :r_max]           # [B, R] related first
+    # [B, R]: the related models first, in model order.
+    order = jnp.argsort((~candidate).astype(jnp.int8), axis=1, stable=True)[:, :r_max]
     count = candidate.sum(1)
     valid = jnp.arange(r_max)[None, :] < count[:, None]                          # [B, R]
     p_r = jnp.where(valid, jnp.take_along_axis(prior, order, 1), 0)
@@ -286,6 +287,15 @@ def _check_strength_leak(params: HHMMParams):
     return c, leak
 
 
+def _float_dtype(dtype):
+    if dtype is None:
+        return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    dtype = jnp.dtype(dtype)
+    if dtype not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
+        raise ValueError(f"dtype: expected float32 or float64, got {dtype}")
+    return dtype
+
+
 def _check_r_max(r_max, counts, where):
     need = int(counts.max()) if counts.size else 0
     if r_max is None:
@@ -300,7 +310,7 @@ def _check_r_max(r_max, counts, where):
 
 
 def noisy_or_posterior(prior, candidate, status, strength, leak, r_max: int | None = None,
-                       dtype=jnp.float64) -> SubsetPosterior:
+                       dtype=None) -> SubsetPosterior:
     """Exact noisy-OR posterior over the cause subsets of one action per row.
 
     Args:
@@ -310,7 +320,7 @@ def noisy_or_posterior(prior, candidate, status, strength, leak, r_max: int | No
       strength: ``[B, M]`` noisy-OR cause strengths ``c_i``.
       leak: scalar leak probability.
       r_max: static bound on candidates per row (default: the largest count).
-      dtype: float dtype of the computation.
+      dtype: float dtype (default float64 if ``jax_enable_x64`` is on, else float32).
     Returns:
       :class:`SubsetPosterior`.
     """
@@ -331,13 +341,14 @@ def noisy_or_posterior(prior, candidate, status, strength, leak, r_max: int | No
     if not (0 <= leak <= 1):
         raise ValueError(f"leak: {leak} is outside [0, 1]")
     r_max = _check_r_max(r_max, candidate.sum(1), "candidate")
+    dtype = _float_dtype(dtype)
     return _subset_posterior_jit(jnp.asarray(prior, dtype), jnp.asarray(candidate),
                                  jnp.asarray(status.astype(np.int32)),
                                  jnp.asarray(strength, dtype), jnp.asarray(leak, dtype), r_max)
 
 
 def condition_on_action(probs, batch: PlanBatch, params: HHMMParams, at="last",
-                        r_max: int | None = None, dtype=jnp.float64) -> NoisyOrPosterior:
+                        r_max: int | None = None, dtype=None) -> NoisyOrPosterior:
     """Condition the fault beliefs at one action per plan on that action's status.
 
     Args:
@@ -359,6 +370,7 @@ def condition_on_action(probs, batch: PlanBatch, params: HHMMParams, at="last",
     if np.any(a["model_mask"] & ((a["model_group"] < 0) | (a["model_group"] >= G))):
         raise ValueError(f"batch.model_group: indices outside 0..{G - 1} of params.cause_strength")
     r_max = _check_r_max(r_max, a["related"].sum(2), "batch.related")
+    dtype = _float_dtype(dtype)
     sel = select_action(batch, at)
     B = probs.shape[0]
     k = np.clip(sel.action_index, 0, None)
@@ -409,7 +421,7 @@ _sequential_jit = jax.jit(_sequential, static_argnums=(6,))
 
 
 def condition_sequentially(prior, batch: PlanBatch, params: HHMMParams, r_max: int | None = None,
-                           dtype=jnp.float64) -> SequentialPosterior:
+                           dtype=None) -> SequentialPosterior:
     """Condition fault beliefs on the status of every finished action, in plan order.
 
     Faults are treated as persistent over the plan (one ``u_i`` per model).
@@ -447,6 +459,7 @@ def condition_sequentially(prior, batch: PlanBatch, params: HHMMParams, r_max: i
     if np.any(a["model_mask"] & ((a["model_group"] < 0) | (a["model_group"] >= G))):
         raise ValueError(f"batch.model_group: indices outside 0..{G - 1} of params.cause_strength")
     r_max = _check_r_max(r_max, a["related"].sum(2), "batch.related")
+    dtype = _float_dtype(dtype)
     status = a["action_status"].astype(np.int32)
     finished = a["action_mask"] & ((status == FAILURE) | (status == SUCCESS))
     strength = c[np.clip(a["model_group"], 0, G - 1)]

@@ -207,5 +207,11 @@ def test_flat_case_matches_hmmlearn():
         np.testing.assert_allclose(float(f.log_likelihood[0]), model.score(X), atol=1e-10)
         np.testing.assert_allclose(np.asarray(s.p_low)[0, :T, 0], model.predict_proba(X)[:, 1], atol=1e-10)
         logp, path = model.decode(X, algorithm="viterbi")
-        np.testing.assert_array_equal(np.asarray(v.z)[0, :T, 0], path)
         np.testing.assert_allclose(float(v.log_prob[0]), logp, atol=1e-10)
+        # our path scores as hmmlearn's (paths that swap "1 0" for "0 1" between equal symbols tie)
+        zs = np.asarray(v.z)[0, :T, :1]
+        with np.errstate(divide="ignore"):
+            ours = path_log_prob(FLAT, plan, params, np.zeros_like(zs), zs)[0]
+            theirs = path_log_prob(FLAT, plan, params, np.zeros_like(zs), path[:, None])[0]
+        np.testing.assert_allclose([ours, theirs], [logp, logp], atol=1e-10)
+        assert np.mean(zs[:, 0] == path) > 0.8
