@@ -71,7 +71,8 @@ def select_action(batch: PlanBatch, at="last") -> ActionSelection:
       batch: the plans.
       at: ``"first"`` or ``"last"`` failed action of each plan, or an explicit
         action index (an int for every plan or ``[B]`` ints). An explicit index
-        must name a real action of each plan (any status); ``found`` is True.
+        must name a real action of each plan (any status); ``found`` is True
+        except for padded plans (no actions), which get ``found = False``.
     Returns:
       :class:`ActionSelection`; plans without a failed action get
       ``found = False`` and ``action_index = -1``.
@@ -95,11 +96,12 @@ def select_action(batch: PlanBatch, at="last") -> ActionSelection:
     idx = np.broadcast_to(idx, (B,)).astype(np.int64) if idx.ndim == 0 else idx.astype(np.int64)
     if idx.shape != (B,):
         raise ValueError(f"at: {idx.shape[0]} action indices for B={B} plans")
+    real_plan = a["action_mask"].any(1)      # padded plans (no actions) are skipped: found = False
     for b in range(B):
-        if not (0 <= idx[b] < K) or not a["action_mask"][b, idx[b]]:
+        if real_plan[b] and (not (0 <= idx[b] < K) or not a["action_mask"][b, idx[b]]):
             raise ValueError(f"at[{b}]: action index {int(idx[b])} is not an action of plan {b} "
                              f"(it has {int(a['action_mask'][b].sum())} actions)")
-    return ActionSelection(idx.astype(np.int32), np.ones(B, bool))
+    return ActionSelection(np.where(real_plan, idx, -1).astype(np.int32), real_plan)
 
 
 # ---- ranked list -------------------------------------------------------------------------------
@@ -250,6 +252,8 @@ def _subset_posterior(prior, candidate, status, strength, leak, r_max: int):
     dt = prior.dtype
     # [B, R]: the related models first, in model order.
     order = jnp.argsort((~candidate).astype(jnp.int8), axis=1, stable=True)[:, :r_max]
+    if r_max > M:   # fewer models than slots: the extra slots are never valid
+        order = jnp.concatenate([order, jnp.zeros((B, r_max - M), order.dtype)], axis=1)
     count = candidate.sum(1)
     valid = jnp.arange(r_max)[None, :] < count[:, None]                          # [B, R]
     p_r = jnp.where(valid, jnp.take_along_axis(prior, order, 1), 0)
@@ -485,7 +489,7 @@ def isolation_records(ranking: RankedCandidates, plans=None, spec=None, *,
       posterior: optional :class:`NoisyOrPosterior` at the same actions; adds
         ``"posterior"`` (its marginal) and ``"in_map_set"`` to each record.
     Returns:
-      For each plan a list of dicts ``{"action", "model", "object",
+      For each named plan (padded rows of the batch are dropped) a list of dicts ``{"action", "model", "object",
       "probability", "rank", "over_threshold"}`` (``rank`` 1 = most
       probable), over candidates only, ordered by action then rank. A plan
       without a failure gets an empty list.
@@ -505,9 +509,10 @@ def isolation_records(ranking: RankedCandidates, plans=None, spec=None, *,
     single = idx.ndim == 1
     if single:
         idx, found, prob, cand, rank, over = (x[:, None] for x in (idx, found, prob, cand, rank, over))
-    B = idx.shape[0]
-    if len(names) != B:
-        raise ValueError(f"names: {len(names)} plans, but the ranking has B={B}")
+    B = len(names)
+    if B > idx.shape[0] or found[B:].any():
+        raise ValueError(f"names: {len(names)} plans, but the ranking has {idx.shape[0]} rows with "
+                         f"{int(found.any(1).sum())} failures (rows past the named plans must be padding)")
     if posterior is not None and not single:
         raise ValueError("posterior: records with a posterior need a single action per plan (not 'every')")
     out = []

@@ -34,15 +34,13 @@ fixed-size batch that benchmarks use.
 
 from __future__ import annotations
 
-from typing import Sequence
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from hhmm_jax.batch import PlanBatch, bucket, derive_masks
 from hhmm_jax.params import HHMMParams, default_params
-from hhmm_jax.spec import (PAPER_RELATIONS, STATUS_CODES, ChannelSpec, FailureTypeSpec, Spec)
+from hhmm_jax.spec import PAPER_RELATIONS, STATUS_CODES, ChannelSpec, FailureTypeSpec, Spec
 from hhmm_jax.traces import Labels, Traces
 
 TASK_ACTIONS: tuple[str, ...] = ("move_to_obj", "pick_up", "move_to_loc", "put_down")

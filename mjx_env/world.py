@@ -43,6 +43,9 @@ OBJECT_GRASP_HEIGHT = np.array([0.12, 0.10, 0.035])
 ZONES: tuple[str, ...] = ("Z1", "Z2", "Z3")
 """Destination names for ``move_to_loc``."""
 
+ZONES_XY = np.array([[-1.0, 1.2], [-1.0, -1.2], [0.0, 2.0]])
+"""Zone centres (m), as in the MJCF sites."""
+
 PARK_XY = np.array([[30.0, 0.0], [30.0, 3.0], [30.0, 6.0]])
 """Where objects not in the plan (or removed by an external agent) are put."""
 

@@ -5,12 +5,12 @@ import jax.numpy as jnp
 import pytest
 from hypothesis import given, settings, strategies as st, HealthCheck
 
-from hhmm_jax.batch import Action, Plan, build_batch, take_plans
+from hhmm_jax.batch import Action, Plan, build_batch
 from hhmm_jax.params import HHMMParams, default_params, validate_params
 from hhmm_jax.paper import paper_posterior
 from hhmm_jax.spec import paper_spec
 
-from reference_paper import reference_paper
+from tests.reference_paper import reference_paper
 
 SPEC = paper_spec()
 SHAPE = (3, 32, 8, 8)          # one padded shape for the property tests: one compile per dtype
@@ -229,3 +229,22 @@ def test_boundary_errors():
     with pytest.raises(ValueError, match="batch.model_group"):
         paper_posterior(batch, params._replace(pi_up=np.asarray(params.pi_up)[:1],
                                                emission=np.asarray(params.emission)[:1]))
+
+
+def test_online_step_form_matches_batch():
+    import jax
+    from hhmm_jax.paper import init_carry, model_tables, paper_step, step_inputs, StepInput
+    plans, params = make_case(21)
+    batch = build_batch(plans, SPEC, shape=SHAPE)
+    full = paper_posterior(batch, params, dtype=jnp.float64)
+    tables = model_tables(params, batch.model_group, jnp.float64)
+    xs = step_inputs(batch)
+    step = jax.jit(paper_step)
+    carry = init_carry(tables)
+    for t in range(SHAPE[1]):
+        carry, out = step(tables, carry, StepInput(*(x[t] for x in xs)))
+        np.testing.assert_allclose(np.asarray(out.lower_faulty), np.asarray(full.lower_faulty)[:, t],
+                                   atol=1e-12)
+        valid = np.asarray(batch.step_mask)[:, t, None] & np.asarray(batch.model_mask)
+        np.testing.assert_allclose(np.where(valid, np.asarray(out.upper_faulty), 0),
+                                   np.asarray(full.upper_faulty)[:, t], atol=1e-12)

@@ -8,7 +8,7 @@ from hhmm_jax.batch import validate_batch
 from hhmm_jax.params import default_params, validate_params
 from hhmm_jax.sampling import (TASK_ACTIONS, reference_spec, reference_workload, sample,
                                sample_plan_structure, sample_traces)
-from hhmm_jax.spec import PAPER_RELATIONS, paper_spec
+from hhmm_jax.spec import paper_spec
 
 N_PLANS = 3000
 

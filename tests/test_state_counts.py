@@ -33,7 +33,8 @@ def test_hand_computed_single_object():
     assert c.upper_without[0] == 4 * 4 and c.lower_without[0] == 4 * 8
     assert c.with_relations[0] == 30 and c.without_relations[0] == 48
     assert c.gain[0] == pytest.approx(1 - 30 / 48)
-    assert list(c.per_model_with[0, :4]) == [2 + 1 + 2 + 3, 2 + 1 + 1 + 3, 1 + 3 + 1 + 2, 2 + 1 + 1 + 3]
+    # vision(A): 2 actions, 5 steps; localization: 3 actions, 6 steps; gripper: 2, 5; external: 2, 5.
+    assert list(c.per_model_with[0, :4]) == [2 + 5, 3 + 6, 2 + 5, 2 + 5]
     # Padded batch rows (build_batch pads B to a power of two) count nothing and have gain 0.
     c2 = count_states(build_batch([make_plan(spec, [("A", "pin")], ONE_OBJECT)] * 3, spec), spec)
     assert c2.gain[3] == 0 and c2.without_relations[3] == 0
