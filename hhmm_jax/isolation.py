@@ -489,7 +489,8 @@ def isolation_records(ranking: RankedCandidates, plans=None, spec=None, *,
       posterior: optional :class:`NoisyOrPosterior` at the same actions; adds
         ``"posterior"`` (its marginal) and ``"in_map_set"`` to each record.
     Returns:
-      For each named plan (padded rows of the batch are dropped) a list of dicts ``{"action", "model", "object",
+      For each named plan (padded rows of the batch are dropped) a list of
+      dicts ``{"action", "model", "object",
       "probability", "rank", "over_threshold"}`` (``rank`` 1 = most
       probable), over candidates only, ordered by action then rank. A plan
       without a failure gets an empty list.

@@ -40,6 +40,9 @@ observation impossible) is handled by *ignoring that piece of evidence*:
 * Viterbi (both levels): if every state's path score becomes ``-inf`` after
   adding a step's log-likelihood, that log-likelihood is dropped.
 
+``1 - m_k`` is computed as ``min_t P(z_t = ok | ...)`` (the same number
+without the cancellation of ``1 - m_k`` when ``m_k`` is near 1).
+
 All recursions are normalised (Viterbi scores are shifted so that their max
 is 0), so arbitrarily long plans neither underflow nor overflow. Ties in a
 Viterbi ``argmax`` go to the lower state index (``ok``).
@@ -100,6 +103,7 @@ class PaperCarry(NamedTuple):
       predicted: ``[B, M, 2]`` ``b_pred`` of the current (or last) active action.
       lower: ``[B, M, 2]`` filtered lower belief at the last active step.
       running_max: ``[B, M]`` max of ``lower[..., 1]`` over the current action.
+      running_min_ok: ``[B, M]`` min of ``lower[..., 0]`` (``1 - running_max``, without cancellation).
       viterbi_score: ``[B, M, 2]`` lower Viterbi log-scores (max-shifted to 0).
     """
 
@@ -108,6 +112,7 @@ class PaperCarry(NamedTuple):
     predicted: Any
     lower: Any
     running_max: Any
+    running_min_ok: Any
     viterbi_score: Any
 
 
@@ -148,6 +153,7 @@ class StepOutput(NamedTuple):
     lower_faulty: Any
     upper_faulty: Any
     running_max: Any
+    running_min_ok: Any
     backpointer: Any      # [B, M, 2] int8: best previous z for each current z
     best_label: Any       # [B, M] int8: argmax of the Viterbi score at this step
 
@@ -207,7 +213,8 @@ def init_carry(tables: ModelTables) -> PaperCarry:
     dt = tables.pi_up.dtype
     return PaperCarry(committed=tables.pi_up, seen=jnp.zeros((B, M), bool),
                       predicted=tables.pi_up, lower=jnp.zeros((B, M, 2), dt).at[..., 0].set(1),
-                      running_max=jnp.zeros((B, M), dt), viterbi_score=jnp.zeros((B, M, 2), dt))
+                      running_max=jnp.zeros((B, M), dt), running_min_ok=jnp.ones((B, M), dt),
+                      viterbi_score=jnp.zeros((B, M, 2), dt))
 
 
 def paper_step(tables: ModelTables, carry: PaperCarry, x: StepInput) -> tuple[PaperCarry, StepOutput]:
@@ -233,7 +240,9 @@ def paper_step(tables: ModelTables, carry: PaperCarry, x: StepInput) -> tuple[Pa
     lower = _normalise_or(prior * lik, prior)
     f = lower[..., 1]
     run_max = jnp.where(bnd, f, jnp.maximum(carry.running_max, f))
-    evidence = jnp.stack([1 - run_max, run_max], -1)
+    # 1 - running max, computed as the running min of P(z = ok) (no cancellation near m = 1).
+    run_min_ok = jnp.where(bnd, lower[..., 0], jnp.minimum(carry.running_min_ok, lower[..., 0]))
+    evidence = jnp.stack([run_min_ok, run_max], -1)
     provisional = _normalise_or(predicted * evidence, predicted)
     # Lower Viterbi (log domain, max-shifted).
     cand = carry.viterbi_score[..., :, None] + _safe_log(trans)                   # [B, M, i, j]
@@ -252,11 +261,13 @@ def paper_step(tables: ModelTables, carry: PaperCarry, x: StepInput) -> tuple[Pa
         predicted=predicted,
         lower=jnp.where(a3, lower, carry.lower),
         running_max=jnp.where(act, run_max, carry.running_max),
+        running_min_ok=jnp.where(act, run_min_ok, carry.running_min_ok),
         viterbi_score=jnp.where(a3, score, carry.viterbi_score))
     out = StepOutput(
         lower_faulty=jnp.where(act, f, 0),
         upper_faulty=jnp.where(act, provisional[..., 1], new.committed[..., 1]),
         running_max=jnp.where(act, run_max, 0),
+        running_min_ok=jnp.where(act, run_min_ok, 1),
         backpointer=best_prev.astype(jnp.int8),
         best_label=best_label.astype(jnp.int8))
     return new, out
@@ -280,18 +291,18 @@ def _lower_viterbi_backtrack(x: StepInput, out: StepOutput):
     return labels
 
 
-def _upper_viterbi(tables: ModelTables, related, m_action):
+def _upper_viterbi(tables: ModelTables, related, soft_evidence):
     """Viterbi over each model's upper chain with soft evidence ``[1 - m_k, m_k]``.
 
     Args:
       related: ``[B, K, M]`` bool.
-      m_action: ``[B, K, M]`` ``m_k``.
+      soft_evidence: ``[B, K, M, 2]`` ``[1 - m_k, m_k]``.
     Returns:
       ``[B, K, M]`` int8 labels, ``-1`` where not related.
     """
     B, K, M = related.shape
     rel_k = jnp.moveaxis(related, 1, 0)                          # [K, B, M]
-    ev_k = jnp.moveaxis(jnp.stack([1 - m_action, m_action], -1), 1, 0)   # [K, B, M, 2]
+    ev_k = jnp.moveaxis(soft_evidence, 1, 0)                    # [K, B, M, 2]
     log_pi, log_A = _safe_log(tables.pi_up), _safe_log(tables.A_up)
 
     def fwd(c, inp):
@@ -304,7 +315,8 @@ def _upper_viterbi(tables: ModelTables, related, m_action):
         s = jnp.where(jnp.any(with_ev > -jnp.inf, -1, keepdims=True), with_ev, s)
         s = s - jnp.max(s, -1, keepdims=True)
         r3 = rel[..., None]
-        return (jnp.where(r3, s, score), seen | rel), (bp.astype(jnp.int8), jnp.argmax(s, -1).astype(jnp.int8))
+        new_carry = (jnp.where(r3, s, score), seen | rel)
+        return new_carry, (bp.astype(jnp.int8), jnp.argmax(s, -1).astype(jnp.int8))
 
     init = (jnp.zeros((B, M, 2), log_pi.dtype), jnp.zeros((B, M), bool))
     _, (bps, best) = jax.lax.scan(fwd, init, (rel_k, ev_k))
@@ -336,7 +348,8 @@ def _paper_posterior(batch: PlanBatch, params: HHMMParams, dtype) -> PaperPoster
     amask = batch.action_mask[:, :, None] & batch.model_mask[:, None, :]
     action_upper = jnp.where(amask, jnp.take_along_axis(upper, end_step, axis=1), 0)
     m_action = jnp.where(batch.related, jnp.take_along_axis(run_max, end_step, axis=1), 0)
-    upper_labels = _upper_viterbi(tables, batch.related, m_action)
+    ok_action = jnp.take_along_axis(jnp.moveaxis(out.running_min_ok, 0, 1), end_step, axis=1)
+    upper_labels = _upper_viterbi(tables, batch.related, jnp.stack([ok_action, m_action], -1))
     return PaperPosterior(lower, upper, action_upper, m_action, lower_labels, upper_labels)
 
 

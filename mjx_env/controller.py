@@ -7,8 +7,8 @@ action and phase to commands ``(v, omega, lift, finger)``; the observer part
 decides each action's outcome from what the robot senses:
 
 * move_to_obj(X): drive to a stand-off pose facing X's mapped position;
-  success iff it arrived (believed) and the recognition detection puts X in
-  the grasp window (within 6 cm laterally, 10 cm in range).
+  success iff it arrived (believed) and the depth camera puts X in the
+  grasp window (within 8 cm laterally, 10 cm in range).
 * pick_up(X): refresh the grasp point from the recognition detection, lower,
   open, creep until the (believed) gripper centre is at the grasp point, close,
   lift; success iff both finger pressures exceed 1 N.
@@ -81,8 +81,8 @@ def act(ctl: CtlState, atype, target, sense: dict):
     Args:
       ctl: controller state; ``atype``/``target``: current plan action.
       sense: what the robot senses this step: ``feature`` [3], ``det_rel`` [2]
-        (recognition, base frame), ``det_vis`` [], ``depth_world`` [2] (feature
-        frame), ``depth_z`` [], ``depth_vis`` [], ``touch`` [2] (measured, N).
+        (recognition, base frame), ``det_vis`` [], ``depth_rel`` [2] (base frame),
+        ``depth_world`` [2] (feature frame), ``depth_z`` [], ``depth_vis`` [], ``touch`` [2] (measured, N).
 
     Returns:
       ``(ctl, cmd, finished, success, info)``: updated state (phase/timer/map;
@@ -106,8 +106,8 @@ def act(ctl: CtlState, atype, target, sense: dict):
     # -- move_to_obj -------------------------------------------------------------------
     dd = world.GRIP_OFFSET + STANDOFF + r
     v0, w0, arr0 = goto(b, ctl.scene_xy[s], dd, 0.5)
-    window = (sense["det_vis"] & (jnp.abs(sense["det_rel"][1]) < 0.06)
-              & (jnp.abs(sense["det_rel"][0] - dd) < 0.10))
+    dr = sense["depth_rel"]
+    window = sense["depth_vis"] & (jnp.abs(dr[1]) < 0.08) & (jnp.abs(dr[0] - dd) < 0.10)
     mo = dict(cmd=(v0, w0, travel_lift, travel_finger), fin=arr0 | (tm + 1 >= PHASES[0, 0]),
               ok=arr0 & window, next_phase=False)
 

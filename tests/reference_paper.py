@@ -82,6 +82,8 @@ def reference_paper(batch, params):
     action_m = np.zeros((B, K, M))
     lower_labels = np.full((B, T, M), -1, np.int64)
     upper_labels = np.full((B, K, M), -1, np.int64)
+    lower_hmms = {}     # (b, m, k) -> (log start, log transition, per-step log-likelihoods, start, end)
+    upper_hmms = {}     # (b, m) -> (log start, log transition, per-action log soft evidence, actions)
 
     for b in range(B):
         n_steps = int(step_mask[b].sum())
@@ -111,6 +113,7 @@ def reference_paper(batch, params):
                          for i in range(2)]
                 filt = None
                 running_max = 0.0
+                running_min_ok = 1.0    # = 1 - running_max, kept separately to avoid cancellation
                 log_liks = []
                 for t in range(s, e):
                     lik = _step_likelihood(emission[g], symbols[b, t, m])
@@ -123,17 +126,20 @@ def reference_paper(batch, params):
                     total = joint[0] + joint[1]
                     filt = [v / total for v in joint] if total > 0 else list(prior)
                     running_max = filt[1] if t == s else max(running_max, filt[1])
+                    running_min_ok = filt[0] if t == s else min(running_min_ok, filt[0])
                     lower_faulty[b, t, m] = filt[1]
-                    weighted = [pred[0] * (1 - running_max), pred[1] * running_max]
+                    weighted = [pred[0] * running_min_ok, pred[1] * running_max]
                     wsum = weighted[0] + weighted[1]
                     provisional = [v / wsum for v in weighted] if wsum > 0 else list(pred)
                     upper_faulty[b, t, m] = provisional[1]
                 belief = provisional
                 action_upper[b, k, m] = belief[1]
                 action_m[b, k, m] = running_max
-                soft_evidence.append((k, [1 - running_max, running_max]))
-                path = _viterbi_two_state([_log(v) for v in start],
-                                          [[_log(v) for v in row] for row in trans], log_liks)
+                soft_evidence.append((k, [running_min_ok, running_max]))
+                log_start = [_log(v) for v in start]
+                log_trans = [[_log(v) for v in row] for row in trans]
+                lower_hmms[(b, m, k)] = (log_start, log_trans, log_liks, s, e)
+                path = _viterbi_two_state(log_start, log_trans, log_liks)
                 for i, t in enumerate(range(s, e)):
                     lower_labels[b, t, m] = path[i]
             # Padded steps after the plan keep the final belief only inside the valid range.
@@ -143,9 +149,19 @@ def reference_paper(batch, params):
                 log_start = [_log(pi_up[g, 0]), _log(pi_up[g, 1])]
                 log_trans = [[_log(A_up[g, i, j]) for j in range(2)] for i in range(2)]
                 log_ev = [[_log(ev[0]), _log(ev[1])] for _, ev in soft_evidence]
+                upper_hmms[(b, m)] = (log_start, log_trans, log_ev, [k for k, _ in soft_evidence])
                 path = _viterbi_two_state(log_start, log_trans, log_ev)
                 for (k, _), u in zip(soft_evidence, path):
                     upper_labels[b, k, m] = u
     return {"lower_faulty": lower_faulty, "upper_faulty": upper_faulty,
             "action_upper_faulty": action_upper, "action_max_lower": action_m,
-            "lower_labels": lower_labels, "upper_labels": upper_labels}
+            "lower_labels": lower_labels, "upper_labels": upper_labels,
+            "lower_hmms": lower_hmms, "upper_hmms": upper_hmms}
+
+
+def path_log_prob(log_start, log_trans, log_liks, path):
+    """Log-probability of a label path (with its evidence) under a 2-state chain."""
+    total = log_start[path[0]] + log_liks[0][path[0]]
+    for t in range(1, len(path)):
+        total += log_trans[path[t - 1]][path[t]] + log_liks[t][path[t]]
+    return total

@@ -10,7 +10,7 @@ from hhmm_jax.params import HHMMParams, default_params, validate_params
 from hhmm_jax.paper import paper_posterior
 from hhmm_jax.spec import paper_spec
 
-from tests.reference_paper import reference_paper
+from tests.reference_paper import path_log_prob, reference_paper
 
 SPEC = paper_spec()
 SHAPE = (3, 32, 8, 8)          # one padded shape for the property tests: one compile per dtype
@@ -74,12 +74,28 @@ def random_params(rng, zero_frac=0.0):
     return p
 
 
-def compare(out, ref, atol, valid_steps=None):
+def check_labels(out, ref, tol):
+    """Viterbi labels equal the reference's, or score the same (exact ties, e.g. 0,1,0 vs 0,0,1)."""
+    lower, upper = np.asarray(out.lower_labels), np.asarray(out.upper_labels)
+    np.testing.assert_array_equal(lower >= 0, ref["lower_labels"] >= 0)
+    np.testing.assert_array_equal(upper >= 0, ref["upper_labels"] >= 0)
+    for (b, m, k), (ls, lt, ll, s, e) in ref["lower_hmms"].items():
+        got, want = list(lower[b, s:e, m]), list(ref["lower_labels"][b, s:e, m])
+        if got != want:
+            a, r = path_log_prob(ls, lt, ll, got), path_log_prob(ls, lt, ll, want)
+            assert np.isfinite(r) and abs(a - r) <= tol * max(1, abs(r)), ((b, m, k), got, want, a, r)
+    for (b, m), (ls, lt, ll, ks) in ref["upper_hmms"].items():
+        got, want = list(upper[b, ks, m]), list(ref["upper_labels"][b, ks, m])
+        if got != want:
+            a, r = path_log_prob(ls, lt, ll, got), path_log_prob(ls, lt, ll, want)
+            assert np.isfinite(r) and abs(a - r) <= tol * max(1, abs(r)), ((b, m), got, want, a, r)
+
+
+def compare(out, ref, atol, label_tol=1e-9):
     for f in FIELDS:
         np.testing.assert_allclose(np.asarray(getattr(out, f), np.float64), ref[f], atol=atol, rtol=0,
                                    err_msg=f)
-    np.testing.assert_array_equal(np.asarray(out.upper_labels), ref["upper_labels"])
-    np.testing.assert_array_equal(np.asarray(out.lower_labels), ref["lower_labels"])
+    check_labels(out, ref, label_tol)
 
 
 def make_case(seed, zero_frac=0.0, n_plans=3):
@@ -104,13 +120,7 @@ def test_matches_reference_float32(seed):
     batch = build_batch(plans, SPEC, shape=SHAPE)
     out = paper_posterior(batch, params)
     assert out.upper_faulty.dtype == jnp.float32
-    ref = reference_paper(batch, params)
-    for f in FIELDS:
-        np.testing.assert_allclose(np.asarray(getattr(out, f), np.float64), ref[f], atol=1e-5, rtol=0,
-                                   err_msg=f)
-    # Labels: float32 may flip an exact-enough tie; require agreement almost everywhere.
-    assert np.mean(np.asarray(out.lower_labels) == ref["lower_labels"]) > 0.97
-    assert np.mean(np.asarray(out.upper_labels) == ref["upper_labels"]) > 0.97
+    compare(out, reference_paper(batch, params), atol=1e-5, label_tol=1e-4)
 
 
 def test_structural_zeros_never_nan():

@@ -1,0 +1,408 @@
+"""A fast exact filter for large plan batches (issue 6).
+
+:func:`filter_fast` computes the same filtered beliefs as
+:func:`hhmm_jax.inference.filter_exact` (the reference, kept unchanged), with
+the same conventions (see that module's docstring), but is organised for
+throughput:
+
+- **Layout.** Every model of every plan is a "lane"; the carry is four
+  ``[B, M]`` arrays (one per state ``(u, z)``) plus the per-lane
+  log-likelihood and "started" flag, so batch x models is the fastest axis
+  and no ``[..., 2, 2]`` minor axes or einsums appear.
+- **Masks from structure.** ``active`` and ``boundary`` are not read from the
+  ``[B, T, M]`` masks of the batch: they are derived inside the loop from
+  ``step_action [B, T]`` and a per-model bit mask of related actions
+  (``related [B, K, M]`` packed into one ``int32`` per model, ``K <= 31``).
+  This relies on the batch invariants that :func:`~hhmm_jax.batch.build_batch`
+  and :func:`~hhmm_jax.batch.validate_batch` guarantee: actions tile the plan's
+  steps in order (so step ``t`` starts an action iff ``step_action[t] !=
+  step_action[t-1]``), ``step_action`` is ``-1`` exactly off the plan's steps,
+  and ``active``/``boundary`` equal :func:`~hhmm_jax.batch.derive_masks`.
+  ``masks="given"`` reads the batch's ``active``/``boundary`` instead.
+- **Per-model parameters** are gathered once per lane (no one-hot einsum over
+  symbols): the emission factor of a channel is a select over its ``V``
+  symbols.
+- **Reduced outputs** on request: ``outputs=`` names the fields to compute
+  (the others are ``None``), ``out_dtype=jnp.bfloat16`` halves the per-step
+  output bytes.
+- **Two engines.** ``method="scan"``: a ``lax.scan`` over time in plain XLA
+  (every backend; ``unroll=`` is passed to the scan). ``method="pallas"``: a
+  Pallas (Triton) GPU kernel, one program per block of plans, looping over
+  time with the whole carry in registers, reading the symbols once and
+  writing each output once. ``method="auto"`` picks Pallas on a GPU where it
+  applies, else the scan. Where neither applies (float64, ``K > 31`` without
+  given masks, ...) it falls back to :func:`filter_exact`.
+
+Everything is per-plan independent, so the functions are ``jit``-able and
+work on batches sharded over the plan axis (see :mod:`hhmm_jax.sharding`).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hhmm_jax.batch import PlanBatch
+from hhmm_jax.inference import FilterResult, check_compatible, filter_exact
+from hhmm_jax.params import HHMMParams
+
+ALL_OUTPUTS = ("p_up", "p_low", "p_up_action_end", "log_likelihood")
+"""Fields of :class:`~hhmm_jax.inference.FilterResult` that :func:`filter_fast` can compute
+(``log_likelihood`` also gives ``model_log_likelihood``)."""
+
+MAX_K_BITS = 31
+
+
+# ---- per-lane parameters ---------------------------------------------------------------------------
+
+def _param_table(params: HHMMParams, dtype) -> tuple[jax.Array, int, int]:
+    """``[G, P]`` rows: pi_up(2), A_up(4), pi_low(4), A_low(8), emission(C*2*V), row-major."""
+    G, C, _, V = np.shape(params.emission)
+    parts = [jnp.reshape(jnp.asarray(getattr(params, k), dtype), (G, -1))
+             for k in ("pi_up", "A_up", "pi_low", "A_low", "emission")]
+    return jnp.concatenate(parts, axis=1), C, V
+
+
+def _unpack(p):
+    """Name the rows of a ``[P, ...]`` parameter stack (any trailing lane shape)."""
+    pi_up = (p[0], p[1])
+    A_up = ((p[2], p[3]), (p[4], p[5]))
+    pi_low = ((p[6], p[7]), (p[8], p[9]))
+    A_low = (((p[10], p[11]), (p[12], p[13])), ((p[14], p[15]), (p[16], p[17])))
+    return pi_up, A_up, pi_low, A_low
+
+
+def _emission_rows(p, C, V):
+    """``E[c][z][v]`` rows of the parameter stack."""
+    return [[[p[18 + (c * 2 + z) * V + v] for v in range(V)] for z in range(2)] for c in range(C)]
+
+
+def _related_bits(related) -> jax.Array:
+    """``[B, M]`` int32 with bit ``k`` set where model ``m`` is related to action ``k``."""
+    K = related.shape[1]
+    w = jnp.left_shift(jnp.int32(1), jnp.arange(K, dtype=jnp.int32))
+    return jnp.sum(jnp.where(related, w[None, :, None], 0), axis=1, dtype=jnp.int32)
+
+
+# ---- one step on lanes (shared by both engines) ------------------------------------------------------
+
+def _step_math(a, ll, started, sa_t, sa_prev, rel, act_given, bnd_given, ys, prm, E, C, V):
+    """One filter step on lane arrays of any common shape.
+
+    ``a``: 4 arrays (``a00, a01, a10, a11``); ``sa_t``/``sa_prev`` broadcast to the
+    lane shape; ``ys``: ``C`` int arrays of symbols. Returns the new carry and
+    the validity of the step.
+    """
+    pi_up, A_up, pi_low, A_low = prm
+    a00, a01, a10, a11 = a
+    step_ok = sa_t >= 0
+    if act_given is None:
+        sh = jnp.maximum(sa_t, 0)
+        act = (jnp.bitwise_and(jnp.right_shift(rel, sh), 1) != 0) & step_ok
+        bnd = act & (sa_t != sa_prev)
+    else:
+        act, bnd = act_given, bnd_given
+    start = bnd & jnp.logical_not(started)
+    # inside an action: u kept, z -> w
+    l00 = a00 * A_low[0][0][0] + a01 * A_low[0][1][0]
+    l01 = a00 * A_low[0][0][1] + a01 * A_low[0][1][1]
+    l10 = a10 * A_low[1][0][0] + a11 * A_low[1][1][0]
+    l11 = a10 * A_low[1][0][1] + a11 * A_low[1][1][1]
+    # boundary: u -> v, then z ~ pi_low[v]
+    pu0, pu1 = a00 + a01, a10 + a11
+    q0 = pu0 * A_up[0][0] + pu1 * A_up[1][0]
+    q1 = pu0 * A_up[0][1] + pu1 * A_up[1][1]
+    new = []
+    for (u, z), low, q, s in (((0, 0), l00, q0, None), ((0, 1), l01, q0, None),
+                              ((1, 0), l10, q1, None), ((1, 1), l11, q1, None)):
+        up = q * pi_low[u][z]
+        st = pi_up[u] * pi_low[u][z]
+        old = a[2 * u + z]
+        new.append(jnp.where(start, st, jnp.where(bnd, up, jnp.where(act, low, old))))
+    p00, p01, p10, p11 = new
+    lik0 = lik1 = None
+    for c in range(C):
+        y = ys[c]
+        e0 = e1 = None
+        for v in range(V):
+            hit = y == v
+            e0 = jnp.where(hit, E[c][0][v], 0.0 if e0 is None else e0)
+            e1 = jnp.where(hit, E[c][1][v], 0.0 if e1 is None else e1)
+        miss = y < 0
+        e0 = jnp.where(miss, 1.0, e0)
+        e1 = jnp.where(miss, 1.0, e1)
+        lik0 = e0 if lik0 is None else lik0 * e0
+        lik1 = e1 if lik1 is None else lik1 * e1
+    j00, j01, j10, j11 = p00 * lik0, p01 * lik1, p10 * lik0, p11 * lik1
+    cn = (j00 + j01) + (j10 + j11)
+    ok = act & (cn > 0) & (cn < jnp.inf)
+    safe = jnp.where(ok, cn, 1.0)
+    a_new = tuple(jnp.where(ok, j / safe, p) for j, p in ((j00, p00), (j01, p01), (j10, p10), (j11, p11)))
+    log_c = jnp.where(ok, jnp.log(safe), jnp.where(act, -jnp.inf, 0.0))
+    return a_new, ll + log_c, started | bnd, step_ok
+
+
+# ---- engine 1: lax.scan over time on [B, M] lanes -------------------------------------------------------
+
+def _scan_impl(params, batch: PlanBatch, outputs, out_dtype, unroll, masks):
+    B, T, K, M, C = batch.shape
+    dtype = jnp.float32
+    table, C_, V = _param_table(params, dtype)
+    g = jnp.clip(batch.model_group, 0, None)
+    lane = jnp.moveaxis(table[g], -1, 0)                      # [P, B, M]
+    prm = _unpack(lane)
+    E = _emission_rows(lane, C, V)
+    pi_up, _, pi_low, _ = prm
+    start_state = tuple(pi_up[u] * pi_low[u][z] for u in range(2) for z in range(2))
+    mm = batch.model_mask
+    rel = _related_bits(batch.related) if masks == "derive" else None
+    sym_tm = jnp.moveaxis(batch.symbols, 1, 0)                 # [T, B, M, C] (int8)
+    sa_tm = jnp.moveaxis(batch.step_action.astype(jnp.int32), 1, 0)   # [T, B]
+    want_up, want_low = "p_up" in outputs or "p_up_action_end" in outputs, "p_low" in outputs
+    xs = {"sym": sym_tm, "sa": sa_tm}
+    if masks == "given":
+        xs["act"] = jnp.moveaxis(batch.active, 1, 0)
+        xs["bnd"] = jnp.moveaxis(batch.boundary, 1, 0)
+
+    def step(carry, x):
+        a, ll, started, sa_prev = carry
+        sa_t = x["sa"][:, None]
+        ys = [x["sym"][..., c].astype(jnp.int32) for c in range(C)]
+        a, ll, started, step_ok = _step_math(a, ll, started, sa_t, sa_prev, rel, x.get("act"), x.get("bnd"),
+                                             ys, prm, E, C, V)
+        valid = step_ok & mm
+        out = {}
+        if want_up:
+            out["p_up"] = jnp.where(valid, a[2] + a[3], 0.0).astype(out_dtype)
+        if want_low:
+            out["p_low"] = jnp.where(valid, a[1] + a[3], 0.0).astype(out_dtype)
+        return (a, ll, started, sa_t), out
+
+    init = (start_state, jnp.zeros((B, M), dtype), jnp.zeros((B, M), bool),
+            jnp.full((B, 1), -1, jnp.int32))
+    (a, ll, _, _), ys = jax.lax.scan(step, init, xs, unroll=unroll)
+    res = {k: jnp.moveaxis(v, 0, 1) for k, v in ys.items()}       # [B, T, M]
+    if "p_up_action_end" in outputs:
+        idx = jnp.clip(batch.action_end - 1, 0, T - 1)[:, :, None]
+        end = jnp.take_along_axis(res["p_up"], idx, axis=1)
+        res["p_up_action_end"] = jnp.where(batch.action_mask[:, :, None] & mm[:, None, :], end, 0.0).astype(out_dtype)
+    if "log_likelihood" in outputs:
+        mll = jnp.where(mm, ll, 0.0)
+        res["log_likelihood"], res["model_log_likelihood"] = mll.sum(-1), mll
+    return res
+
+
+# ---- engine 2: a Pallas (Triton) kernel -----------------------------------------------------------------
+
+def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K, C, V, P, flags, out_dtype):
+    from jax.experimental import pallas as pl   # noqa: F401  (imported for its side effects in lowering)
+    want_up, want_low, want_end, want_ll = flags
+    lane = [prm_ref[j] for j in range(P)]                       # each [BB, M]
+    mm = lane[P - 1] > 0.5
+    prm = _unpack(lane)
+    E = _emission_rows(lane, C, V)
+    pi_up, _, pi_low, _ = prm
+    rel = rel_ref[...]
+    BB, M = rel.shape
+    a0 = tuple(pi_up[u] * pi_low[u][z] for u in range(2) for z in range(2))
+    zeros = jnp.zeros((BB, M), jnp.float32)
+    kio = jax.lax.broadcasted_iota(jnp.int32, (BB, K, M), 1)
+    end0 = jnp.zeros((BB, K, M), jnp.float32) if want_end else jnp.zeros((1,), jnp.float32)
+    outs = list(out_refs)
+    up_ref = outs.pop(0) if want_up else None
+    low_ref = outs.pop(0) if want_low else None
+    end_ref = outs.pop(0) if want_end else None
+    ll_ref = outs.pop(0) if want_ll else None
+
+    def body(t, carry):
+        a, ll, started, sa_prev, end = carry
+        sa_t = sa_ref[:, pl_ds(t)]                            # [BB, 1]
+        if C == 1:
+            ys = [sym_ref[:, pl_ds(t), :][:, 0, :].astype(jnp.int32)]
+        else:
+            ys = [sym_ref[:, pl_ds(t), :, c][:, 0, :].astype(jnp.int32) for c in range(C)]
+        a, ll, started, step_ok = _step_math(a, ll, started, sa_t, sa_prev, rel, None, None, ys, prm, E, C, V)
+        valid = step_ok & mm
+        p_up = jnp.where(valid, a[2] + a[3], 0.0)
+        if want_up:
+            up_ref[:, pl_ds(t), :] = p_up[:, None, :].astype(out_dtype)
+        if want_low:
+            low_ref[:, pl_ds(t), :] = jnp.where(valid, a[1] + a[3], 0.0)[:, None, :].astype(out_dtype)
+        if want_end:
+            hit = kio == jnp.broadcast_to(sa_t[:, :, None], (BB, K, M))
+            end = jnp.where(hit, jnp.broadcast_to(p_up[:, None, :], (BB, K, M)), end)
+        return a, ll, started, jnp.broadcast_to(sa_t, (BB, M)), end
+
+    init = (a0, zeros, jnp.zeros((BB, M), jnp.bool_), jnp.full((BB, M), -1, jnp.int32), end0)
+    a, ll, started, _, end = jax.lax.fori_loop(0, T, body, init)
+    if want_end:
+        am = amask_ref[...] > 0                                      # [BB, K]
+        keep = am[:, :, None] & mm[:, None, :]
+        end_ref[...] = jnp.where(keep, end, 0.0).astype(out_dtype)
+    if want_ll:
+        ll_ref[...] = jnp.where(mm, ll, 0.0)
+
+
+def pl_ds(t):
+    from jax.experimental import pallas as pl
+    return pl.ds(t, 1)
+
+
+def pallas_applicable(batch: PlanBatch, params: HHMMParams | None = None) -> tuple[bool, str]:
+    """Whether the Pallas engine can run this batch on the default backend (and why not)."""
+    B, T, K, M, C = batch.shape
+    if jax.default_backend() != "gpu":
+        return False, f"backend is {jax.default_backend()}, the kernel is for GPUs (Triton)"
+    if K > MAX_K_BITS:
+        return False, f"K={K} > {MAX_K_BITS} actions (related-action bit mask)"
+    if M & (M - 1):
+        return False, f"M={M} is not a power of two"
+    try:
+        from jax.experimental import pallas  # noqa: F401
+    except Exception as e:  # pragma: no cover
+        return False, f"Pallas unavailable: {e}"
+    return True, ""
+
+
+def _pallas_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, num_warps, interpret=False):
+    from jax.experimental import pallas as pl
+    B, T, K, M, C = batch.shape
+    table, _, V = _param_table(params, jnp.float32)
+    g = jnp.clip(batch.model_group, 0, None)
+    mmf = batch.model_mask.astype(jnp.float32)[..., None]
+    lane = jnp.moveaxis(jnp.concatenate([table[g], mmf], axis=-1), -1, 0)   # [P, B, M]
+    P = lane.shape[0]
+    rel = _related_bits(batch.related)
+    amask = batch.action_mask.astype(jnp.int32)
+    sym = batch.symbols if C > 1 else batch.symbols[..., 0]                 # [B, T, M(, C)]
+    sa = batch.step_action.astype(jnp.int32)
+    BB = int(min(block_plans, 1 << (max(B, 1) - 1).bit_length()))
+    flags = ("p_up" in outputs, "p_low" in outputs, "p_up_action_end" in outputs, "log_likelihood" in outputs)
+    grid = (pl.cdiv(B, BB),)
+    sym_block = (BB, T, M) if C == 1 else (BB, T, M, C)
+    sym_map = (lambda i: (i, 0, 0)) if C == 1 else (lambda i: (i, 0, 0, 0))
+    in_specs = [pl.BlockSpec(sym_block, sym_map),
+                pl.BlockSpec((BB, T), lambda i: (i, 0)),
+                pl.BlockSpec((BB, M), lambda i: (i, 0)),
+                pl.BlockSpec((P, BB, M), lambda i: (0, i, 0)),
+                pl.BlockSpec((BB, K), lambda i: (i, 0))]
+    out_shape, out_specs = [], []
+    if flags[0]:
+        out_shape.append(jax.ShapeDtypeStruct((B, T, M), out_dtype))
+        out_specs.append(pl.BlockSpec((BB, T, M), lambda i: (i, 0, 0)))
+    if flags[1]:
+        out_shape.append(jax.ShapeDtypeStruct((B, T, M), out_dtype))
+        out_specs.append(pl.BlockSpec((BB, T, M), lambda i: (i, 0, 0)))
+    if flags[2]:
+        out_shape.append(jax.ShapeDtypeStruct((B, K, M), out_dtype))
+        out_specs.append(pl.BlockSpec((BB, K, M), lambda i: (i, 0, 0)))
+    if flags[3]:
+        out_shape.append(jax.ShapeDtypeStruct((B, M), jnp.float32))
+        out_specs.append(pl.BlockSpec((BB, M), lambda i: (i, 0)))
+    kernel = functools.partial(_pallas_kernel, T=T, K=K, C=C, V=V, P=P, flags=flags, out_dtype=out_dtype)
+    kw = {}
+    if not interpret:
+        kw["compiler_params"] = _triton_params(num_warps)
+    outs = pl.pallas_call(kernel, out_shape=out_shape, grid=grid, in_specs=in_specs, out_specs=out_specs,
+                          interpret=interpret, **kw)(sym, sa, rel, lane, amask)
+    outs = list(outs)
+    res = {}
+    for name, f in zip(("p_up", "p_low", "p_up_action_end"), flags[:3]):
+        if f:
+            res[name] = outs.pop(0)
+    if flags[3]:
+        mll = outs.pop(0)
+        res["log_likelihood"], res["model_log_likelihood"] = mll.sum(-1), mll
+    return res
+
+
+def _triton_params(num_warps):
+    from jax.experimental import pallas as pl
+    try:
+        from jax.experimental.pallas import triton as plgpu
+        return plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
+    except Exception:  # older spellings
+        return pl.GPUCompilerParams(num_warps=num_warps, num_stages=1)   # pragma: no cover
+
+
+# ---- the public entry point -------------------------------------------------------------------------------
+
+@functools.partial(jax.jit, static_argnames=("method", "outputs", "out_dtype", "unroll", "masks",
+                                             "block_plans", "num_warps", "interpret"))
+def _fast(params, batch, method, outputs, out_dtype, unroll, masks, block_plans, num_warps, interpret):
+    if method == "pallas":
+        res = _pallas_impl(params, batch, outputs, out_dtype, block_plans, num_warps, interpret)
+    else:
+        res = _scan_impl(params, batch, outputs, out_dtype, unroll, masks)
+    return FilterResult(res.get("p_up") if "p_up" in outputs else None, res.get("p_low"),
+                        res.get("p_up_action_end"), res.get("log_likelihood"), res.get("model_log_likelihood"))
+
+
+def choose_method(params: HHMMParams, batch: PlanBatch, method: str = "auto", dtype=jnp.float32,
+                  masks: str = "derive") -> tuple[str, str]:
+    """The engine :func:`filter_fast` will use: ``("pallas" | "scan" | "exact", reason)``."""
+    B, T, K, M, C = batch.shape
+    if jnp.dtype(dtype) != jnp.float32:
+        return "exact", f"dtype {jnp.dtype(dtype)}: the fast engines are float32"
+    if method == "exact":
+        return "exact", "asked for"
+    if masks == "derive" and K > MAX_K_BITS:
+        return "exact", f"K={K} > {MAX_K_BITS}: the related-action bit mask does not fit (pass masks='given')"
+    if method == "scan":
+        return "scan", "asked for"
+    ok, why = pallas_applicable(batch, params)
+    if method == "pallas":
+        if not ok and masks == "derive":
+            return "scan", f"Pallas does not apply: {why}"
+        return ("pallas", "asked for") if masks == "derive" else ("scan", "Pallas needs masks='derive'")
+    return ("pallas", "GPU") if ok and masks == "derive" else ("scan", why or "masks='given'")
+
+
+def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] = ALL_OUTPUTS,
+                out_dtype=jnp.float32, method: str = "auto", dtype=jnp.float32, unroll: int = 1,
+                masks: str = "derive", block_plans: int = 16, num_warps: int = 4,
+                interpret: bool = False) -> FilterResult:
+    """Filtered beliefs, as :func:`~hhmm_jax.inference.filter_exact`, computed faster.
+
+    Args:
+      params, batch: as for :func:`filter_exact`.
+      outputs: the :class:`FilterResult` fields to compute (subset of :data:`ALL_OUTPUTS`);
+        fields not asked for are ``None``. ``("p_up",)`` is the benchmark's output.
+      out_dtype: dtype of the probability outputs (``float32`` or ``bfloat16``);
+        the recursion itself is always float32.
+      method: ``"auto"`` (Pallas on a GPU where it applies, else the scan),
+        ``"pallas"``, ``"scan"`` or ``"exact"`` (the reference path).
+      dtype: ``float32`` (fast engines) or ``float64`` (falls back to :func:`filter_exact`).
+      unroll: ``lax.scan`` unrolling of the scan engine.
+      masks: ``"derive"`` (from ``step_action`` and ``related``; see the module
+        docstring for the invariants) or ``"given"`` (read ``active``/``boundary``;
+        scan engine only).
+      block_plans, num_warps: Pallas launch shape (plans per program, warps per program).
+      interpret: run the Pallas kernel in interpret mode (tests on a CPU).
+    """
+    outputs = tuple(o for o in ALL_OUTPUTS if o in set(outputs))
+    unknown = set(outputs) ^ set(o for o in outputs if o in ALL_OUTPUTS)
+    if unknown:
+        raise ValueError(f"outputs: unknown fields {sorted(unknown)}; choose from {ALL_OUTPUTS}")
+    if masks not in ("derive", "given"):
+        raise ValueError(f"masks: {masks!r}; use 'derive' or 'given'")
+    check_compatible(params, batch)
+    if interpret and method == "pallas":
+        chosen = "pallas"
+    else:
+        chosen, _ = choose_method(params, batch, method, dtype, masks)
+    if chosen == "exact":
+        full = filter_exact(params, batch, dtype=dtype)
+        keep = {"p_up": "p_up" in outputs, "p_low": "p_low" in outputs,
+                "p_up_action_end": "p_up_action_end" in outputs,
+                "log_likelihood": "log_likelihood" in outputs, "model_log_likelihood": "log_likelihood" in outputs}
+        return FilterResult(*(v if keep[k] else None for k, v in full._asdict().items()))
+    return _fast(params, batch, chosen, outputs, jnp.dtype(out_dtype), int(unroll), masks,
+                 int(block_plans), int(num_warps), bool(interpret))
+
+
+__all__ = ["filter_fast", "choose_method", "pallas_applicable", "ALL_OUTPUTS"]

@@ -1,0 +1,197 @@
+"""mjx_env: physics agreement, behaviour under faults, traces, bad input.
+
+One batch shape (8 robots x 160 observation steps) is used throughout, so the
+fleet rollout compiles once per process (and is cached across runs).
+"""
+
+import numpy as np
+import pytest
+
+jax = pytest.importorskip("jax")
+mujoco = pytest.importorskip("mujoco")
+
+from hhmm_jax.spec import paper_spec
+from hhmm_jax.traces import load_traces
+from mjx_env import env, faults as F, fleet, plans as P, world
+
+CFG = env.SimConfig(n_steps=160)
+B = 8
+SPEC = paper_spec()
+MOVE_TO_OBJ, MOVE_TO_LOC, PICK_UP, PUT_DOWN = 0, 1, 2, 3
+
+
+def _scenario_batch():
+    ps = [P.scenario_plan(n) for n in ["I", "II", "II-ball", "III"]] + [P.scenario_plan("I")] * 4
+    f = F.no_faults(B)
+    for i, n in enumerate(["I", "II", "II-ball", "III"]):
+        f = F.scenario_faults(n, f, i)
+    f = F.set_fault(f, 5, loc_onset=5, loc_mode=1, loc_jump=np.array([0.3, 0.2, 0.1], np.float32))
+    f = F.set_fault(f, 6, grip_onset=0, grip_mode=1, grip_force=0.2)
+    f = F.set_fault(f, 7, grip_onset=0, grip_mode=2)
+    return ps, f          # robot 4 is healthy
+
+
+@pytest.fixture(scope="module")
+def scen():
+    ps, f = _scenario_batch()
+    return fleet.simulate(jax.random.key(0), ps, f, CFG)
+
+
+def _actions(tr, b):
+    bt = tr.batch
+    n = int(np.asarray(bt.action_mask[b]).sum())
+    return [(int(bt.action_type[b, k]), int(bt.action_status[b, k])) for k in range(n)]
+
+
+@pytest.mark.mjx
+@pytest.mark.timeout(300)
+def test_healthy_pick_and_place(scen):
+    assert _actions(scen, 4) == [(MOVE_TO_OBJ, 0), (PICK_UP, 0), (MOVE_TO_LOC, 0), (PUT_DOWN, 0)]
+    # the beach ball ends in zone Z1, on the floor
+    last = int(np.asarray(scen.batch.action_end[4, 3])) - 1
+    xyz = scen.extras["obj_xyz"][4, last, world.OBJECT_CLASSES.index("beach_ball")]
+    assert np.linalg.norm(xyz[:2] - world.ZONES_XY[0]) < 0.3 and xyz[2] < 0.15
+    u = np.asarray(scen.labels.u_action[4])
+    assert np.all(u[np.asarray(scen.batch.related[4])] == 0)
+
+
+@pytest.mark.mjx
+@pytest.mark.timeout(300)
+def test_scenario_I_vision_fault_retried(scen):
+    assert _actions(scen, 0) == [(MOVE_TO_OBJ, 0), (PICK_UP, 1), (PICK_UP, 1), (PICK_UP, 1)]
+    from hhmm_jax.spec import instantiate_models
+    models = [m.name for m in instantiate_models(SPEC, ["pin", "beach_ball"], ["A", "B"])]
+    vb = models.index("vision(B)")
+    act = np.asarray(scen.batch.active[0, :, vb])
+    sym = np.asarray(scen.batch.symbols[0, :, vb])
+    assert np.mean(sym[act & (sym[:, 0] >= 0), 0] == 2) > 0.5            # low similarity
+    assert np.mean(sym[act & (sym[:, 1] >= 0), 1] == 1) > 0.5            # size conflict
+    assert np.all(np.asarray(scen.labels.u_action[0, :4, vb]) == 1)
+    assert np.asarray(scen.labels.z[0, :, vb])[act].mean() > 0.5
+
+
+@pytest.mark.mjx
+@pytest.mark.timeout(300)
+def test_gripper_faults_fail_pickup_with_pressure_symptom(scen):
+    g = 3   # models of two-object plans: vision(A), vision(B), localization, gripper, external
+    for b in (1, 2, 6, 7):
+        acts = _actions(scen, b)
+        assert acts[0] == (MOVE_TO_OBJ, 0) and acts[1:] == [(PICK_UP, 1)] * 3, (b, acts)
+        sym = np.asarray(scen.batch.symbols[b, :, g, 0])
+        on = np.asarray(scen.batch.active[b, :, g]) & (np.asarray(scen.batch.step_action[b]) >= 1)
+        assert np.mean(sym[on] >= 1) > 0.2, (b, sym[on])
+        assert np.asarray(scen.labels.u_action[b, 1, g]) == 1
+    # the healthy robot's gripper reads "expected" while carrying
+    sym = np.asarray(scen.batch.symbols[4, :, g, 0])
+    on = np.asarray(scen.batch.active[4, :, g])
+    assert np.mean(sym[on] == 0) > 0.8
+
+
+@pytest.mark.mjx
+@pytest.mark.timeout(300)
+def test_localization_and_external_faults(scen):
+    # localization jump: move_to_obj fails, pose_offset large
+    assert _actions(scen, 5) == [(MOVE_TO_OBJ, 1)]
+    loc = 2
+    sym = np.asarray(scen.batch.symbols[5, :, loc, 0])
+    m = np.asarray(scen.batch.step_mask[5])
+    assert np.all(sym[5:][m[5:]] >= 1)
+    # scenario III: the pin is removed during the approach -> move_to_obj fails, scene inconsistent
+    assert _actions(scen, 3) == [(MOVE_TO_OBJ, 1)]
+    pin = world.OBJECT_CLASSES.index("pin")
+    xyz = scen.extras["obj_xyz"][3, :, pin]
+    assert np.linalg.norm(xyz[5, :2] - [1.8, 0.2]) < 0.05 and xyz[20, 0] > 20    # removed at step 12
+    ext = 4
+    sym = np.asarray(scen.batch.symbols[3, :, ext, 0])
+    n = int(np.asarray(scen.batch.step_mask[3]).sum())
+    assert sym[n - 1] == 2
+    assert np.asarray(scen.labels.u_action[3, 0, ext]) == 1
+
+
+@pytest.mark.mjx
+@pytest.mark.timeout(400)
+def test_fleet_deterministic_roundtrip_resume(tmp_path, scen):
+    rates = F.FaultRates(0.3, 0.3, 0.3, 0.3)
+    key = jax.random.key(7)
+    tr1 = fleet.simulate_fleet(key, CFG, n_robots=B, rates=rates, chunk_size=B, out_dir=tmp_path, progress=False)
+    path = tmp_path / "chunk_00000.npz"
+    assert path.exists()
+    tr2, spec, prov = load_traces(path, SPEC)          # validated read-back
+    for a, b in zip(tr1.batch, tr2.batch):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # resume: the finished chunk is reused (file untouched)
+    mtime = path.stat().st_mtime_ns
+    tr3 = fleet.simulate_fleet(key, CFG, n_robots=B, rates=rates, chunk_size=B, out_dir=tmp_path, progress=False)
+    assert path.stat().st_mtime_ns == mtime
+    # same seed -> same traces, recomputed without files
+    tr4 = fleet.simulate_fleet(key, CFG, n_robots=B, rates=rates, chunk_size=B, progress=False)
+    for a, b, c in zip(tr1.batch, tr3.batch, tr4.batch):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+    for a, c in zip(tr1.labels, tr4.labels):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+    # labels are consistent with masks
+    act = np.asarray(tr1.batch.active)
+    assert np.all(np.asarray(tr1.labels.z)[~act] == -1)
+    assert np.all(np.asarray(tr1.labels.z)[act] >= 0)
+
+
+@pytest.mark.mjx
+@pytest.mark.timeout(300)
+def test_mjx_matches_c_mujoco():
+    from mujoco import mjx
+    m = world.load_model()
+    ix = world.index(m)
+    N = 150
+    ctrl = np.zeros((N, m.nu))
+    ctrl[:, ix.ctrl_lift] = 0.035
+    ctrl[:, list(ix.ctrl_finger)] = 0.15
+    ctrl[50:, list(ix.ctrl_finger)] = 0.0
+    ctrl[80:, ix.ctrl_lift] = 0.2
+    ctrl[110:, ix.ctrl_drive[0]] = 0.3
+    d = mujoco.MjData(m)
+    a = ix.obj_q[2]
+    d.qpos[a:a + 3] = [0.35, 0.0, 0.035]
+    qpos0 = d.qpos.copy()
+    c_traj = []
+    for t in range(N):
+        d.ctrl[:] = ctrl[t]
+        mujoco.mj_step(m, d)
+        c_traj.append(d.qpos.copy())
+    c_traj = np.array(c_traj)
+    with jax.enable_x64(False):
+        mx = world.put_model(m)
+        dx = mjx.make_data(mx)
+        dx = jax.tree_util.tree_map(lambda x: x.astype(np.float32) if x.dtype.kind == "f" else x, dx)
+        dx = dx.replace(qpos=np.asarray(qpos0, np.float32))
+
+        @jax.jit
+        def roll(dx, cs):
+            def body(dd, c):
+                dd = mjx.step(mx, dd.replace(ctrl=c))
+                return dd, dd.qpos
+            return jax.lax.scan(body, dx, cs)[1]
+        j_traj = np.asarray(roll(dx, np.asarray(ctrl, np.float32)))
+    assert np.max(np.abs(j_traj[:, a:a + 3] - c_traj[:, a:a + 3])) < 5e-3   # the held ball, within mm
+    assert np.max(np.abs(j_traj[:, :3] - c_traj[:, :3])) < 5e-3
+    assert c_traj[-1, a + 2] > 0.15      # lifted and held while driving
+
+
+@pytest.mark.mjx
+@pytest.mark.timeout(60)
+def test_bad_input_named_errors():
+    ok = P.scenario_plan("I")
+    with pytest.raises(ValueError, match=r"plans\[0\]\.actions\[0\]\.target: unknown object 'X'"):
+        P.plans_to_arrays([P.SimPlan(ok.objects, (("move_to_obj", "X"),))], 8)
+    with pytest.raises(ValueError, match=r"plans\[0\]\.actions\[0\]\.type: unknown action 'fly'"):
+        P.plans_to_arrays([P.SimPlan(ok.objects, (("fly", "A"),))], 8)
+    with pytest.raises(ValueError, match=r"put_down\(A\) before any pick_up\(A\)"):
+        P.plans_to_arrays([P.SimPlan(ok.objects, (("move_to_obj", "A"), ("put_down", "A")))], 8)
+    with pytest.raises(ValueError, match=r"objects\[0\].*unknown object class 'cup'"):
+        P.plans_to_arrays([P.SimPlan((("A", "cup"),), (("move_to_obj", "A"),))], 8)
+    with pytest.raises(ValueError, match=r"FaultRates\.gripper: a rate must be in \[0, 1\]"):
+        F.FaultRates(gripper=1.5)
+    with pytest.raises(ValueError, match=r"FaultRates\.vision"):
+        F.FaultRates(vision=-0.1)
+    with pytest.raises(ValueError, match=r"faults\.vis_onset"):
+        fleet.simulate(jax.random.key(0), [ok], F.no_faults(2), CFG)
