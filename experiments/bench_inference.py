@@ -55,30 +55,33 @@ from hhmm_jax.sampling import TASK_ACTIONS, reference_spec, structure_from_array
 
 # ---- workload ---------------------------------------------------------------------------------------
 
-def make_workload(B: int, T: int = 256, K: int = 16, M: int = 8, seed: int = 0, chunk: int = 65536):
-    """The reference workload as a NumPy :class:`PlanBatch` (vectorised; built in chunks of plans)."""
+def make_workload(B: int, T: int = 256, K: int = 16, M: int = 8, seed: int = 0, unique: int = 32768):
+    """The reference workload as a NumPy :class:`PlanBatch` (vectorised).
+
+    Plan structures (object classes, action order and durations) are drawn for
+    ``min(B, unique)`` plans and repeated cyclically (building structures is
+    the slow part on the host); the symbols are drawn fresh for every plan.
+    """
     spec = reference_spec()
     rng = np.random.default_rng(seed)
+    n = min(B, unique)
     n_obj = M - 3
     task_types = np.asarray([spec.action_types.index(a) for a in TASK_ACTIONS])
     k = np.arange(K)
-    parts = []
-    for lo in range(0, B, chunk):
-        n = min(chunk, B - lo)
-        object_class = rng.integers(0, len(spec.object_classes), size=(n, n_obj))
-        visit = np.argsort(rng.random((n, n_obj)), axis=1)
-        act_type = np.broadcast_to(task_types[k % 4], (n, K))
-        act_obj = visit[:, (k // 4) % n_obj]
-        base = max(1, T // (2 * K))
-        durations = base + rng.multinomial(T - base * K, np.full(K, 1.0 / K), size=n)
-        sk = structure_from_arrays(spec, object_class, np.full(n, n_obj), act_type, act_obj, durations,
-                                   shape=(n, T, K, M))
-        sym = rng.integers(0, 3, size=(n, T, M, 1), dtype=np.int8)
-        sym = np.where(sk.active[..., None], sym, np.int8(-1))
-        parts.append(sk._replace(symbols=sym))
-    if len(parts) == 1:
-        return spec, parts[0]
-    return spec, PlanBatch(*(np.concatenate(f, axis=0) for f in zip(*parts)))
+    object_class = rng.integers(0, len(spec.object_classes), size=(n, n_obj))
+    visit = np.argsort(rng.random((n, n_obj)), axis=1)
+    act_type = np.broadcast_to(task_types[k % 4], (n, K))
+    act_obj = visit[:, (k // 4) % n_obj]
+    base = max(1, T // (2 * K))
+    durations = base + rng.multinomial(T - base * K, np.full(K, 1.0 / K), size=n)
+    sk = structure_from_arrays(spec, object_class, np.full(n, n_obj), act_type, act_obj, durations,
+                               shape=(n, T, K, M))
+    if B > n:
+        idx = np.arange(B) % n
+        sk = PlanBatch(*(x[idx] for x in sk))
+    raw = np.frombuffer(rng.bytes(B * T * M), np.uint8).reshape(B, T, M, 1)
+    sym = np.where(sk.active[..., None], (raw % 3).astype(np.int8), np.int8(-1))   # uniform on {0, 1, 2}
+    return spec, sk._replace(symbols=sym)
 
 
 def slim(batch: PlanBatch) -> PlanBatch:
@@ -103,8 +106,8 @@ def dynamax_inputs(params, batch):
     pi = (pi_up[..., :, None] * pi_low).reshape(*g.shape, 4)             # [B, M, 4]
     eye_u = jnp.eye(2, dtype=f32)
     low = (eye_u[:, None, :, None] * A_low[..., :, :, None, :]).reshape(*g.shape, 4, 4)
-    up = (A_up[..., :, None, :, None] * pi_low[..., None, None, :, :]
-          * jnp.ones((2, 1, 1, 1), f32)).reshape(*g.shape, 4, 4)
+    up = jnp.broadcast_to(A_up[..., :, None, :, None] * pi_low[..., None, None, :, :],
+                          (*g.shape, 2, 2, 2, 2)).reshape(*g.shape, 4, 4)
     start_m = jnp.broadcast_to(pi[..., None, :], (*g.shape, 4, 4))
     act, bnd = batch.active, batch.boundary                              # [B, T, M]
     first = bnd & (jnp.cumsum(bnd, axis=1) == 1)
@@ -211,8 +214,8 @@ VARIANTS = {
 }
 
 
-def run_size(B, variants, repeat, params, max_exact, max_dynamax, max_numpy, log):
-    spec, batch_np = make_workload(B)
+def run_size(B, variants, repeat, params, max_exact, max_dynamax, max_numpy, log, whole=None):
+    batch_np = PlanBatch(*(x[:B] for x in whole)) if whole is not None else make_workload(B)[1]
     rows = []
     sb = slim(batch_np)
     ref_up = None          # (source, array on device)
@@ -325,8 +328,12 @@ def main(argv=None):
     def log(row):
         print(json.dumps({k: v for k, v in row.items() if k != "times_s"}), flush=True)
 
+    t0 = time.perf_counter()
+    _, whole = make_workload(max(sizes))
+    print(f"workload of {max(sizes)} plans built in {time.perf_counter() - t0:.1f} s", flush=True)
     for B in sizes:
-        rows += run_size(B, variants, args.repeat, params, args.max_exact, args.max_dynamax, args.max_numpy, log)
+        rows += run_size(B, variants, args.repeat, params, args.max_exact, args.max_dynamax, args.max_numpy, log,
+                         whole)
     # the table
     print(f"\ndevice: {info['device']} ({info['platform']}), jax {info['jax']}")
     hdr = f"{'B':>8} {'variant':<16} {'plans/s':>10} {'median s':>9} {'compile s':>9} " \

@@ -935,3 +935,91 @@ def write_csv(path: str | Path, records: Sequence[Mapping[str, Any]],
         for record in records:
             writer.writerow({key: cell(value) for key, value in record.items()})
     return path
+
+
+# --------------------------------------------------------------------------
+# Across methods: summary rows and bar-chart arrays
+# --------------------------------------------------------------------------
+
+
+def summary_table(results_by_method: Mapping[str, Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """One row per method from :func:`evaluate_method` results, for a report table.
+
+    Columns: method, n_evaluable, top-k accuracy with its Wilson interval
+    (``top-1``, ``top-1 CI``, ...), threshold-set micro / per-case F1 with
+    bootstrap interval, predicted-set micro F1 (when present), ECE with its
+    bootstrap interval (NaN when not probabilities), false-alarm rate, and
+    median onset-to-isolation delay (when present).
+    """
+
+    def ci(low, high):
+        return "" if low is None or not np.isfinite([low, high]).all() else f"[{low:.3f}, {high:.3f}]"
+
+    rows = []
+    for method, res in results_by_method.items():
+        row: dict[str, Any] = {"method": method}
+        first = next(iter(res["topk"].values()), None)
+        row["n_evaluable"] = first["n_evaluable"] if first else 0
+        row["n_no_true_cause"] = first["n_no_true_cause"] if first else 0
+        for key, acc in res["topk"].items():
+            row[key] = acc["accuracy"]
+            row[f"{key} CI"] = ci(acc["ci_low"], acc["ci_high"])
+        block = res["threshold_set"]
+        row["F1 micro (theta)"] = block["micro"]["f1"]
+        row["F1 micro CI"] = ci(block["f1_micro_ci"]["low"], block["f1_micro_ci"]["high"])
+        row["F1 per case (theta)"] = block["macro_case"]["f1"]
+        if "predicted_set" in res:
+            row["F1 micro (predicted set)"] = res["predicted_set"]["micro"]["f1"]
+        calib = res.get("calibration")
+        row["ECE"] = calib["ece"] if calib else math.nan
+        row["ECE CI"] = ci(calib["ece_ci"]["low"], calib["ece_ci"]["high"]) if calib else ""
+        row["false-alarm rate"] = res["no_cause"]["false_alarm_rate"]
+        if "isolation_delay" in res:
+            delay = res["isolation_delay"]
+            row["median delay"] = delay["median"]
+            row["delay IQR"] = delay["iqr"]
+            row["never isolated"] = delay["n_never"]
+        rows.append(row)
+    return rows
+
+
+def accuracy_bar_arrays(
+    results_by_method: Mapping[str, Mapping[str, Any]],
+    keys: Sequence[str] = ("top-1", "top-3"),
+    *,
+    fault_type_key: str | None = None,
+) -> dict[str, Any]:
+    """``[G, S]`` arrays ``values, ci_low, ci_high`` for ``plots.plot_accuracy_bars``.
+
+    Without ``fault_type_key``: groups = methods, series = ``keys``.  With
+    it (e.g. "top-1"): groups = fault types (union over methods, "none"
+    left out as it has no accuracy), series = methods.  Missing entries are
+    NaN.
+    """
+    methods = list(results_by_method)
+    if fault_type_key is None:
+        groups, series = methods, list(keys)
+
+        def entry(g, s):
+            return results_by_method[g]["topk"].get(s)
+    else:
+        types = []
+        for res in results_by_method.values():
+            for t in res.get("topk_by_fault_type", {}).get(fault_type_key, {}):
+                if t != NONE_LABEL and t not in types:
+                    types.append(t)
+        groups, series = types, methods
+
+        def entry(g, s):
+            return results_by_method[s].get("topk_by_fault_type", {}).get(fault_type_key, {}).get(g)
+
+    out = {name: np.full((len(groups), len(series)), np.nan) for name in ("values", "ci_low", "ci_high")}
+    for i, g in enumerate(groups):
+        for j, s in enumerate(series):
+            acc = entry(g, s)
+            if acc is not None:
+                out["values"][i, j] = acc["accuracy"]
+                out["ci_low"][i, j] = acc["ci_low"]
+                out["ci_high"][i, j] = acc["ci_high"]
+    out["group_labels"], out["series_labels"] = groups, series
+    return out

@@ -180,11 +180,12 @@ def plot_accuracy_bars(
                yerr=err, capsize=3, error_kw={"linewidth": 1})
     ax.set_xticks(x, labels=[str(g) for g in group_labels], rotation=20 if G > 4 else 0,
                   ha="right" if G > 4 else "center")
-    ax.set_ylim(0, 1.05)
+    ax.set_ylim(0, 1.18)  # head room for the legend above the bars
+    ax.set_yticks(np.linspace(0, 1, 6))
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=8, ncol=min(S, 4))
+    ax.legend(fontsize=8, ncol=min(S, 4), loc="upper center")
     return _save(fig, out_path)
 
 
@@ -267,7 +268,7 @@ def plot_state_counts(
     bars_w = ax.bar(x - 0.2, with_r, width=0.4, label="with relations")
     bars_wo = ax.bar(x + 0.2, without_r, width=0.4, label="without relations")
     for bars in (bars_w, bars_wo):
-        ax.bar_label(bars, labels=[f"{v:.3g}" for v in bars.datavalues], fontsize=7, padding=2)
+        ax.bar_label(bars, labels=[f"{v:.4g}" for v in bars.datavalues], fontsize=7, padding=2)
     if log_scale:
         ax.set_yscale("log")
     ax.set_xticks(x, labels=[str(g) for g in labels], rotation=20 if G > 5 else 0,

@@ -271,6 +271,24 @@ def refinement_map(data: UCIData, coarse: str = "lp4", fine: str = "lp5") -> dic
     return out
 
 
+def shared_traces(data: UCIData) -> dict[str, int]:
+    """Distinct traces shared by each pair of loaded problems (``"lp2/lp3": 46``, ...), non-zero only.
+
+    Besides the README's LP2/LP3 (46) and LP4/LP5 (116), LP2 and LP3 also share
+    45 traces with LP5, and LP5 holds two traces twice (one with two different
+    labels); per-problem CV groups by trace id, so none of this leaks.
+    """
+    names = list(dict.fromkeys(data.source.tolist()))
+    ids = {p: set(data.ids[data.source == p]) for p in names}
+    out = {}
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            n = len(ids[a] & ids[b])
+            if n:
+                out[f"{a}/{b}"] = n
+    return out
+
+
 # ---- discretisation --------------------------------------------------------------------------------
 
 def features(traces: np.ndarray, kind: str = "force_torque") -> tuple[np.ndarray, tuple[str, ...]]:
@@ -741,7 +759,8 @@ def run_uci_study(data_dir: str | os.PathLike | None = None, out_dir: str | os.P
     data = load_uci(data_dir, need)
     cmap = refinement_map(data) if hierarchical else None
     results, summary = {}, {"config": dataclasses.asdict(cfg), "data_dir": str(default_data_dir(data_dir)),
-                            "n_records": len(data), "n_distinct": int(len(set(data.ids))), "problems": {}}
+                            "n_records": len(data), "n_distinct": int(len(set(data.ids))),
+                            "shared_traces": shared_traces(data), "problems": {}}
     for p in problems:
         results[p] = run_problem(data.problem(p), cfg, cmap if (hierarchical and p == "lp5") else None)
     if hierarchical and "lp5" not in problems:

@@ -228,6 +228,10 @@ def test_confusion_matrix_by_hand():
     expected[idx["arm"], idx["camera"]] = 1
     expected[idx["none"], idx["arm"]] = 1
     np.testing.assert_array_equal(mat, expected)
+    # the row is the type of the *highest-scoring* true cause, not the first one
+    two = m.confusion_matrix(np.array([[0.2, 0.6, 0.9]]), np.ones((1, 3), bool),
+                             np.array([[1, 1, 0]], bool), TYPES)
+    assert two["matrix"][idx["gripper"], idx["camera"]] == 1
     thresholded = m.confusion_matrix(SCORES, CANDIDATES, TRUTH, TYPES, theta=0.65)
     # case 1 (top .6) and case 2 (.8 > .65 stays) -> case 1 predicted none
     assert thresholded["matrix"][idx["gripper"], idx["none"]] == 1
