@@ -1,0 +1,157 @@
+"""The E-step: forward-backward with expected counts accumulated in the backward carry.
+
+Same recursions as :func:`hhmm_jax.inference.forward_scan` /
+:func:`~hhmm_jax.inference.backward_scan` (normalised ``alpha_t``, scaled
+``beta_t`` with ``sum alpha_t beta_t = 1``; passive steps are the identity,
+the first boundary restarts from ``pi_up x pi_low``, later boundaries apply
+``A_up`` then ``pi_low``, other active steps ``A_low``), but laid out
+*state-major*: every per-model array is ``[..., N]`` with the ``N = B M``
+chains last and the tiny state axes first, so each step is a handful of
+fused elementwise loops over ``N`` (no batched 2x2 matrix products). The
+emission likelihoods of all steps are computed once before the scans.
+
+Expected counts (``w_t = beta_t lik_t ev_t / c_t``):
+
+- ``A_low[u, z, z'] += alpha_{t-1}[u, z] A_low[u, z, z'] w_t[u, z']`` on active non-boundary steps;
+- ``A_up[u, u'] += (sum_z alpha_{t-1}[u, z]) A_up[u, u'] sum_z' pi_low[u', z'] w_t[u', z']`` at later boundaries;
+- ``pi_low[u, z] += gamma_t[u, z]`` at boundaries; ``pi_up[u] += sum_z gamma_t[u, z]`` at the first one;
+- ``emission[c, z, y] += sum_u gamma_t[u, z]`` on active steps where ``y_t[c]`` is observed.
+
+``ev [T, B, M, 2, 2]`` is an optional extra evidence factor (clamped labels).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from hhmm_jax.batch import PlanBatch
+from hhmm_jax.chain import gather_model_params
+from hhmm_jax.params import HHMMParams
+from learning.stats import Counts, pool_by_group
+
+
+def _sm(x, N):
+    """``[B, M, ...]`` -> ``[..., N]``."""
+    return jnp.moveaxis(x.reshape((N,) + x.shape[2:]), 0, -1)
+
+
+def _inputs(params: HHMMParams, batch: PlanBatch, dtype):
+    B, T, K, M, C = batch.shape
+    N = B * M
+    mp = gather_model_params(params, batch.model_group, dtype)
+    V = mp.emission.shape[-1]
+    pi_up, A_up, pi_low, A_low = (_sm(x, N) for x in mp[:4])
+    em = mp.emission.reshape(N, C, 2, V)
+    y = jnp.moveaxis(batch.symbols, 1, 0).reshape(T, N, C).astype(jnp.int32)        # [T, N, C]
+    onehot = (y[..., None] == jnp.arange(V)).astype(dtype)                           # [T, N, C, V]
+    per_c = (onehot[:, :, :, None, :] * em[None]).sum(-1)                            # [T, N, C, 2]
+    per_c = jnp.where((y >= 0)[..., None], per_c, 1.0)
+    lik = jnp.moveaxis(per_c.prod(2), -1, 1)                                         # [T, 2, N]
+    tm = lambda x: jnp.moveaxis(x, 1, 0).reshape(T, N)
+    act, bnd = tm(batch.active), tm(batch.boundary)
+    st = bnd & ~(jnp.cumsum(bnd, axis=0) > bnd)
+    return (pi_up, A_up, pi_low, A_low), lik, act, bnd, st, onehot
+
+
+def _predict(alpha, P, act, bnd, st):
+    pi_up, A_up, pi_low, A_low = P
+    lower = (alpha[:, :, None, :] * A_low).sum(1)                                    # [u, z', N]
+    up = (alpha.sum(1)[:, None, :] * A_up).sum(0)                                    # [u', N]
+    upper = up[:, None, :] * pi_low
+    start = pi_up[:, None, :] * pi_low
+    return jnp.where(st, start, jnp.where(bnd, upper, jnp.where(act, lower, alpha)))
+
+
+def forward(P, lik, act, bnd, st, ev, dtype):
+    """Normalised forward pass. Returns ``(alphas [T, 2, 2, N], c [T, N], ok [T, N], ll [N])``."""
+    pi_up, A_up, pi_low, A_low = P
+    N = lik.shape[-1]
+
+    def step(carry, xs):
+        alpha, ll = carry
+        if ev is None:
+            lik_t, act_t, bnd_t, st_t = xs
+            e = lik_t[None]
+        else:
+            lik_t, act_t, bnd_t, st_t, ev_t = xs
+            e = lik_t[None] * ev_t
+        pred = _predict(alpha, P, act_t, bnd_t, st_t)
+        joint = pred * e
+        c = joint.sum((0, 1))
+        ok = act_t & (c > 0) & jnp.isfinite(c)
+        cs = jnp.where(ok, c, 1.0)
+        new = jnp.where(ok, joint / cs, pred)
+        ll = ll + jnp.where(ok, jnp.log(cs), jnp.where(act_t, -jnp.inf, 0.0))
+        return (new, ll), (new, cs, ok)
+
+    init = (pi_up[:, None, :] * pi_low, jnp.zeros((N,), dtype))
+    xs = (lik, act, bnd, st) + (() if ev is None else (ev,))
+    (_, ll), (alphas, c, ok) = jax.lax.scan(step, init, xs)
+    return alphas, c, ok, ll
+
+
+def e_step(params: HHMMParams, batch: PlanBatch, ev, n_groups: int, dtype):
+    """Expected :class:`Counts` ``[G, ...]`` and the log-likelihood ``[]`` of the batch (jit-able).
+
+    ``ev``: None or ``[B, T, M, 2, 2]`` evidence factor. Models whose
+    log-likelihood is ``-inf`` contribute no counts.
+    """
+    B, T, K, M, C = batch.shape
+    N = B * M
+    P, lik, act, bnd, st, onehot = _inputs(params, batch, dtype)
+    pi_up, A_up, pi_low, A_low = P
+    ev_t = None if ev is None else jnp.moveaxis(jnp.moveaxis(ev, 1, 0).reshape(T, N, 2, 2), 1, -1)
+    alphas, c, ok, ll = forward(P, lik, act, bnd, st, ev_t, dtype)
+    mask = batch.model_mask.reshape(N)
+    good = mask & jnp.isfinite(ll)
+    alpha_prev = jnp.concatenate([(pi_up[:, None, :] * pi_low)[None], alphas[:-1]], axis=0)
+
+    def step(carry, xs):
+        beta, acc = carry
+        if ev_t is None:
+            lik_t, act_t, bnd_t, st_t, c_t, ok_t, a_t, ap_t = xs
+            e = lik_t[None]
+        else:
+            lik_t, act_t, bnd_t, st_t, c_t, ok_t, a_t, ap_t, evt = xs
+            e = lik_t[None] * evt
+        w = jnp.where(ok_t, beta * e / c_t, beta)
+        gamma = a_t * beta
+        m = ok_t & good
+        xi_low = ap_t[:, :, None, :] * A_low * w[:, None, :, :]                      # [u, z, z', N]
+        per_u = (pi_low * w).sum(1)                                                  # [u', N]
+        xi_up = ap_t.sum(1)[:, None, :] * A_up * per_u[None]                          # [u, u', N]
+        acc = Counts(
+            pi_up=acc.pi_up + jnp.where(m & st_t, gamma.sum(1), 0.0),
+            A_up=acc.A_up + jnp.where(m & bnd_t & ~st_t, xi_up, 0.0),
+            pi_low=acc.pi_low + jnp.where(m & bnd_t, gamma, 0.0),
+            A_low=acc.A_low + jnp.where(m & ~bnd_t, xi_low, 0.0),
+            emission=acc.emission)
+        lower_b = (A_low * w[:, None, :, :]).sum(2)                                  # [u, z, N]
+        upper_b = (A_up * per_u[None]).sum(1)[:, None, :]                            # [u, 1, N]
+        restart = (pi_up * per_u).sum(0)                                             # [N]
+        beta_prev = jnp.where(st_t, restart, jnp.where(bnd_t, upper_b, jnp.where(act_t, lower_b, w)))
+        return (beta_prev, acc), jnp.where(m, gamma.sum(0), 0.0)                     # [z, N]
+
+    zeros = Counts(jnp.zeros((2, N), dtype), jnp.zeros((2, 2, N), dtype), jnp.zeros((2, 2, N), dtype),
+                   jnp.zeros((2, 2, 2, N), dtype), None)
+    xs = (lik, act, bnd, st, c, ok, alphas, alpha_prev) + (() if ev_t is None else (ev_t,))
+    (_, acc), gz = jax.lax.scan(step, (jnp.ones((2, 2, N), dtype), zeros), xs, reverse=True)
+    emission = jnp.einsum("tzn,tncv->nczv", gz, onehot)                               # [N, C, 2, V]
+    per_model = Counts(*(jnp.moveaxis(x, -1, 0).reshape((B, M) + x.shape[:-1]) for x in acc[:4]),
+                       emission.reshape((B, M) + emission.shape[1:]))
+    counts = pool_by_group(per_model, batch.model_group, batch.model_mask, n_groups)
+    return counts, jnp.where(mask, ll, 0.0).sum()
+
+
+def log_likelihood(params: HHMMParams, batch: PlanBatch, ev, dtype) -> jax.Array:
+    """``[]`` total log-likelihood (forward pass only; jit-able)."""
+    B, T, K, M, C = batch.shape
+    N = B * M
+    P, lik, act, bnd, st, _ = _inputs(params, batch, dtype)
+    ev_t = None if ev is None else jnp.moveaxis(jnp.moveaxis(ev, 1, 0).reshape(T, N, 2, 2), 1, -1)
+    _, _, _, ll = forward(P, lik, act, bnd, st, ev_t, dtype)
+    return jnp.where(batch.model_mask.reshape(N), ll, 0.0).sum()
+
+
+__all__ = ["e_step", "forward", "log_likelihood"]
