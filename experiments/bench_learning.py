@@ -26,9 +26,12 @@ import time
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
+import sys  # noqa: E402
+
 import jax  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)
+# 64-bit mode only for a float64 run: dynamax's float32 fit breaks under x64 (its M-step promotes)
+jax.config.update("jax_enable_x64", "float64" in sys.argv)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402

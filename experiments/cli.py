@@ -344,8 +344,24 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def enable_compilation_cache() -> None:
+    """JAX's persistent compilation cache (``$HHMM_FI_JAX_CACHE`` or ``~/.cache/hhmm-fi/jax``).
+
+    A simulator rollout takes tens of seconds to compile on a small CPU; the
+    cache makes every later run start in a few.
+    """
+    import os
+
+    import jax
+    path = Path(os.environ.get("HHMM_FI_JAX_CACHE", Path.home() / ".cache" / "hhmm-fi" / "jax"))
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    enable_compilation_cache()
     from hhmm_jax.fileio import FileFormatError
     from experiments.runfolder import RunFolderError
     try:

@@ -1,11 +1,13 @@
 """EM (Baum-Welch) on the flattened two-level chain of every failure model.
 
-E-step (:func:`expected_counts`): the engine's normalised
-:func:`~hhmm_jax.inference.forward_scan` gives filtered ``alpha_t [B, M, 2, 2]``
-and normalisers ``c_t``; a reverse scan then runs the scaled backward
-recursion (``beta_t`` with ``sum alpha_t beta_t = 1``, exactly as
+E-step (:func:`expected_counts`, implemented in :mod:`learning.estep`): the
+engine's normalised forward recursion gives filtered ``alpha_t`` and
+normalisers ``c_t``; a reverse scan then runs the scaled backward recursion
+(``beta_t`` with ``sum alpha_t beta_t = 1``, as
 :func:`~hhmm_jax.inference.backward_scan`) and accumulates the expected counts
-in its carry, so no ``[T, B, M, 2, 2, 2]`` array is built. With
+in its carry, so no ``[T, B, M, 2, 2, 2]`` array is built. (The recursions are
+re-laid out state-major for speed; tests check them against
+:func:`~hhmm_jax.inference.filter_exact` / :func:`~hhmm_jax.inference.smooth_exact`.) With
 ``w_t = beta_t * lik_t / c_t`` (``lik_t [z']`` the emission likelihood):
 
 - lower ``xi[u, z, z'] = alpha_{t-1}[u, z] A_low[u, z, z'] w_t[u, z']`` on
@@ -48,12 +50,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from hhmm_jax.batch import PlanBatch
-from hhmm_jax.chain import (ModelParams, emission_likelihood, gather_model_params, predict, pull_back,
-                            start_state)
-from hhmm_jax.inference import FilterState, forward_scan
 from hhmm_jax.params import HHMMParams
 from hhmm_jax.spec import Spec
 from hhmm_jax.traces import Labels
+from learning.estep import e_step, log_likelihood
 from learning.inputs import check_batch, check_labels, check_loop_settings
 from learning.order import canonical_order
 from learning.stats import (Counts, check_group_coverage, check_params_for, check_structure, models_per_group,
@@ -82,105 +82,23 @@ class EMResult(NamedTuple):
     final_log_likelihood: jax.Array
 
 
-def _time_major(batch: PlanBatch):
-    return (jnp.moveaxis(batch.symbols, 1, 0), jnp.moveaxis(batch.active, 1, 0),
-            jnp.moveaxis(batch.boundary, 1, 0))
-
-
-def _first_boundary(boundary_tbm):
-    return boundary_tbm & ~(jnp.cumsum(boundary_tbm, axis=0) > boundary_tbm)
-
-
 def clamp_from_labels(batch: PlanBatch, labels: Labels, dtype=jnp.float32) -> jax.Array:
     """``[B, T, M, 2, 2]`` evidence indicator: 1 on states ``(u, z)`` consistent with the known labels.
 
-    A ``-1`` label leaves its level unconstrained. Check the labels first with
-    :func:`learning.inputs.check_labels`.
+    A ``-1`` label leaves its level unconstrained; passive steps are all ones.
+    Check the labels first with :func:`learning.inputs.check_labels`.
     """
     u = jnp.asarray(labels.u).astype(jnp.int32)[..., None, None]
     z = jnp.asarray(labels.z).astype(jnp.int32)[..., None, None]
     uu = jnp.arange(2)[:, None]
     zz = jnp.arange(2)[None, :]
     ok = ((u < 0) | (u == uu)) & ((z < 0) | (z == zz))
-    return (ok & jnp.asarray(batch.active)[..., None, None] | ~jnp.asarray(batch.active)[..., None, None]
-            ).astype(dtype)
+    passive = ~jnp.asarray(batch.active)[..., None, None]
+    return (ok | passive).astype(dtype)
 
 
-def _forward_clamped(mp: ModelParams, batch: PlanBatch, ev_tbm, dtype):
-    """The engine's forward recursion with an extra evidence factor ``ev [T, B, M, 2, 2]``."""
-    B, T, K, M, C = batch.shape
-    init = FilterState(start_state(mp), jnp.zeros((B, M), bool), jnp.zeros((B, M), dtype))
-
-    def step(state, xs):
-        sym_t, act_t, bnd_t, ev_t = xs
-        st = bnd_t & ~state.started
-        pred = predict(state.alpha, mp, act_t, bnd_t, st)
-        lik = emission_likelihood(mp.emission, sym_t)
-        joint = pred * lik[..., None, :] * ev_t
-        c = joint.sum((-2, -1))
-        ok = act_t & (c > 0) & jnp.isfinite(c)
-        alpha = jnp.where(ok[..., None, None], joint / jnp.where(ok, c, 1)[..., None, None], pred)
-        log_c = jnp.where(ok, jnp.log(jnp.where(ok, c, 1)), jnp.where(act_t, -jnp.inf, 0.0))
-        return FilterState(alpha, state.started | bnd_t, state.log_likelihood + log_c), (alpha, log_c, ok)
-
-    sym, act, bnd = _time_major(batch)
-    final, (alphas, log_c, ok) = jax.lax.scan(step, init, (sym, act, bnd, ev_tbm))
-    return final, alphas, log_c, ok
-
-
-def _forward(mp, batch, clamp, dtype):
-    if clamp is None:
-        return forward_scan(mp, batch, dtype)
-    return _forward_clamped(mp, batch, jnp.moveaxis(jnp.asarray(clamp, dtype), 1, 0), dtype)
-
-
-def _e_step(params: HHMMParams, batch: PlanBatch, clamp, n_groups: int, dtype):
-    """Expected counts ``[G, ...]`` and the total log-likelihood ``[]`` (module docstring)."""
-    B, T, K, M, C = batch.shape
-    mp = gather_model_params(params, batch.model_group, dtype)
-    V = mp.emission.shape[-1]
-    final, alphas, log_c, ok = _forward(mp, batch, clamp, dtype)
-    model_ll = jnp.where(batch.model_mask, final.log_likelihood, 0.0)
-    good = batch.model_mask & jnp.isfinite(model_ll)                         # [B, M]
-    sym, act, bnd = _time_major(batch)
-    st = _first_boundary(bnd)
-    alpha_prev = jnp.concatenate([start_state(mp)[None], alphas[:-1]], axis=0)
-    ev = None if clamp is None else jnp.moveaxis(jnp.asarray(clamp, dtype), 1, 0)
-    vs = jnp.arange(V)
-
-    def step(carry, xs):
-        beta, acc = carry
-        if ev is None:
-            sym_t, act_t, bnd_t, st_t, logc_t, ok_t, a_t, ap_t = xs
-            ev_t = 1.0
-        else:
-            sym_t, act_t, bnd_t, st_t, logc_t, ok_t, a_t, ap_t, ev_t = xs
-        lik = emission_likelihood(mp.emission, sym_t)                         # [B, M, 2]
-        inv_c = jnp.where(ok_t, jnp.exp(-jnp.where(ok_t, logc_t, 0.0)), 1.0)
-        w = jnp.where(ok_t[..., None, None], beta * lik[..., None, :] * ev_t * inv_c[..., None, None], beta)
-        gamma = a_t * beta
-        m_ok = ok_t & good
-        lower = (m_ok & ~bnd_t)[..., None, None, None]
-        upper = (m_ok & bnd_t & ~st_t)[..., None, None]
-        xi_low = ap_t[..., :, :, None] * mp.A_low * w[..., :, None, :]
-        per_u = (mp.pi_low * w).sum(-1)                                        # [B, M, u']
-        xi_up = ap_t.sum(-1)[..., :, None] * mp.A_up * per_u[..., None, :]
-        yo = (sym_t.astype(jnp.int32)[..., None] == vs).astype(dtype)         # [B, M, C, V]
-        gz = jnp.where(m_ok[..., None], gamma.sum(-2), 0.0)                   # [B, M, z]
-        acc = Counts(
-            pi_up=acc.pi_up + jnp.where((m_ok & st_t)[..., None], gamma.sum(-1), 0.0),
-            A_up=acc.A_up + jnp.where(upper, xi_up, 0.0),
-            pi_low=acc.pi_low + jnp.where((m_ok & bnd_t)[..., None, None], gamma, 0.0),
-            A_low=acc.A_low + jnp.where(lower, xi_low, 0.0),
-            emission=acc.emission + gz[..., None, :, None] * yo[..., :, None, :])
-        return (pull_back(w, mp, act_t, bnd_t, st_t), acc), None
-
-    zeros = Counts(jnp.zeros((B, M, 2), dtype), jnp.zeros((B, M, 2, 2), dtype), jnp.zeros((B, M, 2, 2), dtype),
-                   jnp.zeros((B, M, 2, 2, 2), dtype), jnp.zeros((B, M, C, 2, V), dtype))
-    xs = (sym, act, bnd, st, log_c, ok, alphas, alpha_prev) + (() if ev is None else (ev,))
-    (_, per_model), _ = jax.lax.scan(step, (jnp.ones((B, M, 2, 2), dtype), zeros), xs, reverse=True)
-    counts = pool_by_group(per_model, batch.model_group, batch.model_mask, n_groups)
-    return counts, model_ll.sum()
+def _e_step(params, batch, clamp, n_groups, dtype):
+    return e_step(params, batch, None if clamp is None else jnp.asarray(clamp, dtype), n_groups, dtype)
 
 
 @functools.partial(jax.jit, static_argnames=("n_groups", "dtype"))
@@ -236,9 +154,7 @@ def _fit_em_jit(params0, batch, clamp, structure, prior, tol, n_groups, max_iter
     hist0 = jnp.full((max_iter,), jnp.nan, dtype)
     params, n_iter, hist, done = jax.lax.while_loop(cond, body, (params0, jnp.asarray(0), hist0,
                                                                  jnp.asarray(False)))
-    mp = gather_model_params(params, batch.model_group, dtype)
-    final, _, _, _ = _forward(mp, batch, clamp, dtype)
-    final_ll = jnp.where(batch.model_mask, final.log_likelihood, 0.0).sum()
+    final_ll = log_likelihood(params, batch, None if clamp is None else jnp.asarray(clamp, dtype), dtype)
     return EMResult(params, hist, n_iter, done, final_ll)
 
 

@@ -137,7 +137,7 @@ def e_step(params: HHMMParams, batch: PlanBatch, ev, n_groups: int, dtype):
                    jnp.zeros((2, 2, 2, N), dtype), None)
     xs = (lik, act, bnd, st, c, ok, alphas, alpha_prev) + (() if ev_t is None else (ev_t,))
     (_, acc), gz = jax.lax.scan(step, (jnp.ones((2, 2, N), dtype), zeros), xs, reverse=True)
-    emission = jnp.einsum("tzn,tncv->nczv", gz, onehot)                               # [N, C, 2, V]
+    emission = (jnp.moveaxis(gz, 1, -1)[:, :, None, :, None] * onehot[:, :, :, None, :]).sum(0)   # [N, C, 2, V]
     per_model = Counts(*(jnp.moveaxis(x, -1, 0).reshape((B, M) + x.shape[:-1]) for x in acc[:4]),
                        emission.reshape((B, M) + emission.shape[1:]))
     counts = pool_by_group(per_model, batch.model_group, batch.model_mask, n_groups)

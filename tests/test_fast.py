@@ -1,0 +1,94 @@
+"""The fast filter (hhmm_jax.fast) against the exact reference path, on random inputs."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from hhmm_jax.batch import build_batch
+from hhmm_jax.fast import ALL_OUTPUTS, choose_method, filter_fast
+from hhmm_jax.inference import filter_exact
+from hhmm_jax.spec import paper_spec
+from tests.helpers import random_params, random_plan
+
+SPEC = paper_spec()
+SHAPE = (8, 32, 8, 8)
+FIELDS = ("p_up", "p_low", "p_up_action_end", "log_likelihood", "model_log_likelihood")
+
+
+def _case(seed, n=6, zeros=False, missing=0.1):
+    rng = np.random.default_rng(seed)
+    params = random_params(rng, SPEC, concentration=0.7, structural_zeros=zeros)
+    plans = [random_plan(rng, SPEC, max_objects=3, max_actions=8, max_len=4, missing=missing) for _ in range(n)]
+    return params, build_batch(plans, SPEC, shape=SHAPE)
+
+
+def _assert_close(got, ref, fields=FIELDS, atol=2e-6):
+    for k in fields:
+        a, b = np.asarray(getattr(got, k), np.float64), np.asarray(getattr(ref, k), np.float64)
+        assert a.shape == b.shape, k
+        np.testing.assert_array_equal(np.isinf(a), np.isinf(b), err_msg=k)
+        fin = np.isfinite(b)
+        scale = np.maximum(1.0, np.abs(b[fin]))
+        np.testing.assert_array_less(np.abs(a[fin] - b[fin]) / scale, atol, err_msg=k)
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**32 - 1), zeros=st.booleans(), n=st.integers(1, 8))
+def test_scan_matches_exact(seed, zeros, n):
+    params, batch = _case(seed, n, zeros)
+    ref = filter_exact(params, batch)
+    _assert_close(filter_fast(params, batch, method="scan"), ref)
+
+
+@pytest.mark.parametrize("kw", [dict(unroll=4), dict(masks="given")])
+def test_scan_options(kw):
+    params, batch = _case(1, zeros=True)
+    _assert_close(filter_fast(params, batch, method="scan", **kw), filter_exact(params, batch))
+
+
+@pytest.mark.parametrize("block_plans", [4, 16])
+def test_pallas_kernel_interpret(block_plans):
+    # the Pallas kernel's body in interpret mode on the CPU (block 16 > B exercises masking of the last block)
+    for seed in (2, 3):
+        params, batch = _case(seed, n=7, zeros=seed == 3)
+        got = filter_fast(params, batch, method="pallas", interpret=True, block_plans=block_plans)
+        _assert_close(got, filter_exact(params, batch))
+
+
+def test_reduced_outputs_and_bf16():
+    params, batch = _case(4)
+    ref = filter_exact(params, batch)
+    got = filter_fast(params, batch, method="scan", outputs=("p_up_action_end",))
+    assert got.p_up is None and got.p_low is None and got.log_likelihood is None
+    _assert_close(got, ref, ("p_up_action_end",))
+    for kw in (dict(method="scan"), dict(method="pallas", interpret=True)):
+        got = filter_fast(params, batch, outputs=("p_up",), out_dtype=jnp.bfloat16, **kw)
+        assert got.p_up.dtype == jnp.bfloat16
+        np.testing.assert_allclose(np.asarray(got.p_up, np.float32), np.asarray(ref.p_up), atol=4e-3)
+
+
+def test_fallbacks():
+    params, batch = _case(5)
+    assert choose_method(params, batch, "auto")[0] == "scan"          # no GPU here
+    assert choose_method(params, batch, "pallas")[0] == "scan"
+    assert choose_method(params, batch, "auto", dtype=jnp.float64)[0] == "exact"
+    got = filter_fast(params, batch, dtype=jnp.float64)
+    ref = filter_exact(params, batch, dtype=jnp.float64)
+    for k in FIELDS:
+        np.testing.assert_array_equal(np.asarray(getattr(got, k)), np.asarray(getattr(ref, k)))
+    with pytest.raises(ValueError, match="outputs"):
+        filter_fast(params, batch, outputs=("nope",))
+    assert set(ALL_OUTPUTS) <= set(FIELDS)
+
+
+def test_many_actions_fall_back_or_use_given_masks():
+    rng = np.random.default_rng(6)
+    params = random_params(rng, SPEC)
+    plans = [random_plan(rng, SPEC, max_objects=2, max_actions=40, max_len=2) for _ in range(3)]
+    batch = build_batch(plans, SPEC, shape=(4, 128, 64, 8))
+    assert choose_method(params, batch)[0] == "exact"
+    ref = filter_exact(params, batch)
+    _assert_close(filter_fast(params, batch), ref)
+    _assert_close(filter_fast(params, batch, masks="given"), ref)

@@ -1,0 +1,53 @@
+"""Sharding over the plan axis: results on 8 (forced host) devices equal one device's."""
+
+import jax
+import numpy as np
+
+from hhmm_jax.batch import build_batch
+from hhmm_jax.fast import filter_fast
+from hhmm_jax.inference import filter_exact, smooth_exact, viterbi_exact
+from hhmm_jax.sharding import (AXIS, batch_mesh, filter_exact_sharded, filter_sharded, pad_batch, shard_batch,
+                               smooth_sharded, viterbi_sharded)
+from hhmm_jax.spec import paper_spec
+from tests.helpers import random_params, random_plan
+
+SPEC = paper_spec()
+
+
+def _case(n=13):
+    rng = np.random.default_rng(11)
+    params = random_params(rng, SPEC, concentration=0.7)
+    plans = [random_plan(rng, SPEC, max_objects=3, max_actions=6, max_len=4) for _ in range(n)]
+    return params, build_batch(plans, SPEC, shape=(n, 32, 8, 8))
+
+
+def _equal(a, b, B):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x)[:B], np.asarray(y)[:B])
+
+
+def test_sharded_equals_single_device():
+    assert jax.device_count() == 8, "tests/conftest.py forces 8 host devices"
+    params, batch = _case()
+    mesh = batch_mesh()
+    padded = pad_batch(batch, mesh.size)
+    assert padded.symbols.shape[0] == 16
+    sb = shard_batch(padded, mesh)
+    assert sb.symbols.sharding.spec[0] == AXIS and len(sb.symbols.addressable_shards) == 8
+    B = 13
+    cases = [(filter_sharded(params, sb, mesh, method="scan"), filter_fast(params, batch, method="scan")),
+             (filter_exact_sharded(params, sb, mesh), filter_exact(params, batch)),
+             (smooth_sharded(params, sb, mesh), smooth_exact(params, batch)),
+             (viterbi_sharded(params, sb, mesh), viterbi_exact(params, batch))]
+    for got, ref in cases:
+        for leaf in jax.tree_util.tree_leaves(got):
+            assert leaf.sharding.spec[0] == AXIS          # results stay sharded over the plans
+            assert len({s.device for s in leaf.addressable_shards}) == 8
+        _equal(got, ref, B)
+
+
+def test_padding_plans_are_inert():
+    params, batch = _case(5)
+    padded = pad_batch(batch, 8)
+    got = filter_fast(params, padded, method="scan")
+    assert np.all(np.asarray(got.p_up)[5:] == 0) and np.all(np.asarray(got.log_likelihood)[5:] == 0)
