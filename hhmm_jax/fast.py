@@ -199,7 +199,6 @@ def _scan_impl(params, batch: PlanBatch, outputs, out_dtype, unroll, masks):
 # ---- engine 2: a Pallas (Triton) kernel -----------------------------------------------------------------
 
 def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K, C, V, P, flags, out_dtype):
-    from jax.experimental import pallas as pl   # noqa: F401  (imported for its side effects in lowering)
     want_up, want_low, want_end, want_ll = flags
     lane = [prm_ref[j] for j in range(P)]                       # each [BB, M]
     mm = lane[P - 1] > 0.5
@@ -220,18 +219,18 @@ def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K
 
     def body(t, carry):
         a, ll, started, sa_prev, end = carry
-        sa_t = sa_ref[:, pl_ds(t)]                            # [BB, 1]
+        sa_t = sa_ref[:, t][:, None]                           # [BB, 1] (scalar ref indexing: no value slicing)
         if C == 1:
-            ys = [sym_ref[:, pl_ds(t), :][:, 0, :].astype(jnp.int32)]
+            ys = [sym_ref[:, t, :].astype(jnp.int32)]
         else:
-            ys = [sym_ref[:, pl_ds(t), :, c][:, 0, :].astype(jnp.int32) for c in range(C)]
+            ys = [sym_ref[:, t, :, c].astype(jnp.int32) for c in range(C)]
         a, ll, started, step_ok = _step_math(a, ll, started, sa_t, sa_prev, rel, None, None, ys, prm, E, C, V)
         valid = step_ok & mm
         p_up = jnp.where(valid, a[2] + a[3], 0.0)
         if want_up:
-            up_ref[:, pl_ds(t), :] = p_up[:, None, :].astype(out_dtype)
+            up_ref[:, t, :] = p_up.astype(out_dtype)
         if want_low:
-            low_ref[:, pl_ds(t), :] = jnp.where(valid, a[1] + a[3], 0.0)[:, None, :].astype(out_dtype)
+            low_ref[:, t, :] = jnp.where(valid, a[1] + a[3], 0.0).astype(out_dtype)
         if want_end:
             hit = kio == jnp.broadcast_to(sa_t[:, :, None], (BB, K, M))
             end = jnp.where(hit, jnp.broadcast_to(p_up[:, None, :], (BB, K, M)), end)
@@ -245,11 +244,6 @@ def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K
         end_ref[...] = jnp.where(keep, end, 0.0).astype(out_dtype)
     if want_ll:
         ll_ref[...] = jnp.where(mm, ll, 0.0)
-
-
-def pl_ds(t):
-    from jax.experimental import pallas as pl
-    return pl.ds(t, 1)
 
 
 def pallas_applicable(batch: PlanBatch, params: HHMMParams | None = None) -> tuple[bool, str]:
@@ -384,9 +378,9 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
       block_plans, num_warps: Pallas launch shape (plans per program, warps per program).
       interpret: run the Pallas kernel in interpret mode (tests on a CPU).
     """
+    unknown = set(outputs) - set(ALL_OUTPUTS)
     outputs = tuple(o for o in ALL_OUTPUTS if o in set(outputs))
-    unknown = set(outputs) ^ set(o for o in outputs if o in ALL_OUTPUTS)
-    if unknown:
+    if unknown or not outputs:
         raise ValueError(f"outputs: unknown fields {sorted(unknown)}; choose from {ALL_OUTPUTS}")
     if masks not in ("derive", "given"):
         raise ValueError(f"masks: {masks!r}; use 'derive' or 'given'")

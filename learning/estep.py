@@ -31,6 +31,11 @@ from hhmm_jax.params import HHMMParams
 from learning.stats import Counts, pool_by_group
 
 
+def _s2(x, axis):
+    """Sum over a size-2 axis as one add of two slices (XLA CPU fuses this; a reduce it does not)."""
+    return jax.lax.index_in_dim(x, 0, axis, False) + jax.lax.index_in_dim(x, 1, axis, False)
+
+
 def _sm(x, N):
     """``[B, M, ...]`` -> ``[..., N]``."""
     return jnp.moveaxis(x.reshape((N,) + x.shape[2:]), 0, -1)
@@ -44,20 +49,22 @@ def _inputs(params: HHMMParams, batch: PlanBatch, dtype):
     pi_up, A_up, pi_low, A_low = (_sm(x, N) for x in mp[:4])
     em = mp.emission.reshape(N, C, 2, V)
     y = jnp.moveaxis(batch.symbols, 1, 0).reshape(T, N, C).astype(jnp.int32)        # [T, N, C]
-    onehot = (y[..., None] == jnp.arange(V)).astype(dtype)                           # [T, N, C, V]
-    per_c = (onehot[:, :, :, None, :] * em[None]).sum(-1)                            # [T, N, C, 2]
+    # gather P(y | z) per channel: flat index into em [N, C, 2, V]
+    base = ((jnp.arange(N)[:, None] * C + jnp.arange(C)[None, :]) * 2)[None, :, :, None]   # [1, N, C, 1]
+    idx = (base + jnp.arange(2)) * V + jnp.clip(y, 0)[..., None]                     # [T, N, C, 2]
+    per_c = jnp.take(em.reshape(-1), idx, mode="clip")
     per_c = jnp.where((y >= 0)[..., None], per_c, 1.0)
     lik = jnp.moveaxis(per_c.prod(2), -1, 1)                                         # [T, 2, N]
     tm = lambda x: jnp.moveaxis(x, 1, 0).reshape(T, N)
     act, bnd = tm(batch.active), tm(batch.boundary)
     st = bnd & ~(jnp.cumsum(bnd, axis=0) > bnd)
-    return (pi_up, A_up, pi_low, A_low), lik, act, bnd, st, onehot
+    return (pi_up, A_up, pi_low, A_low), lik, act, bnd, st, y
 
 
 def _predict(alpha, P, act, bnd, st):
     pi_up, A_up, pi_low, A_low = P
-    lower = (alpha[:, :, None, :] * A_low).sum(1)                                    # [u, z', N]
-    up = (alpha.sum(1)[:, None, :] * A_up).sum(0)                                    # [u', N]
+    lower = _s2(alpha[:, :, None, :] * A_low, 1)                                    # [u, z', N]
+    up = _s2(_s2(alpha, 1)[:, None, :] * A_up, 0)                                    # [u', N]
     upper = up[:, None, :] * pi_low
     start = pi_up[:, None, :] * pi_low
     return jnp.where(st, start, jnp.where(bnd, upper, jnp.where(act, lower, alpha)))
@@ -78,7 +85,7 @@ def forward(P, lik, act, bnd, st, ev, dtype):
             e = lik_t[None] * ev_t
         pred = _predict(alpha, P, act_t, bnd_t, st_t)
         joint = pred * e
-        c = joint.sum((0, 1))
+        c = _s2(_s2(joint, 0), 0)
         ok = act_t & (c > 0) & jnp.isfinite(c)
         cs = jnp.where(ok, c, 1.0)
         new = jnp.where(ok, joint / cs, pred)
@@ -99,7 +106,7 @@ def e_step(params: HHMMParams, batch: PlanBatch, ev, n_groups: int, dtype):
     """
     B, T, K, M, C = batch.shape
     N = B * M
-    P, lik, act, bnd, st, onehot = _inputs(params, batch, dtype)
+    P, lik, act, bnd, st, y = _inputs(params, batch, dtype)
     pi_up, A_up, pi_low, A_low = P
     ev_t = None if ev is None else jnp.moveaxis(jnp.moveaxis(ev, 1, 0).reshape(T, N, 2, 2), 1, -1)
     alphas, c, ok, ll = forward(P, lik, act, bnd, st, ev_t, dtype)
@@ -119,28 +126,35 @@ def e_step(params: HHMMParams, batch: PlanBatch, ev, n_groups: int, dtype):
         gamma = a_t * beta
         m = ok_t & good
         xi_low = ap_t[:, :, None, :] * A_low * w[:, None, :, :]                      # [u, z, z', N]
-        per_u = (pi_low * w).sum(1)                                                  # [u', N]
-        xi_up = ap_t.sum(1)[:, None, :] * A_up * per_u[None]                          # [u, u', N]
+        per_u = _s2(pi_low * w, 1)                                                  # [u', N]
+        xi_up = _s2(ap_t, 1)[:, None, :] * A_up * per_u[None]                          # [u, u', N]
         acc = Counts(
-            pi_up=acc.pi_up + jnp.where(m & st_t, gamma.sum(1), 0.0),
+            pi_up=acc.pi_up + jnp.where(m & st_t, _s2(gamma, 1), 0.0),
             A_up=acc.A_up + jnp.where(m & bnd_t & ~st_t, xi_up, 0.0),
             pi_low=acc.pi_low + jnp.where(m & bnd_t, gamma, 0.0),
             A_low=acc.A_low + jnp.where(m & ~bnd_t, xi_low, 0.0),
             emission=acc.emission)
-        lower_b = (A_low * w[:, None, :, :]).sum(2)                                  # [u, z, N]
-        upper_b = (A_up * per_u[None]).sum(1)[:, None, :]                            # [u, 1, N]
-        restart = (pi_up * per_u).sum(0)                                             # [N]
+        lower_b = _s2(A_low * w[:, None, :, :], 2)                                  # [u, z, N]
+        upper_b = _s2(A_up * per_u[None], 1)[:, None, :]                            # [u, 1, N]
+        restart = _s2(pi_up * per_u, 0)                                             # [N]
         beta_prev = jnp.where(st_t, restart, jnp.where(bnd_t, upper_b, jnp.where(act_t, lower_b, w)))
-        return (beta_prev, acc), jnp.where(m, gamma.sum(0), 0.0)                     # [z, N]
+        return (beta_prev, acc), jnp.where(m, _s2(gamma, 0), 0.0)                     # [z, N]
 
     zeros = Counts(jnp.zeros((2, N), dtype), jnp.zeros((2, 2, N), dtype), jnp.zeros((2, 2, N), dtype),
                    jnp.zeros((2, 2, 2, N), dtype), None)
     xs = (lik, act, bnd, st, c, ok, alphas, alpha_prev) + (() if ev_t is None else (ev_t,))
     (_, acc), gz = jax.lax.scan(step, (jnp.ones((2, 2, N), dtype), zeros), xs, reverse=True)
-    emission = (jnp.moveaxis(gz, 1, -1)[:, :, None, :, None] * onehot[:, :, :, None, :]).sum(0)   # [N, C, 2, V]
     per_model = Counts(*(jnp.moveaxis(x, -1, 0).reshape((B, M) + x.shape[:-1]) for x in acc[:4]),
-                       emission.reshape((B, M) + emission.shape[1:]))
+                       jnp.zeros((B, M, C, 2, 1), dtype))
     counts = pool_by_group(per_model, batch.model_group, batch.model_mask, n_groups)
+    # emission counts pooled straight into groups by one matrix product over (t, n)
+    V = params.emission.shape[-1]
+    gid = jnp.where(mask, batch.model_group.reshape(N), n_groups)
+    g1h = (gid[:, None] == jnp.arange(n_groups)).astype(dtype)                       # [N, G]
+    lhs = (gz[:, :, :, None] * g1h[None, None]).transpose(1, 3, 0, 2).reshape(2 * n_groups, T * N)
+    onehot = (y[..., None] == jnp.arange(V)).astype(dtype).reshape(T * N, C * V)     # -1 -> zero row
+    em = (lhs @ onehot).reshape(2, n_groups, C, V).transpose(1, 2, 0, 3)             # [G, C, 2, V]
+    counts = counts._replace(emission=em)
     return counts, jnp.where(mask, ll, 0.0).sum()
 
 
