@@ -26,6 +26,7 @@
 # `HHMM_FI_NB_SMALL=1` (the tests) uses few plans and iterations.
 
 # %%
+import io
 import os
 import tempfile
 from pathlib import Path
@@ -33,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import jax
 import matplotlib.pyplot as plt
+from IPython.display import Image, display
 
 from hhmm_jax.spec import paper_spec
 from hhmm_jax.params import HHMMParams, default_params, validate_params
@@ -49,6 +51,14 @@ EM_ITERS = 12 if SMALL else 60
 SEED = 0
 OUT = Path(tempfile.mkdtemp(prefix="hhmm_learning_"))
 np.set_printoptions(precision=3, suppress=True)
+
+
+def show_figure(fig):
+    """Show a figure as a PNG whatever the matplotlib backend (experiments.plots selects Agg)."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    display(Image(data=buf.getvalue(), format="png"))
 print(f"small={SMALL}: {N_PLANS} plans, at most {EM_ITERS} EM iterations; output dir {OUT}")
 
 # %% [markdown]
@@ -135,7 +145,7 @@ ax.set_ylabel("log-likelihood of the traces")
 ax.set_title("EM log-likelihood history")
 ax.legend()
 fig.tight_layout()
-plt.show()
+show_figure(fig)
 
 # %% [markdown]
 # ## Error of the learned CPTs against the truth
@@ -174,7 +184,7 @@ for z, ax in enumerate(axes):
 axes[0].set_ylabel("probability")
 axes[1].legend(fontsize=7)
 fig.tight_layout()
-plt.show()
+show_figure(fig)
 
 # %% [markdown]
 # ## Saving the learned parameters with provenance, and loading them back

@@ -24,6 +24,7 @@
 # Output files (plots) go to a temporary directory.
 
 # %%
+import io
 import os
 import tempfile
 from pathlib import Path
@@ -47,6 +48,14 @@ SMALL = os.environ.get("HHMM_FI_NB_SMALL", "0") == "1"
 STEPS = 4 if SMALL else 8          # observation steps per action
 OUT = Path(tempfile.mkdtemp(prefix="hhmm_quickstart_"))
 np.set_printoptions(precision=3, suppress=True)
+
+
+def show_figure(fig):
+    """Show a figure as a PNG whatever the matplotlib backend (experiments.plots selects Agg)."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    display(Image(data=buf.getvalue(), format="png"))
 print("small:", SMALL, "| steps per action:", STEPS, "| output dir:", OUT)
 
 # %% [markdown]
@@ -230,4 +239,4 @@ ax.set_ylabel("online P(z = faulty)")
 ax.set_title("Step-level symptom beliefs from the online filter")
 ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))
 fig.tight_layout()
-plt.show()
+show_figure(fig)

@@ -30,12 +30,19 @@ IGNORED_DIRS = {".git", ".venv", "__pycache__", ".cache", ".pytest_cache", ".hyp
 PROBE = "import sys, json\nprint(json.dumps({'executable': sys.executable, 'prefix': sys.prefix}))"
 
 
+OUTPUT_SUFFIXES = {".png", ".pdf", ".svg", ".json", ".npz", ".npy", ".csv", ".html", ".ipynb", ".txt", ".pkl"}
+
+
 def _repo_files() -> set[str]:
+    """Files a notebook could have written: anything at the top level or under ``notebooks/``, and
+    output-like files (plots, parameter or trace files, tables) anywhere else. (Other source files
+    are left out so that edits made alongside a test run do not count.)"""
     out = set()
     for root, dirs, files in os.walk(REPO):
         dirs[:] = [d for d in dirs if d not in IGNORED_DIRS and not d.endswith(".egg-info")]
         rel = Path(root).relative_to(REPO)
-        out.update(str(rel / f) for f in files)
+        anywhere = rel == Path(".") or rel.parts[0] == "notebooks"
+        out.update(str(rel / f) for f in files if anywhere or Path(f).suffix.lower() in OUTPUT_SUFFIXES)
     return out
 
 

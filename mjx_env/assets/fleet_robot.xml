@@ -10,7 +10,9 @@
        * holding an object is real physics: two position-controlled sliding fingers with
          limited force squeeze it and friction carries its weight.
      Collision bits: floor ct=1 ca=0; fingers ct=2 ca=0; object floor-geoms ca=1,
-     object grip-geoms ca=2, objects ct=0 (no object-object contacts). -->
+     object grip-geoms ca=2, objects ct=0 (no object-object contacts).
+     The balls' free joints carry a little damping: rolling resistance of the lab floor
+     (without it a released ball rolls away and a healthy put_down reads as a failure). -->
 <mujoco model="fleet_robot">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.01" integrator="implicitfast" iterations="4" ls_iterations="8" cone="pyramidal">
@@ -61,11 +63,11 @@
       <geom name="pin_neck" type="capsule" size="0.03 0.07" pos="0 0 0.12" mass="0.1" conaffinity="2" rgba="1 1 1 1"/>
     </body>
     <body name="obj_beach_ball" pos="1.5 1 0.1">
-      <freejoint name="obj_beach_ball"/>
+      <joint name="obj_beach_ball" type="free" damping="0.01"/>
       <geom name="beach_ball" type="sphere" size="0.1" mass="0.15" conaffinity="3" rgba="1 0.8 0 1"/>
     </body>
     <body name="obj_small_ball" pos="1.5 -1 0.035">
-      <freejoint name="obj_small_ball"/>
+      <joint name="obj_small_ball" type="free" damping="0.002"/>
       <geom name="small_ball" type="sphere" size="0.035" mass="0.1" conaffinity="3" rgba="0 0.6 1 1"/>
     </body>
   </worldbody>
