@@ -146,7 +146,7 @@ def bench_flat(N, T, iters, dtype, repeats):
     return out
 
 
-def main():
+def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--N", type=int, default=10_000)
     ap.add_argument("--T", type=int, default=64)
@@ -154,11 +154,20 @@ def main():
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--sizes", default="64,256,1024,4096")
+    ap.add_argument("--ref-T", type=int, default=64, help="steps of the batch-size sweep's plans (default 64)")
+    ap.add_argument("--ref-K", type=int, default=8, help="actions of the batch-size sweep's plans (default 8)")
+    ap.add_argument("--sweep-iters", type=int, default=5, help="EM iterations timed per size in the sweep")
+    ap.add_argument("--no-flat", action="store_true", help="skip the flat hmmlearn/dynamax comparison")
     ap.add_argument("--out", default=None)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     print(f"devices: {jax.devices()}, dtype {args.dtype}")
     print("EM seconds per iteration vs batch size (reference workload):")
-    rows = bench_batch_sizes([int(s) for s in args.sizes.split(",") if s], 5, args.dtype, args.repeats)
+    rows = bench_batch_sizes([int(float(s)) for s in args.sizes.split(",") if s], args.sweep_iters, args.dtype,
+                             args.repeats, T=args.ref_T, K=args.ref_K)
+    flat = {}
+    if args.no_flat:
+        args_out(args, rows, flat)
+        return 0
     print(f"flat workload N={args.N} T={args.T} 2 states 3 symbols, {args.iters} EM iterations:")
     flat = bench_flat(args.N, args.T, args.iters, args.dtype, args.repeats)
     print("\n| method | seconds | vs ours |\n|---|---|---|")
@@ -166,8 +175,14 @@ def main():
         v = flat.get(k)
         print(f"| {k} | {'-' if v is None else f'{v:.3f}'} | "
               f"{'-' if v is None else f'{v / flat['ours']:.2f}x'} |")
+    args_out(args, rows, flat)
+    return 0
+
+
+def args_out(args, rows, flat):
     if args.out:
         doc = {"args": vars(args), "machine": platform.platform(), "cpu_count": os.cpu_count(),
+               "devices": [str(d) for d in jax.devices()],
                "jax": jax.__version__, "batch_sizes": rows, "flat": flat}
         with open(args.out, "w") as fh:
             json.dump(doc, fh, indent=2)

@@ -28,6 +28,9 @@ def main(argv=None):
     ap.add_argument("--device", default=None, help="JAX platform: cpu, gpu (default: JAX's default)")
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--json", default=None, help="write results here")
+    ap.add_argument("--fleet", type=int, default=0,
+                    help="also time a whole plan of a fleet of this many robots (SimConfig defaults, one chunk) "
+                         "simulated and turned into traces, cold (with compile) and warm")
     a = ap.parse_args(argv)
     if a.device:
         os.environ["JAX_PLATFORMS"] = a.device
@@ -79,6 +82,19 @@ def main(argv=None):
         print(f"{r_['robots']:>7} {r_['mjx_steps_per_s']:>12.0f} {r_['mjx_run_s']:>10.2f} {r_['mjx_compile_s']:>10.1f} "
               f"{r_['c_steps_per_s']:>12.0f} {r_['c_threads']:>9}")
     print("device:", rows[0]["device"])
+    if a.fleet:
+        from mjx_env.fleet import simulate_fleet
+        fleet_rows = []
+        for attempt in ("cold", "warm"):
+            t0 = time.perf_counter()
+            tr = simulate_fleet(jax.random.key(1), env.SimConfig(), n_robots=a.fleet, chunk_size=a.fleet,
+                                progress=False)
+            secs = time.perf_counter() - t0
+            T = tr.batch.symbols.shape[1]
+            fleet_rows.append(dict(fleet=a.fleet, attempt=attempt, seconds=secs, obs_steps=T,
+                                   physics_steps=a.fleet * T * env.SimConfig().substeps))
+            print(f"fleet of {a.fleet} robots, {T} observation steps, whole plan -> traces ({attempt}): {secs:.1f} s")
+        rows.append({"fleet": fleet_rows})
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(rows, fh, indent=2)
