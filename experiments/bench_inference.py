@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hhmm_jax.batch import PlanBatch
-from hhmm_jax.fast import filter_fast
+from hhmm_jax.fast import choose_method, filter_fast
 from hhmm_jax.inference import filter_exact
 from hhmm_jax.params import default_params
 from hhmm_jax.sampling import TASK_ACTIONS, reference_spec, structure_from_arrays
@@ -201,6 +201,9 @@ VARIANTS = {
     # name: (kind, kwargs)
     "scan": ("fast", dict(method="scan")),
     "scan_u2": ("fast", dict(method="scan", unroll=2)),
+    "scan_c256": ("fast", dict(method="scan", chunk_plans=256)),
+    "scan_c4096": ("fast", dict(method="scan", chunk_plans=4096)),
+    "scan_nochunk": ("fast", dict(method="scan", chunk_plans=None)),
     "scan_u4": ("fast", dict(method="scan", unroll=4)),
     "scan_u8": ("fast", dict(method="scan", unroll=8)),
     "pallas": ("fast", dict(method="pallas")),
@@ -269,7 +272,11 @@ def run_size(B, variants, repeat, params, max_exact, max_dynamax, max_numpy, log
                 idx = jnp.clip(jnp.asarray(batch_np.action_end) - 1, 0, T - 1)[:, :, None]
                 ref_end = jnp.take_along_axis(ref_up[1], idx, axis=1)
                 err = float(jnp.max(jnp.abs(out.p_up_action_end - ref_end)))
-        record(name, c, med, ts, pb, nbytes(b_dev), nbytes(out), err, f"outputs={outputs} {kw} vs {ref_up and ref_up[0]}")
+        engine = choose_method(params, sb, kw.get("method", "auto"))
+        record(name, c, med, ts, pb, nbytes(b_dev), nbytes(out), err,
+               f"engine={engine[0]} ({engine[1]}) outputs={outputs} {kw} vs {ref_up and ref_up[0]}")
+        if ref_up is None and out.p_up is not None and out.p_up.dtype == jnp.float32:
+            ref_up = (name, out.p_up)       # no exact run at this size: later rows are checked against this one
         del out, b_dev
     if "dynamax" in variants and B <= max_dynamax:
         try:
@@ -348,7 +355,8 @@ def main(argv=None):
               f"{f(r['compile_s'], '%9.2f'):>9} {f(r['program_bytes'] and r['program_bytes'] / 1e6, '%8.1f'):>8} "
               f"{f(r['peak_bytes'] and r['peak_bytes'] / 1e6, '%8.1f'):>8} {io / 1e6:>9.1f} "
               f"{f(r['max_abs_err'], '%9.2g'):>9}{ratio}"
-              + (f"  [{r['note'][:60]}]" if r["note"].startswith(("failed", "not")) else ""))
+              + (f"  [{r['note'][:60]}]" if r["note"].startswith(("failed", "not")) else "")
+              + ("  [ran the scan engine]" if r["variant"].startswith("pallas") and "engine=scan" in r["note"] else ""))
     if args.out:
         with open(args.out, "w") as fh:
             json.dump(dict(info=info, rows=rows), fh, indent=1)

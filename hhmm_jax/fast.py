@@ -26,7 +26,9 @@ throughput:
   (the others are ``None``), ``out_dtype=jnp.bfloat16`` halves the per-step
   output bytes.
 - **Two engines.** ``method="scan"``: a ``lax.scan`` over time in plain XLA
-  (every backend; ``unroll=`` is passed to the scan). ``method="pallas"``: a
+  (every backend; ``unroll=`` is passed to the scan; on a CPU it runs over
+  chunks of ~1024 plans one after another so that a chunk's carry stays in
+  cache, ``chunk_plans=``). ``method="pallas"``: a
   Pallas (Triton) GPU kernel, one program per block of plans, looping over
   time with the whole carry in registers, reading the symbols once and
   writing each output once. ``method="auto"`` picks Pallas on a GPU where it
@@ -148,6 +150,26 @@ def _step_math(a, ll, started, sa_t, sa_prev, rel, act_given, bnd_given, ys, prm
 
 # ---- engine 1: lax.scan over time on [B, M] lanes -------------------------------------------------------
 
+def _divisor_at_most(n: int, cap: int) -> int:
+    for d in range(min(n, cap), 0, -1):
+        if n % d == 0:
+            return d
+    return 1
+
+
+def _scan_chunked(params, batch: PlanBatch, outputs, out_dtype, unroll, masks, chunk):
+    """:func:`_scan_impl` over consecutive chunks of ``chunk`` plans (``lax.map``): on a CPU
+    the carry and per-lane parameters of a chunk stay in cache across the time loop."""
+    B = batch.symbols.shape[0]
+    c = _divisor_at_most(B, chunk) if chunk else B
+    if c >= B or c < 64:
+        return _scan_impl(params, batch, outputs, out_dtype, unroll, masks)
+    split = lambda x: None if x is None else x.reshape(B // c, c, *x.shape[1:])
+    chunks = PlanBatch(*(split(x) for x in batch))
+    res = jax.lax.map(lambda b: _scan_impl(params, b, outputs, out_dtype, unroll, masks), chunks)
+    return {k: v.reshape(B, *v.shape[2:]) for k, v in res.items()}
+
+
 def _scan_impl(params, batch: PlanBatch, outputs, out_dtype, unroll, masks):
     B, T, K, M, C = batch.shape
     dtype = jnp.float32
@@ -253,8 +275,8 @@ def pallas_applicable(batch: PlanBatch, params: HHMMParams | None = None) -> tup
         return False, f"backend is {jax.default_backend()}, the kernel is for GPUs (Triton)"
     if K > MAX_K_BITS:
         return False, f"K={K} > {MAX_K_BITS} actions (related-action bit mask)"
-    if M & (M - 1):
-        return False, f"M={M} is not a power of two"
+    if M & (M - 1) or K & (K - 1):
+        return False, f"M={M} and K={K} must be powers of two (Triton tensor sizes)"
     try:
         from jax.experimental import pallas  # noqa: F401
     except Exception as e:  # pragma: no cover
@@ -274,7 +296,8 @@ def _pallas_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, num_
     amask = batch.action_mask.astype(jnp.int32)
     sym = batch.symbols if C > 1 else batch.symbols[..., 0]                 # [B, T, M(, C)]
     sa = batch.step_action.astype(jnp.int32)
-    BB = int(min(block_plans, 1 << (max(B, 1) - 1).bit_length()))
+    bp = 1 << (max(int(block_plans), 1).bit_length() - 1)          # Triton tensors: powers of two
+    BB = int(min(bp, 1 << (max(B, 1) - 1).bit_length()))
     flags = ("p_up" in outputs, "p_low" in outputs, "p_up_action_end" in outputs, "log_likelihood" in outputs)
     grid = (pl.cdiv(B, BB),)
     sym_block = (BB, T, M) if C == 1 else (BB, T, M, C)
@@ -318,20 +341,25 @@ def _triton_params(num_warps):
     from jax.experimental import pallas as pl
     try:
         from jax.experimental.pallas import triton as plgpu
-        return plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
-    except Exception:  # older spellings
-        return pl.GPUCompilerParams(num_warps=num_warps, num_stages=1)   # pragma: no cover
+    except Exception:  # pragma: no cover
+        plgpu = None
+    for mod, name in ((plgpu, "CompilerParams"), (plgpu, "TritonCompilerParams"), (pl, "GPUCompilerParams")):
+        cls = getattr(mod, name, None) if mod is not None else None
+        if cls is not None:
+            return cls(num_warps=num_warps, num_stages=1)
+    raise RuntimeError("no Triton compiler parameters in this JAX")    # pragma: no cover
 
 
 # ---- the public entry point -------------------------------------------------------------------------------
 
 @functools.partial(jax.jit, static_argnames=("method", "outputs", "out_dtype", "unroll", "masks",
-                                             "block_plans", "num_warps", "interpret"))
-def _fast(params, batch, method, outputs, out_dtype, unroll, masks, block_plans, num_warps, interpret):
+                                             "block_plans", "num_warps", "interpret", "chunk_plans"))
+def _fast(params, batch, method, outputs, out_dtype, unroll, masks, block_plans, num_warps, interpret,
+          chunk_plans):
     if method == "pallas":
         res = _pallas_impl(params, batch, outputs, out_dtype, block_plans, num_warps, interpret)
     else:
-        res = _scan_impl(params, batch, outputs, out_dtype, unroll, masks)
+        res = _scan_chunked(params, batch, outputs, out_dtype, unroll, masks, chunk_plans)
     return FilterResult(res.get("p_up") if "p_up" in outputs else None, res.get("p_low"),
                         res.get("p_up_action_end"), res.get("log_likelihood"), res.get("model_log_likelihood"))
 
@@ -359,7 +387,7 @@ def choose_method(params: HHMMParams, batch: PlanBatch, method: str = "auto", dt
 def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] = ALL_OUTPUTS,
                 out_dtype=jnp.float32, method: str = "auto", dtype=jnp.float32, unroll: int = 1,
                 masks: str = "derive", block_plans: int = 16, num_warps: int = 4,
-                interpret: bool = False) -> FilterResult:
+                interpret: bool = False, chunk_plans: int | None = -1) -> FilterResult:
     """Filtered beliefs, as :func:`~hhmm_jax.inference.filter_exact`, computed faster.
 
     Args:
@@ -377,6 +405,10 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
         scan engine only).
       block_plans, num_warps: Pallas launch shape (plans per program, warps per program).
       interpret: run the Pallas kernel in interpret mode (tests on a CPU).
+      chunk_plans: the scan engine runs over consecutive chunks of about this many
+        plans (a divisor of ``B``) one after the other, so that a chunk's carry
+        stays in cache; ``None``/``0``: one chunk; ``-1`` (default): 1024 on a
+        CPU, one chunk elsewhere.
     """
     unknown = set(outputs) - set(ALL_OUTPUTS)
     outputs = tuple(o for o in ALL_OUTPUTS if o in set(outputs))
@@ -395,8 +427,10 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
                 "p_up_action_end": "p_up_action_end" in outputs,
                 "log_likelihood": "log_likelihood" in outputs, "model_log_likelihood": "log_likelihood" in outputs}
         return FilterResult(*(v if keep[k] else None for k, v in full._asdict().items()))
+    if chunk_plans == -1:
+        chunk_plans = 1024 if jax.default_backend() == "cpu" else None
     return _fast(params, batch, chosen, outputs, jnp.dtype(out_dtype), int(unroll), masks,
-                 int(block_plans), int(num_warps), bool(interpret))
+                 int(block_plans), int(num_warps), bool(interpret), int(chunk_plans or 0))
 
 
 __all__ = ["filter_fast", "choose_method", "pallas_applicable", "ALL_OUTPUTS"]

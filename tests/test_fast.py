@@ -92,3 +92,33 @@ def test_many_actions_fall_back_or_use_given_masks():
     ref = filter_exact(params, batch)
     _assert_close(filter_fast(params, batch), ref)
     _assert_close(filter_fast(params, batch, masks="given"), ref)
+
+
+def test_scan_chunks_of_plans():
+    from hhmm_jax.batch import take_plans
+    params, batch = _case(7, n=8)
+    big = take_plans(batch, np.arange(128) % 8)
+    ref = filter_exact(params, big)
+    for chunk in (64, 100):      # 100 -> the largest divisor of 128 below it, 64
+        _assert_close(filter_fast(params, big, method="scan", chunk_plans=chunk), ref)
+
+
+def test_pallas_kernel_lowers_to_triton(monkeypatch):
+    # No GPU here: lower the kernel for CUDA with a stand-in H100 (compute capability 9.0), which
+    # runs the Pallas -> Triton IR lowering (unsupported ops, non-power-of-two shapes fail here).
+    # PTX compilation and running need the GPU (experiments/bench_inference.py).
+    try:
+        from jax._src.gpu_info import GpuInfo
+        from jax._src.pallas.triton import pallas_call_registration as reg
+        reg.gpu_info_lib.get_gpu_info
+    except (ImportError, AttributeError) as e:      # private API moved: nothing to check
+        pytest.skip(f"Pallas Triton internals not available: {e}")
+    from hhmm_jax.fast import _fast
+    monkeypatch.setattr(reg.gpu_info_lib, "get_gpu_info",
+                        lambda: GpuInfo(gpu_version=None, arch_name="9.0", compute_capability=90))
+    params, batch = _case(8)
+    params = type(params)(*(np.asarray(x, np.float32) for x in params))
+    for outputs, od in ((("p_up",), jnp.bfloat16), (ALL_OUTPUTS, jnp.float32)):
+        low = _fast.trace(params, batch, "pallas", outputs, jnp.dtype(od), 1, "derive", 16, 4, False, 0)
+        text = low.lower(lowering_platforms=("cuda",)).as_text()
+        assert "triton" in text.lower()
