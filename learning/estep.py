@@ -98,19 +98,15 @@ def forward(P, lik, act, bnd, st, ev, dtype):
     return alphas, c, ok, ll
 
 
-def e_step(params: HHMMParams, batch: PlanBatch, ev, n_groups: int, dtype):
-    """Expected :class:`Counts` ``[G, ...]`` and the log-likelihood ``[]`` of the batch (jit-able).
+CHUNK_CHAINS = 256
+"""Chains per chunk of the E-step: a chunk's forward messages stay in cache (CPU); 0 = no chunking."""
 
-    ``ev``: None or ``[B, T, M, 2, 2]`` evidence factor. Models whose
-    log-likelihood is ``-inf`` contribute no counts.
-    """
-    B, T, K, M, C = batch.shape
-    N = B * M
-    P, lik, act, bnd, st, y = _inputs(params, batch, dtype)
+
+def _chain_pass(P, lik, act, bnd, st, ev_t, mask, dtype):
+    """Forward-backward over ``n`` chains (last axis): ``(counts [..., n], gz [T, 2, n], ll [n])``."""
     pi_up, A_up, pi_low, A_low = P
-    ev_t = None if ev is None else jnp.moveaxis(jnp.moveaxis(ev, 1, 0).reshape(T, N, 2, 2), 1, -1)
+    N = lik.shape[-1]
     alphas, c, ok, ll = forward(P, lik, act, bnd, st, ev_t, dtype)
-    mask = batch.model_mask.reshape(N)
     good = mask & jnp.isfinite(ll)
     alpha_prev = jnp.concatenate([(pi_up[:, None, :] * pi_low)[None], alphas[:-1]], axis=0)
 
@@ -144,6 +140,52 @@ def e_step(params: HHMMParams, batch: PlanBatch, ev, n_groups: int, dtype):
                    jnp.zeros((2, 2, 2, N), dtype), None)
     xs = (lik, act, bnd, st, c, ok, alphas, alpha_prev) + (() if ev_t is None else (ev_t,))
     (_, acc), gz = jax.lax.scan(step, (jnp.ones((2, 2, N), dtype), zeros), xs, reverse=True)
+    return acc, gz, ll
+
+
+def _chunked(fn, chunk: int, N: int, args, dtype):
+    """Run ``fn`` over chunks of the chain axis (the last axis of every array in ``args``) and reassemble.
+
+    Chains are padded to a multiple of ``chunk`` with masked copies of the last chain.
+    """
+    if chunk <= 0 or N <= chunk:
+        return fn(*args, dtype)
+    n_chunks = -(-N // chunk)
+    pad = n_chunks * chunk - N
+
+    def split(x, is_mask=False):
+        if x is None:
+            return None
+        if pad:
+            widths = [(0, 0)] * (x.ndim - 1) + [(0, pad)]
+            x = jnp.pad(x, widths, mode="constant" if is_mask else "edge")
+        return jnp.moveaxis(x.reshape(x.shape[:-1] + (n_chunks, chunk)), -2, 0)
+
+    P, lik, act, bnd, st, ev_t, mask = args
+    xs = (tuple(split(p) for p in P), split(lik), split(act), split(bnd), split(st), split(ev_t),
+          split(mask, is_mask=True))
+    out = jax.lax.map(lambda a: fn(*a, dtype), xs)
+
+    def join(x):
+        x = jnp.moveaxis(x, 0, -2)
+        return x.reshape(x.shape[:-2] + (n_chunks * chunk,))[..., :N]
+
+    return jax.tree_util.tree_map(join, out)
+
+
+def e_step(params: HHMMParams, batch: PlanBatch, ev, n_groups: int, dtype):
+    """Expected :class:`Counts` ``[G, ...]`` and the log-likelihood ``[]`` of the batch (jit-able).
+
+    ``ev``: None or ``[B, T, M, 2, 2]`` evidence factor. Models whose
+    log-likelihood is ``-inf`` contribute no counts.
+    """
+    B, T, K, M, C = batch.shape
+    N = B * M
+    P, lik, act, bnd, st, y = _inputs(params, batch, dtype)
+    pi_up, A_up, pi_low, A_low = P
+    ev_t = None if ev is None else jnp.moveaxis(jnp.moveaxis(ev, 1, 0).reshape(T, N, 2, 2), 1, -1)
+    mask = batch.model_mask.reshape(N)
+    acc, gz, ll = _chunked(_chain_pass, CHUNK_CHAINS, N, (P, lik, act, bnd, st, ev_t, mask), dtype)
     per_model = Counts(*(jnp.moveaxis(x, -1, 0).reshape((B, M) + x.shape[:-1]) for x in acc[:4]),
                        jnp.zeros((B, M, C, 2, 1), dtype))
     counts = pool_by_group(per_model, batch.model_group, batch.model_mask, n_groups)

@@ -165,3 +165,27 @@ def test_flat_em_recovers_parameters_as_data_grows():
         s, tr, em = flat_view(res.params)
         errs.append(max(np.abs(tr - trans).sum(-1).max(), np.abs(em - emis).sum(-1).max()))
     assert errs[0] < 0.25 and errs[1] < 0.08 and errs[1] < errs[0], errs
+
+
+def test_chunked_e_step_equals_one_pass(monkeypatch):
+    """The E-step over chunks of chains (padding the last chunk) gives the same counts as one pass."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    import learning.estep as estep
+    from hhmm_jax.batch import build_batch
+    from hhmm_jax.spec import paper_spec
+    from tests.helpers import random_params, random_plan
+
+    spec = paper_spec()
+    rng = np.random.default_rng(11)
+    params = random_params(rng, spec)
+    batch = build_batch([random_plan(rng, spec, max_objects=3, max_actions=6) for _ in range(5)], spec,
+                        shape=(5, 32, 8, 8))
+    monkeypatch.setattr(estep, "CHUNK_CHAINS", 0)
+    whole, ll_whole = estep.e_step(params, batch, None, len(spec.groups), jnp.float64)
+    monkeypatch.setattr(estep, "CHUNK_CHAINS", 7)            # 40 chains -> 6 chunks, 2 padded chains
+    parts, ll_parts = estep.e_step(params, batch, None, len(spec.groups), jnp.float64)
+    np.testing.assert_allclose(float(ll_parts), float(ll_whole), rtol=1e-12)
+    for a, b in zip(whole, parts):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-10, atol=1e-12)
