@@ -58,7 +58,7 @@ def _add_run(sub):
                    help="isolate at the first (default) or last failed action of each plan")
     p.add_argument("--max-objects", type=_positive_int, default=1, help="objects per random plan (default 1)")
     p.add_argument("--uci-data", type=Path, default=None,
-                   help="folder of the UCI robot execution failures (default: $HHMM_FI_UCI_DATA or "
+                   help="folder of the UCI robot execution failures (default: $HHMM_UCI_DATA or "
                         "../shared/data/uci-robot-execution-failures beside the repository)")
     p.add_argument("--no-scenarios", action="store_true", help="skip the paper's scenarios and Table 2")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
@@ -298,7 +298,7 @@ def _cmd_paper(a) -> int:
 
 def _add_uci(sub):
     p = sub.add_parser("uci", help="the real-data study (UCI robot execution failures)")
-    p.add_argument("--data", type=Path, default=None, help="data folder (default: $HHMM_FI_UCI_DATA or ../shared/data/...)")
+    p.add_argument("--data", type=Path, default=None, help="data folder (default: $HHMM_UCI_DATA or ../shared/data/...)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--seed", type=int, default=0, help="cross-validation seed (default 0)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")

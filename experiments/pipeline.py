@@ -45,11 +45,9 @@ SCALES = {
 
 
 def default_uci_dir() -> Path:
-    """``$HHMM_FI_UCI_DATA``, else ``../shared/data/uci-robot-execution-failures`` beside the repo."""
-    env = os.environ.get("HHMM_FI_UCI_DATA")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[1].parent / "shared" / "data" / "uci-robot-execution-failures"
+    """``$HHMM_UCI_DATA``, else ``../shared/data/uci-robot-execution-failures`` beside the repository."""
+    from experiments.uci import default_data_dir
+    return default_data_dir()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -268,7 +266,7 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
 
     def uci_step():
         if not uci_dir.exists():
-            return {"skipped": f"UCI data not found at {uci_dir} (set --uci-data or HHMM_FI_UCI_DATA)"}
+            return {"skipped": f"UCI data not found at {uci_dir} (set --uci-data or HHMM_UCI_DATA)"}
         from experiments.uci import run_uci_study
         return M.to_jsonable(run_uci_study(uci_dir, run.file("uci"), seed=config.seed))
     uci = run.step("uci", uci_step, log)

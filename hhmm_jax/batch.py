@@ -241,6 +241,16 @@ def validate_batch(batch: PlanBatch, spec: Spec) -> None:
 
 # ---- building --------------------------------------------------------------------------------------
 
+def resolve_shape(need: tuple[int, int, int, int], shape: tuple[int, int, int, int] | None):
+    """The padded ``(B, T, K, M)``: ``shape`` checked against what the plans ``need``, or buckets of ``need``."""
+    if shape is None:
+        shape = (bucket(need[0]), bucket(need[1], 8), bucket(need[2], 4), bucket(need[3], 4))
+    for axis, have, want in zip("BTKM", need, shape):
+        if have > want:
+            raise ValueError(f"shape: {axis}={want} is smaller than the plans need ({have})")
+    return tuple(int(x) for x in shape)
+
+
 def build_batch(plans: Sequence[Plan], spec: Spec,
                 shape: tuple[int, int, int, int] | None = None) -> PlanBatch:
     """Validate ragged plans and pad them into a :class:`PlanBatch` (NumPy arrays).
@@ -257,12 +267,7 @@ def build_batch(plans: Sequence[Plan], spec: Spec,
     models = [validate_plan(p, spec, i) for i, p in enumerate(plans)]
     need = (len(plans), max(p.n_steps for p in plans), max(len(p.actions) for p in plans),
             max(len(m) for m in models))
-    if shape is None:
-        shape = (bucket(need[0]), bucket(need[1], 8), bucket(need[2], 4), bucket(need[3], 4))
-    for axis, have, want in zip("BTKM", need, shape):
-        if have > want:
-            raise ValueError(f"shape: {axis}={want} is smaller than the plans need ({have})")
-    B, T, K, M = shape
+    B, T, K, M = resolve_shape(need, shape)
     C = spec.n_channels
     symbols = np.full((B, T, M, C), -1, np.int8)
     step_mask = np.zeros((B, T), bool)

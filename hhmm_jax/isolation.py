@@ -313,6 +313,16 @@ def _check_r_max(r_max, counts, where):
     return int(r_max)
 
 
+def _noisy_or_settings(a: dict, params: HHMMParams, r_max, dtype):
+    """Checked ``(cause_strength [G], leak, G, r_max, dtype)`` for conditioning the batch ``a``."""
+    c, leak = _check_strength_leak(params)
+    G = c.shape[0]
+    if np.any(a["model_mask"] & ((a["model_group"] < 0) | (a["model_group"] >= G))):
+        raise ValueError(f"batch.model_group: indices outside 0..{G - 1} of params.cause_strength")
+    r_max = _check_r_max(r_max, a["related"].sum(2), "batch.related")
+    return c, leak, G, r_max, _float_dtype(dtype)
+
+
 def noisy_or_posterior(prior, candidate, status, strength, leak, r_max: int | None = None,
                        dtype=None) -> SubsetPosterior:
     """Exact noisy-OR posterior over the cause subsets of one action per row.
@@ -369,12 +379,7 @@ def condition_on_action(probs, batch: PlanBatch, params: HHMMParams, at="last",
     """
     a = _np_batch(batch)
     probs = _check_probs(probs, a)
-    c, leak = _check_strength_leak(params)
-    G = c.shape[0]
-    if np.any(a["model_mask"] & ((a["model_group"] < 0) | (a["model_group"] >= G))):
-        raise ValueError(f"batch.model_group: indices outside 0..{G - 1} of params.cause_strength")
-    r_max = _check_r_max(r_max, a["related"].sum(2), "batch.related")
-    dtype = _float_dtype(dtype)
+    c, leak, G, r_max, dtype = _noisy_or_settings(a, params, r_max, dtype)
     sel = select_action(batch, at)
     B = probs.shape[0]
     k = np.clip(sel.action_index, 0, None)
@@ -458,12 +463,7 @@ def condition_sequentially(prior, batch: PlanBatch, params: HHMMParams, r_max: i
     vv = prior[a["model_mask"]]
     if not np.all(np.isfinite(vv)) or np.any(vv < 0) or np.any(vv > 1):
         raise ValueError("prior: entries of real models must be probabilities in [0, 1]")
-    c, leak = _check_strength_leak(params)
-    G = c.shape[0]
-    if np.any(a["model_mask"] & ((a["model_group"] < 0) | (a["model_group"] >= G))):
-        raise ValueError(f"batch.model_group: indices outside 0..{G - 1} of params.cause_strength")
-    r_max = _check_r_max(r_max, a["related"].sum(2), "batch.related")
-    dtype = _float_dtype(dtype)
+    c, leak, G, r_max, dtype = _noisy_or_settings(a, params, r_max, dtype)
     status = a["action_status"].astype(np.int32)
     finished = a["action_mask"] & ((status == FAILURE) | (status == SUCCESS))
     strength = c[np.clip(a["model_group"], 0, G - 1)]

@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hhmm_jax.batch import PlanBatch, bucket, derive_masks
+from hhmm_jax.batch import PlanBatch, derive_masks, resolve_shape
 from hhmm_jax.params import HHMMParams, default_params
 from hhmm_jax.spec import PAPER_RELATIONS, STATUS_CODES, ChannelSpec, FailureTypeSpec, Spec
 from hhmm_jax.traces import Labels, Traces
@@ -134,12 +134,7 @@ def structure_from_arrays(spec: Spec, object_class, n_objects, action_type, acti
     m_type0, m_obj0, m_group0, m_mask0 = _model_table(spec, object_class, n_objects)
     need = (B0, int(n_steps.max(initial=0)), int(action_mask0.sum(1).max(initial=0)),
             int(m_mask0.sum(1).max(initial=0)))
-    if shape is None:
-        shape = (bucket(need[0]), bucket(need[1], 8), bucket(need[2], 4), bucket(need[3], 4))
-    for axis, have, want in zip("BTKM", need, shape):
-        if have > want:
-            raise ValueError(f"shape: {axis}={want} is smaller than the plans need ({have})")
-    B, T, K, M = shape
+    B, T, K, M = resolve_shape(need, shape)
     C = spec.n_channels
 
     def pad(a, n_cols, fill, dtype, n_rows=B):

@@ -54,7 +54,7 @@ from hhmm_jax.params import HHMMParams
 from hhmm_jax.spec import Spec
 from hhmm_jax.traces import Labels
 from learning.estep import e_step, log_likelihood
-from learning.inputs import check_batch, check_labels, check_loop_settings
+from learning.inputs import check_batch, check_labels, check_loop_settings, checked_fit_inputs
 from learning.order import canonical_order
 from learning.stats import (Counts, check_group_coverage, check_params_for, check_structure, models_per_group,
                             normalise, pool_by_group, pseudo_counts, structure_mask)
@@ -184,12 +184,7 @@ def fit_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels | N
     """
     tol, max_iter = check_loop_settings(tol, max_iter)
     dtype = _resolve_dtype(dtype)
-    check_params_for(init, spec, "init")
-    check_batch(batch, spec, "batch")
-    if labels is not None:
-        check_labels(batch, labels, "labels")
-    structure = structure_mask(init, spec) if structure is None else structure
-    check_structure(structure, spec)
+    structure = checked_fit_inputs(init, batch, spec, labels, structure)
     a = None if prior is None else pseudo_counts(structure, prior)
     check_group_coverage(spec, models_per_group(batch.model_group, batch.model_mask, len(spec.groups)), a,
                          on_empty)

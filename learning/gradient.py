@@ -47,7 +47,7 @@ from hhmm_jax.params import HHMMParams
 from hhmm_jax.spec import STATUS_CODES, Spec
 from hhmm_jax.traces import Labels
 from learning.em import _resolve_dtype
-from learning.inputs import check_batch, check_labels
+from learning.inputs import check_batch, check_labels, checked_fit_inputs
 from learning.stats import CPT_FIELDS, Counts, check_params_for, check_structure, structure_mask
 
 OBJECTIVES = ("likelihood", "isolation")
@@ -194,12 +194,7 @@ def fit_gradient(init: HHMMParams, batch: PlanBatch, spec: Spec, key, *, objecti
     if int(max_epochs) < 1 or int(patience) < 1:
         raise ValueError("max_epochs / patience: must be >= 1")
     dtype = _resolve_dtype(dtype)
-    check_params_for(init, spec, "init")
-    check_batch(batch, spec, "batch")
-    if labels is not None:
-        check_labels(batch, labels, "labels")
-    structure = structure_mask(init, spec) if structure is None else structure
-    check_structure(structure, spec)
+    structure = checked_fit_inputs(init, batch, spec, labels, structure)
     structure = Counts(*(jnp.asarray(s) for s in structure))
     real = np.flatnonzero(np.asarray(batch.step_mask).any(-1))
     key_split, key_order = jax.random.split(key)

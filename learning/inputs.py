@@ -88,3 +88,15 @@ def check_loop_settings(tol, max_iter, max_allowed: int = 100_000) -> tuple[floa
 
 
 __all__ = ["check_batch", "check_labels", "check_loop_settings"]
+
+
+def checked_fit_inputs(init, batch: PlanBatch, spec: Spec, labels: Labels | None, structure):
+    """Validate a fit's inputs; returns the structure mask (default: ``init``'s non-zeros)."""
+    from learning.stats import check_params_for, check_structure, structure_mask
+    check_params_for(init, spec, "init")
+    check_batch(batch, spec, "batch")
+    if labels is not None:
+        check_labels(batch, labels, "labels")
+    structure = structure_mask(init, spec) if structure is None else structure
+    check_structure(structure, spec)
+    return structure
