@@ -37,7 +37,11 @@ EXPLAIN = {
                "Ours count one upper state per related action and one lower state per active "
                "observation step; the paper does not define its count precisely, and its action "
                "durations (0.33 Hz sampling of a real robot) differ from our simulator's, so the "
-               "absolute numbers differ while the gain measures the same saving."),
+               "absolute numbers differ while the gain measures the same saving. Our runs of scenarios I "
+               "and II are mostly pick_up attempts, which relate to 4 of the 5 models (move_to_obj to 3), "
+               "so the table saves fewer states there than in the paper's runs, which also carried the "
+               "other object and put it down (actions related to one model); scenario III, one approach "
+               "that fails, relates 3 of 5 models and matches the paper's gain."),
     "uci": ("Real data: force/torque traces of a robot arm after a failure (UCI Robot Execution "
             "Failures). Per-class HMMs learned with our EM on discretised readings classify held-out "
             "traces by likelihood; cross-validation groups identical traces so no test trace leaks into "
@@ -129,21 +133,29 @@ def write_main_report(run: Path, config, learned: dict, evaluation: dict, scen: 
 def _uci_blocks(run: Path, uci: dict) -> list:
     if "skipped" in uci:
         return [uci["skipped"]]
-    blocks: list[Any] = []
-    summary = uci.get("summary") or uci.get("problems") or {}
-    if isinstance(summary, dict):
-        rows = []
-        for name, v in summary.items():
-            if isinstance(v, dict):
-                rows.append({"problem": name, **{k: x for k, x in v.items() if not isinstance(x, (dict, list))}})
-        if rows:
-            blocks.append(Table(rows))
-    per_class = uci.get("per_class") or {}
-    for name, v in per_class.items() if isinstance(per_class, dict) else []:
-        if isinstance(v, list) and v:
-            blocks.append(Table(v, caption=f"{name}: per-class results"))
+    blocks: list[Any] = [f"{uci.get('n_records')} records, {uci.get('n_distinct')} distinct traces; "
+                         f"settings {json.dumps(uci.get('config', {}))}."]
+    problems = uci.get("problems", {})
+    rows, per_class = [], []
+
+    def row(name, res, base):
+        lo, hi = res["accuracy_ci95"]
+        return {"problem": name, "traces": res["n"], "accuracy": res["accuracy"], "95% CI": _fmt_ci(lo, hi),
+                "macro F1": res["macro_f1"], "majority baseline": None if base is None else base["accuracy"]}
+
+    for name, p in problems.items():
+        rows.append(row(name.upper(), p["hmm"], p.get("majority_baseline")))
+        for cls, v in p["hmm"].get("per_class", {}).items():
+            per_class.append({"problem": name.upper(), "class": cls, **v})
+        hier = p.get("hierarchical_lp4_lp5")
+        if hier:
+            rows.append(row("LP4 -> LP5 (hierarchical)", hier, None))
+            for cls, v in hier.get("per_class", {}).items():
+                per_class.append({"problem": "LP4->LP5", "class": cls, **v})
+    blocks.append(Table(rows, caption="Per-problem accuracy (95% Wilson interval) against the majority class"))
+    blocks.append(Table(per_class, caption="Per-class precision, recall, F1 and support"))
     uci_dir = run / "uci"
     if uci_dir.exists():
         for p in sorted(uci_dir.glob("*.png")):
-            blocks.append(Image(p, caption=p.stem))
+            blocks.append(Image(p, caption=p.stem.replace("_", " ")))
     return blocks
