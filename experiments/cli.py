@@ -56,7 +56,8 @@ def _add_run(sub):
     p.add_argument("--theta", type=_unit_float, default=0.5, help="isolation threshold (default 0.5)")
     p.add_argument("--at", choices=["first", "last"], default="first",
                    help="isolate at the first (default) or last failed action of each plan")
-    p.add_argument("--max-objects", type=_positive_int, default=1, help="objects per random plan (default 1)")
+    p.add_argument("--max-objects", type=int, choices=[1, 2, 3], default=2,
+                   help="objects per random plan: 1 to this many, random classes (default 2)")
     p.add_argument("--uci-data", type=Path, default=None,
                    help="folder of the UCI robot execution failures (default: $HHMM_UCI_DATA or "
                         "../shared/data/uci-robot-execution-failures beside the repository)")
@@ -87,7 +88,8 @@ def _add_simulate(sub):
     p.add_argument("--robots", type=_positive_int, default=32, help="fleet size (default 32)")
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument("--source", choices=["mjx", "model"], default="mjx", help="MJX fleet (default) or the generative model")
-    p.add_argument("--max-objects", type=_positive_int, default=1, help="objects per plan (default 1)")
+    p.add_argument("--max-objects", type=int, choices=[1, 2, 3], default=2,
+                   help="objects per random plan: 1 to this many (default 2)")
     p.add_argument("--chunk-size", type=_positive_int, default=32, help="robots per compiled chunk (default 32)")
     p.add_argument("--chunk-dir", type=Path, default=None,
                    help="keep finished chunks here so an interrupted run resumes (default: none)")
@@ -107,9 +109,9 @@ def _cmd_simulate(a) -> int:
         from hhmm_jax.sampling import sample
         tr = sample(key, spec, model_truth_params(spec), a.robots, max_objects=a.max_objects)
     else:
-        from mjx_env.env import SimConfig
+        from experiments.pipeline import sim_config
         from mjx_env.fleet import simulate_fleet
-        tr = simulate_fleet(key, SimConfig(), n_robots=a.robots, spec=spec, chunk_size=min(a.chunk_size, a.robots),
+        tr = simulate_fleet(key, sim_config(a.max_objects), n_robots=a.robots, spec=spec, chunk_size=min(a.chunk_size, a.robots),
                             out_dir=a.chunk_dir, max_objects=a.max_objects)
     save_traces(a.out, tr, spec, provenance={"source": a.source, "seed": a.seed, "robots": a.robots})
     print(f"wrote {a.out}: {a.robots} plans")

@@ -38,7 +38,7 @@ from hhmm_jax.traces import Traces, load_traces, save_traces
 
 SCALES = {
     # name: (train, held-out, labelled robots, chunk size, EM iterations)
-    "cpu": (64, 96, 128, 32, 40),
+    "cpu": (64, 96, 96, 32, 40),
     "gpu": (4096, 4096, 8192, 1024, 60),
     "tiny": (8, 8, 8, 8, 3),
 }
@@ -60,7 +60,8 @@ class RunConfig:
       source: ``"mjx"`` (the MuJoCo MJX fleet) or ``"model"`` (the generative model's sampler).
       theta: isolation threshold for the over-threshold set.
       at: isolate at the ``"first"`` or ``"last"`` failed action of each plan.
-      max_objects: objects per random plan.
+      max_objects: objects per random plan (1 to ``max_objects``, random classes); the simulator
+        runs ``150 x max_objects`` observation steps, enough for every object's fetch-and-place.
       uci_data: folder of the UCI data set (``None``: :func:`default_uci_dir`); skipped if absent.
       scenarios: reproduce the paper's scenarios and Table 2.
     """
@@ -70,7 +71,7 @@ class RunConfig:
     source: str = "mjx"
     theta: float = 0.5
     at: str = "first"
-    max_objects: int = 1
+    max_objects: int = 2
     uci_data: str | None = None
     scenarios: bool = True
 
@@ -101,11 +102,16 @@ def simulate_traces(config: RunConfig, which: str, n: int, spec: Spec, chunk_dir
         tr = sample(key, spec, truth, n, max_objects=max(1, config.max_objects))
         return Traces(type(tr.batch)(*map(np.asarray, tr.batch)), type(tr.labels)(*map(np.asarray, tr.labels)),
                       {k: np.asarray(v) for k, v in tr.extras.items()})
-    from mjx_env.env import SimConfig
     from mjx_env.fleet import simulate_fleet
     chunk = min(config.sizes[3], n)
-    return simulate_fleet(key, SimConfig(), n_robots=n, spec=spec, chunk_size=chunk, out_dir=chunk_dir,
-                          max_objects=config.max_objects)
+    return simulate_fleet(key, sim_config(config.max_objects), n_robots=n, spec=spec, chunk_size=chunk,
+                          out_dir=chunk_dir, max_objects=config.max_objects)
+
+
+def sim_config(max_objects: int):
+    """The simulator's configuration for plans of up to ``max_objects`` objects (enough steps for all)."""
+    from mjx_env.env import SimConfig
+    return SimConfig(n_steps=150 * int(max_objects))
 
 
 def model_truth_params(spec: Spec) -> HHMMParams:
