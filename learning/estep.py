@@ -99,7 +99,9 @@ def forward(P, lik, act, bnd, st, ev, dtype):
 
 
 CHUNK_CHAINS = 256
-"""Chains per chunk of the E-step: a chunk's forward messages stay in cache (CPU); 0 = no chunking."""
+"""Chains per chunk of the E-step on the CPU (a chunk's forward messages stay in cache); 0 = no chunking.
+
+On a GPU the E-step runs over all chains at once (chunks would serialise it)."""
 
 
 def _chain_pass(P, lik, act, bnd, st, ev_t, mask, dtype):
@@ -185,7 +187,8 @@ def e_step(params: HHMMParams, batch: PlanBatch, ev, n_groups: int, dtype):
     pi_up, A_up, pi_low, A_low = P
     ev_t = None if ev is None else jnp.moveaxis(jnp.moveaxis(ev, 1, 0).reshape(T, N, 2, 2), 1, -1)
     mask = batch.model_mask.reshape(N)
-    acc, gz, ll = _chunked(_chain_pass, CHUNK_CHAINS, N, (P, lik, act, bnd, st, ev_t, mask), dtype)
+    chunk = CHUNK_CHAINS if jax.default_backend() == "cpu" else 0     # a GPU wants all chains at once
+    acc, gz, ll = _chunked(_chain_pass, chunk, N, (P, lik, act, bnd, st, ev_t, mask), dtype)
     per_model = Counts(*(jnp.moveaxis(x, -1, 0).reshape((B, M) + x.shape[:-1]) for x in acc[:4]),
                        jnp.zeros((B, M, C, 2, 1), dtype))
     counts = pool_by_group(per_model, batch.model_group, batch.model_mask, n_groups)

@@ -12,7 +12,12 @@
      Collision bits: floor ct=1 ca=0; fingers ct=2 ca=0; object floor-geoms ca=1,
      object grip-geoms ca=2, objects ct=0 (no object-object contacts).
      The balls' free joints carry a little damping: rolling resistance of the lab floor
-     (without it a released ball rolls away and a healthy put_down reads as a failure). -->
+     (without it a released ball rolls away and a healthy put_down reads as a failure).
+     The fingers are taller (half-height 0.07) than the first design: soft contacts let a
+     held small ball creep down ~1 cm/s, and it fell out below the fingers during a carry
+     (12 of 16 healthy small-ball fetch-and-place runs failed; with taller fingers 3 of 16).
+     Stiffer finger contacts (solimp 0.95 0.99) helped too but made MJX and C MuJoCo
+     disagree by 2 cm on a held ball, so they are not used. -->
 <mujoco model="fleet_robot">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.01" integrator="implicitfast" iterations="4" ls_iterations="8" cone="pyramidal">
@@ -45,13 +50,13 @@
         <site name="grip_center" pos="0 0 0"/>
         <body name="finger_l" pos="0 0 0">
           <joint name="finger_l" type="slide" axis="0 1 0" range="0 0.16" damping="8"/>
-          <geom name="finger_l" type="box" size="0.06 0.01 0.05" pos="0 0.01 0" mass="0.1" contype="2" friction="1.2 0.005 0.0001" rgba="0.3 0.3 0.9 1"/>
-          <site name="touch_l" type="box" size="0.062 0.014 0.052" pos="0 0.01 0"/>
+          <geom name="finger_l" type="box" size="0.06 0.01 0.07" pos="0 0.01 0" mass="0.1" contype="2" friction="1.2 0.005 0.0001" rgba="0.3 0.3 0.9 1"/>
+          <site name="touch_l" type="box" size="0.062 0.014 0.072" pos="0 0.01 0"/>
         </body>
         <body name="finger_r" pos="0 0 0">
           <joint name="finger_r" type="slide" axis="0 -1 0" range="0 0.16" damping="8"/>
-          <geom name="finger_r" type="box" size="0.06 0.01 0.05" pos="0 -0.01 0" mass="0.1" contype="2" friction="1.2 0.005 0.0001" rgba="0.3 0.3 0.9 1"/>
-          <site name="touch_r" type="box" size="0.062 0.014 0.052" pos="0 -0.01 0"/>
+          <geom name="finger_r" type="box" size="0.06 0.01 0.07" pos="0 -0.01 0" mass="0.1" contype="2" friction="1.2 0.005 0.0001" rgba="0.3 0.3 0.9 1"/>
+          <site name="touch_r" type="box" size="0.062 0.014 0.072" pos="0 -0.01 0"/>
         </body>
       </body>
     </body>
@@ -67,7 +72,7 @@
       <geom name="beach_ball" type="sphere" size="0.1" mass="0.15" conaffinity="3" rgba="1 0.8 0 1"/>
     </body>
     <body name="obj_small_ball" pos="1.5 -1 0.035">
-      <joint name="obj_small_ball" type="free" damping="0.002"/>
+      <joint name="obj_small_ball" type="free" damping="0.01"/>
       <geom name="small_ball" type="sphere" size="0.035" mass="0.1" conaffinity="3" rgba="0 0.6 1 1"/>
     </body>
   </worldbody>
