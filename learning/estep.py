@@ -101,7 +101,13 @@ def forward(P, lik, act, bnd, st, ev, dtype):
 CHUNK_CHAINS = 256
 """Chains per chunk of the E-step on the CPU (a chunk's forward messages stay in cache); 0 = no chunking.
 
-On a GPU the E-step runs over all chains at once (chunks would serialise it)."""
+On a GPU small chunks would serialise the work; see :data:`GPU_CHUNK_CHAINS`."""
+
+GPU_CHUNK_CHAINS = 1 << 17
+"""Chains per chunk on an accelerator: large enough to fill the device, small enough that a chunk's
+forward messages (``[T, 2, 2, chunk]``, 512 MiB at T = 256 in float32) fit. Without chunks the
+E-step over 1e6 plans x 8 models at T = 256 asked for a 61 GiB buffer and ran out of memory on an
+H200. (Chosen, not yet measured on a GPU.)"""
 
 
 def _chain_pass(P, lik, act, bnd, st, ev_t, mask, dtype):
@@ -187,7 +193,7 @@ def e_step(params: HHMMParams, batch: PlanBatch, ev, n_groups: int, dtype):
     pi_up, A_up, pi_low, A_low = P
     ev_t = None if ev is None else jnp.moveaxis(jnp.moveaxis(ev, 1, 0).reshape(T, N, 2, 2), 1, -1)
     mask = batch.model_mask.reshape(N)
-    chunk = CHUNK_CHAINS if jax.default_backend() == "cpu" else 0     # a GPU wants all chains at once
+    chunk = CHUNK_CHAINS if jax.default_backend() == "cpu" else GPU_CHUNK_CHAINS
     acc, gz, ll = _chunked(_chain_pass, chunk, N, (P, lik, act, bnd, st, ev_t, mask), dtype)
     per_model = Counts(*(jnp.moveaxis(x, -1, 0).reshape((B, M) + x.shape[:-1]) for x in acc[:4]),
                        jnp.zeros((B, M, C, 2, 1), dtype))
