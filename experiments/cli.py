@@ -183,7 +183,6 @@ def _cmd_isolate(a) -> int:
     from hhmm_jax.isolation import condition_on_action, isolation_records, rank_candidates
     from hhmm_jax.paper import paper_posterior
     from hhmm_jax.params import default_params, load_params
-    from hhmm_jax.spec import instantiate_models
     from hhmm_jax.traces import load_traces
     if a.out:
         _refuse_existing(a.out, a.overwrite)
@@ -207,7 +206,6 @@ def _cmd_isolate(a) -> int:
     else:
         json.dump(out, sys.stdout, indent=1)
         print()
-    _ = instantiate_models
     return 0
 
 

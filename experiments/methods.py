@@ -11,10 +11,9 @@ from __future__ import annotations
 
 from typing import Callable, NamedTuple
 
-import jax.numpy as jnp
 import numpy as np
 
-from hhmm_jax.batch import PlanBatch, derive_masks
+from hhmm_jax.batch import derive_masks
 from hhmm_jax.inference import filter_exact
 from hhmm_jax.isolation import condition_on_action, select_action
 from hhmm_jax.paper import paper_posterior
@@ -165,4 +164,3 @@ METHODS: dict[str, Method] = {
 }
 """Method name -> function. Which parameters each gets is the main job's choice."""
 
-_ = jnp

@@ -20,8 +20,6 @@ The same configuration and seed give the same numbers.
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -315,4 +313,3 @@ def _evaluation_plots(run: RunFolder, metrics: dict[str, Any], theta: float) -> 
 
 
 __all__ = ["RunConfig", "run_pipeline", "simulate_traces", "learn_em", "learn_counts", "evaluate", "SCALES"]
-_ = json

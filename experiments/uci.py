@@ -77,7 +77,7 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -430,7 +430,6 @@ def _fallback_em(params, batch, n_iter: int = 30, pseudo: float = 0.5):
     trace [n_iter])`` where ``loglik[i]`` is the total log-likelihood under the
     parameters before update ``i`` (a MAP objective with the prior).
     """
-    import jax
     import jax.numpy as jnp
     from hhmm_jax.params import HHMMParams
     out = _fallback_em_jit(tuple(jnp.asarray(p, jnp.float64) for p in params[:5]),
@@ -463,7 +462,6 @@ def _make_fallback_em():
             le = jnp.concatenate([lem, lem], -1)                              # states (u,z) -> 2u+z
             start = (pi_up[0][:, None] * pi_low[0]).reshape(4)
             trans = jnp.zeros((4, 4)).at[:2, :2].set(A_low[0, 0]).at[2:, 2:].set(A_low[0, 1])
-            eye = jnp.eye(4)
 
             def fwd(carry, xs):
                 a, ll = carry

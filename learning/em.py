@@ -47,7 +47,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from hhmm_jax.batch import PlanBatch
 from hhmm_jax.params import HHMMParams
@@ -56,8 +55,8 @@ from hhmm_jax.traces import Labels
 from learning.estep import e_step, log_likelihood
 from learning.inputs import check_batch, check_labels, check_loop_settings, checked_fit_inputs
 from learning.order import canonical_order
-from learning.stats import (Counts, check_group_coverage, check_params_for, check_structure, models_per_group,
-                            normalise, pool_by_group, pseudo_counts, structure_mask)
+from learning.stats import (Counts, check_group_coverage, check_params_for, models_per_group, normalise,
+                            pseudo_counts)
 
 TRACE_COUNT = {"fit_em": 0, "expected_counts": 0}
 """How often the jitted functions were traced (a test checks that a second call does not retrace)."""

@@ -47,8 +47,8 @@ from hhmm_jax.params import HHMMParams
 from hhmm_jax.spec import STATUS_CODES, Spec
 from hhmm_jax.traces import Labels
 from learning.em import _resolve_dtype
-from learning.inputs import check_batch, check_labels, checked_fit_inputs
-from learning.stats import CPT_FIELDS, Counts, check_params_for, check_structure, structure_mask
+from learning.inputs import checked_fit_inputs
+from learning.stats import CPT_FIELDS, Counts
 
 OBJECTIVES = ("likelihood", "isolation")
 

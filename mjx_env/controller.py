@@ -28,7 +28,7 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 
 from mjx_env import world
-from mjx_env.plans import MOVE_TO_LOC, MOVE_TO_OBJ, PICK_UP, PUT_DOWN
+from mjx_env.plans import MOVE_TO_LOC, PICK_UP, PUT_DOWN
 from mjx_env.sensors import F32, wrap
 
 STANDOFF = 0.20

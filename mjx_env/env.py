@@ -158,7 +158,6 @@ def step(cfg: SimConfig, plan, faults: Faults, state: EnvState, t):
     vis = S.in_view(rel) & (atype != MOVE_TO_LOC)
     vis_on = t >= faults.vis_onset[s]
     det_rel = rel + nz.detect_xy * g[6:8] + jnp.where(vis_on, jnp.stack([0.0, faults.vis_offset[s]]), 0.0)
-    r_true = jnp.asarray(world.OBJECT_RADIUS, F32)[s]
     size_ratio = (1.0 + nz.size * g[8]) * jnp.where(vis_on, faults.vis_size[s], 1.0)
     lowsim = vis_on & faults.vis_lowsim[s]
     score = jnp.where(lowsim, nz.sim_faulty_mean + nz.sim_faulty_std * g[9], 0.92 + nz.sim * g[9])

@@ -46,7 +46,7 @@ from hhmm_jax.sampling import sample
 from hhmm_jax.state_counts import count_states, format_table
 from learning.em import fit_em
 from experiments.pipeline import model_truth_params
-from experiments.scenarios import SCENARIOS, DESCRIPTIONS, PAPER_TABLE2, reproduce_paper, simulate_scenarios
+from experiments.scenarios import SCENARIOS, reproduce_paper, simulate_scenarios
 
 SMALL = os.environ.get("HHMM_FI_NB_SMALL", "0") == "1"
 N_LEARN = 64 if SMALL else 384        # sampled plans for the quick EM fit

@@ -2,9 +2,7 @@
 
 import json
 import shutil
-from pathlib import Path
 
-import numpy as np
 import pytest
 
 from experiments.cli import build_parser, main
@@ -122,4 +120,3 @@ def test_every_subcommand_has_help(capsys):
         assert e.value.code == 0
         out = capsys.readouterr().out
         assert "--" in out and "usage" in out
-    _ = np, Path

@@ -1,13 +1,12 @@
 """Exact inference against independent oracles: brute force, a NumPy reference, hmmlearn."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hhmm_jax.batch import Action, Plan, build_batch, take_plans
+from hhmm_jax.batch import Action, Plan, build_batch
 from hhmm_jax.inference import filter_exact, smooth_exact, viterbi_exact
 from hhmm_jax.params import HHMMParams, default_params
 from hhmm_jax.spec import ChannelSpec, FailureTypeSpec, Spec, paper_spec

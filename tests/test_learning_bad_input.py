@@ -1,7 +1,6 @@
 """Clear errors for inputs the learners cannot use."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

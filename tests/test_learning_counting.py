@@ -1,9 +1,7 @@
 """Supervised counting: recovery, structural zeros, empty groups, noisy-OR, save/load with provenance."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from hhmm_jax.params import default_params, load_params
 from hhmm_jax.sampling import reference_spec, sample

@@ -11,7 +11,6 @@ from hhmm_jax.traces import Labels
 from learning.em import fit_em
 from learning.flat import flat_batch, flat_params, flat_spec
 from learning.gradient import fit_gradient, isolation_accuracy, plan_log_likelihood
-from learning.stats import structure_mask
 
 TWO = Spec(failure_types=(FailureTypeSpec("a", False, (ChannelSpec("y", ("n", "s", "x")),)),
                           FailureTypeSpec("b", False, (ChannelSpec("y", ("n", "s", "x")),))),
