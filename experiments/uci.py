@@ -73,7 +73,6 @@ import csv
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import time
 from pathlib import Path
@@ -576,15 +575,10 @@ def score(params_by_class: Mapping[str, object], symbols: np.ndarray, spec) -> n
 
 # ---- metrics -----------------------------------------------------------------------------------------
 
-def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """Wilson score interval for a binomial proportion ``k / n`` (95% by default)."""
-    if n <= 0:
-        return (0.0, 1.0)
-    p = k / n
-    den = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return (max(0.0, centre - half), min(1.0, centre + half))
+def wilson_interval(k: int, n: int) -> tuple[float, float]:
+    """95% Wilson interval of ``k / n`` (:func:`experiments.metrics.wilson_interval`); ``(0, 1)`` when ``n == 0``."""
+    from experiments.metrics import wilson_interval as wilson
+    return (0.0, 1.0) if n <= 0 else wilson(k, n)
 
 
 def classification_report(y_true: Sequence[str], y_pred: Sequence[str],

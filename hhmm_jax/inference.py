@@ -105,13 +105,19 @@ def _x64_enabled() -> bool:
     return bool(jax.config.jax_enable_x64)
 
 
-def _resolve_dtype(dtype):
+def resolve_dtype(dtype=None):
+    """The computation dtype: float32 or float64 (``None``: float64 if x64 is enabled, else float32).
+
+    Raises ``ValueError`` for other dtypes, and for float64 while 64-bit JAX is off.
+    """
+    if dtype is None:
+        return jnp.dtype(jnp.float64 if _x64_enabled() else jnp.float32)
     dtype = jnp.dtype(dtype)
+    if dtype not in (jnp.float32, jnp.float64):
+        raise ValueError(f"dtype: {dtype} is not supported; use float32 or float64")
     if dtype == jnp.float64 and not _x64_enabled():
         raise ValueError("dtype=float64 needs 64-bit JAX: call jax.config.update('jax_enable_x64', True) "
                          "before creating arrays")
-    if dtype not in (jnp.float32, jnp.float64):
-        raise ValueError(f"dtype: {dtype} is not supported; use float32 or float64")
     return dtype
 
 
@@ -139,7 +145,7 @@ def check_compatible(params: HHMMParams, batch: PlanBatch) -> None:
 
 def init_filter_state(params: HHMMParams, model_group: jax.Array, dtype=jnp.float32) -> FilterState:
     """A fresh online filter for robots with models ``model_group [B, M]``."""
-    dtype = _resolve_dtype(dtype)
+    dtype = resolve_dtype(dtype)
     mp = gather_model_params(params, model_group, dtype)
     B, M = model_group.shape
     return FilterState(start_state(mp), jnp.zeros((B, M), bool), jnp.zeros((B, M), dtype))
@@ -225,7 +231,7 @@ def _filter(params, batch, dtype):
 
 def filter_exact(params: HHMMParams, batch: PlanBatch, dtype=jnp.float32) -> FilterResult:
     """Filtered P(faulty) of both levels for every model and step (see :class:`FilterResult`)."""
-    dtype = _resolve_dtype(dtype)
+    dtype = resolve_dtype(dtype)
     check_compatible(params, batch)
     return _filter(params, batch, dtype)
 
@@ -270,7 +276,7 @@ def _smooth(params, batch, dtype):
 
 def smooth_exact(params: HHMMParams, batch: PlanBatch, dtype=jnp.float32) -> SmoothResult:
     """Smoothed marginals of both levels (forward-backward; see :class:`SmoothResult`)."""
-    dtype = _resolve_dtype(dtype)
+    dtype = resolve_dtype(dtype)
     check_compatible(params, batch)
     return _smooth(params, batch, dtype)
 
@@ -317,11 +323,11 @@ def _viterbi(params, batch, dtype):
 
 def viterbi_exact(params: HHMMParams, batch: PlanBatch, dtype=jnp.float32) -> ViterbiResult:
     """Jointly most probable ``(u, z)`` labels of both levels (see :class:`ViterbiResult`)."""
-    dtype = _resolve_dtype(dtype)
+    dtype = resolve_dtype(dtype)
     check_compatible(params, batch)
     return _viterbi(params, batch, dtype)
 
 
 __all__ = ["FilterResult", "SmoothResult", "ViterbiResult", "FilterState", "filter_exact", "smooth_exact",
            "viterbi_exact", "init_filter_state", "filter_update", "forward_scan", "backward_scan",
-           "check_compatible"]
+           "check_compatible", "resolve_dtype"]

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hhmm_jax.batch import PlanBatch
+from hhmm_jax.inference import resolve_dtype
 from hhmm_jax.params import HHMMParams
 from hhmm_jax.spec import STATUS_CODES
 
@@ -291,15 +292,6 @@ def _check_strength_leak(params: HHMMParams):
     return c, leak
 
 
-def _float_dtype(dtype):
-    if dtype is None:
-        return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
-    dtype = jnp.dtype(dtype)
-    if dtype not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
-        raise ValueError(f"dtype: expected float32 or float64, got {dtype}")
-    return dtype
-
-
 def _check_r_max(r_max, counts, where):
     need = int(counts.max()) if counts.size else 0
     if r_max is None:
@@ -320,7 +312,7 @@ def _noisy_or_settings(a: dict, params: HHMMParams, r_max, dtype):
     if np.any(a["model_mask"] & ((a["model_group"] < 0) | (a["model_group"] >= G))):
         raise ValueError(f"batch.model_group: indices outside 0..{G - 1} of params.cause_strength")
     r_max = _check_r_max(r_max, a["related"].sum(2), "batch.related")
-    return c, leak, G, r_max, _float_dtype(dtype)
+    return c, leak, G, r_max, resolve_dtype(dtype)
 
 
 def noisy_or_posterior(prior, candidate, status, strength, leak, r_max: int | None = None,
@@ -355,7 +347,7 @@ def noisy_or_posterior(prior, candidate, status, strength, leak, r_max: int | No
     if not (0 <= leak <= 1):
         raise ValueError(f"leak: {leak} is outside [0, 1]")
     r_max = _check_r_max(r_max, candidate.sum(1), "candidate")
-    dtype = _float_dtype(dtype)
+    dtype = resolve_dtype(dtype)
     return _subset_posterior_jit(jnp.asarray(prior, dtype), jnp.asarray(candidate),
                                  jnp.asarray(status.astype(np.int32)),
                                  jnp.asarray(strength, dtype), jnp.asarray(leak, dtype), r_max)

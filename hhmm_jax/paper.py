@@ -60,6 +60,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from hhmm_jax.batch import PlanBatch
+from hhmm_jax.chain import emission_likelihood
+from hhmm_jax.inference import resolve_dtype
 from hhmm_jax.params import HHMMParams
 
 
@@ -165,23 +167,6 @@ def model_tables(params: HHMMParams, model_group, dtype=jnp.float32) -> ModelTab
     g = jnp.clip(jnp.asarray(model_group), 0, None)
     p = HHMMParams(*(jnp.asarray(x, dtype) for x in params))
     return ModelTables(p.pi_up[g], p.A_up[g], p.pi_low[g], p.A_low[g], p.emission[g])
-
-
-def emission_likelihood(emission, symbols):
-    """``prod_c emission[..., c, z, y_c]`` with missing symbols contributing 1.
-
-    Args:
-      emission: ``[B, M, C, 2, V]``.
-      symbols: ``[B, M, C]`` int, ``-1`` missing.
-    Returns:
-      ``[B, M, 2]`` likelihood of the symbols under ``z = ok, faulty``.
-    """
-    y = jnp.asarray(symbols).astype(jnp.int32)
-    idx = jnp.clip(y, 0, None)[..., None, None]                      # [B, M, C, 1, 1]
-    idx = jnp.broadcast_to(idx, emission.shape[:-1] + (1,))           # [B, M, C, 2, 1]
-    per_channel = jnp.take_along_axis(emission, idx, axis=-1)[..., 0]  # [B, M, C, 2]
-    per_channel = jnp.where((y >= 0)[..., None], per_channel, jnp.ones_like(per_channel))
-    return jnp.prod(per_channel, axis=-2)
 
 
 def _normalise_or(x, fallback):
@@ -366,12 +351,7 @@ def paper_posterior(batch: PlanBatch, params: HHMMParams, dtype=jnp.float32) -> 
     Returns:
       :class:`PaperPosterior` with the documented shapes.
     """
-    dtype = jnp.dtype(dtype)
-    if dtype not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
-        raise ValueError(f"dtype: expected float32 or float64, got {dtype}")
-    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
-        raise ValueError("dtype: float64 requested but jax_enable_x64 is off; "
-                         "call jax.config.update('jax_enable_x64', True) first")
+    dtype = resolve_dtype(dtype)
     if not isinstance(batch, PlanBatch):
         raise TypeError(f"batch: expected a PlanBatch, got {type(batch).__name__}")
     B, T, K, M, C = batch.shape

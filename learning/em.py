@@ -49,6 +49,7 @@ import jax
 import jax.numpy as jnp
 
 from hhmm_jax.batch import PlanBatch
+from hhmm_jax.inference import resolve_dtype
 from hhmm_jax.params import HHMMParams
 from hhmm_jax.spec import Spec
 from hhmm_jax.traces import Labels
@@ -107,21 +108,10 @@ def _expected_counts_jit(params, batch, clamp, n_groups, dtype):
     return _e_step(params, batch, clamp, n_groups, dtype)
 
 
-def _resolve_dtype(dtype):
-    if dtype is None:
-        return jnp.dtype(jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
-    dtype = jnp.dtype(dtype)
-    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
-        raise ValueError("dtype: float64 needs jax.config.update('jax_enable_x64', True)")
-    if dtype not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
-        raise ValueError(f"dtype: {dtype} is not float32 or float64")
-    return dtype
-
-
 def expected_counts(params: HHMMParams, batch: PlanBatch, spec: Spec, labels: Labels | None = None,
                     dtype=None, validate: bool = True) -> tuple[Counts, jax.Array]:
     """One E-step: expected :class:`Counts` ``[G, ...]`` and the log-likelihood ``[]`` (jitted)."""
-    dtype = _resolve_dtype(dtype)
+    dtype = resolve_dtype(dtype)
     if validate:
         check_params_for(params, spec)
         check_batch(batch, spec, "batch")
@@ -182,7 +172,7 @@ def fit_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels | N
       :class:`EMResult`.
     """
     tol, max_iter = check_loop_settings(tol, max_iter)
-    dtype = _resolve_dtype(dtype)
+    dtype = resolve_dtype(dtype)
     structure = checked_fit_inputs(init, batch, spec, labels, structure)
     a = None if prior is None else pseudo_counts(structure, prior)
     check_group_coverage(spec, models_per_group(batch.model_group, batch.model_mask, len(spec.groups)), a,

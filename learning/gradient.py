@@ -42,11 +42,10 @@ import optax
 
 from hhmm_jax.batch import PlanBatch, take_plans
 from hhmm_jax.chain import gather_model_params
-from hhmm_jax.inference import forward_scan
+from hhmm_jax.inference import forward_scan, resolve_dtype
 from hhmm_jax.params import HHMMParams
 from hhmm_jax.spec import STATUS_CODES, Spec
 from hhmm_jax.traces import Labels
-from learning.em import _resolve_dtype
 from learning.inputs import checked_fit_inputs
 from learning.stats import CPT_FIELDS, Counts
 
@@ -126,7 +125,7 @@ def isolation_cases(params: HHMMParams, batch: PlanBatch, labels: Labels, dtype=
 
 def isolation_accuracy(params: HHMMParams, batch: PlanBatch, labels: Labels, dtype=None) -> tuple[float, int]:
     """``(accuracy, n_cases)``: fraction of isolation cases whose top-ranked model is a true cause."""
-    dtype = _resolve_dtype(dtype)
+    dtype = resolve_dtype(dtype)
     _, is_case, correct = _isolation_jit(params, batch, labels, dtype)
     n = int(np.asarray(is_case).sum())
     return (float(np.asarray(correct).sum()) / n if n else float("nan")), n
@@ -193,7 +192,7 @@ def fit_gradient(init: HHMMParams, batch: PlanBatch, spec: Spec, key, *, objecti
         raise ValueError(f"val_fraction: {val_fraction} must lie in (0, 1)")
     if int(max_epochs) < 1 or int(patience) < 1:
         raise ValueError("max_epochs / patience: must be >= 1")
-    dtype = _resolve_dtype(dtype)
+    dtype = resolve_dtype(dtype)
     structure = checked_fit_inputs(init, batch, spec, labels, structure)
     structure = Counts(*(jnp.asarray(s) for s in structure))
     real = np.flatnonzero(np.asarray(batch.step_mask).any(-1))
