@@ -210,8 +210,10 @@ def _cmd_isolate(a) -> int:
 
 
 def _model_names(spec, batch):
-    """Display names and object labels of each plan's models, from the batch alone."""
+    """Display names and object labels of each plan's models, from the batch alone (as :func:`instantiate_models`)."""
     import numpy as np
+
+    from hhmm_jax.spec import default_object_name
     mt, mo, mm = (np.asarray(x) for x in (batch.model_type, batch.model_object, batch.model_mask))
     names, objects = [], []
     for b in range(mt.shape[0]):
@@ -222,7 +224,7 @@ def _model_names(spec, batch):
                 o.append("")
                 continue
             ft = spec.failure_types[mt[b, m]].name
-            obj = "" if mo[b, m] < 0 else "ABCDEFGHIJKLMNOPQRSTUVWXYZ"[mo[b, m] % 26]
+            obj = "" if mo[b, m] < 0 else default_object_name(int(mo[b, m]))
             n.append(f"{ft}({obj})" if obj else ft)
             o.append(obj)
         names.append(n)

@@ -77,7 +77,6 @@ def reproduce_paper(out_dir: str | Path, spec: Spec, learned: HHMMParams, seed: 
     paper = paper_posterior(traces.batch, hand)
     exact = filter_exact(learned, traces.batch)
     counts = count_states(traces.batch, spec)
-    object_names = ["A", "B"]
     rows, figures = [], {}
     for b, name in enumerate(SCENARIOS):
         n_models = int(np.asarray(traces.batch.model_mask[b]).sum())
@@ -85,7 +84,7 @@ def reproduce_paper(out_dir: str | Path, spec: Spec, learned: HHMMParams, seed: 
         models = instantiate_models(spec, [c for _, c in plan.objects], [n for n, _ in plan.objects])
         names = [m.name for m in models][:n_models]
         T = int(np.asarray(traces.batch.step_mask[b]).sum())
-        labels, starts, status = _action_labels(spec, traces, b, object_names)
+        labels, starts, status = _action_labels(spec, traces, b, [n for n, _ in plan.objects])
         for mode, probs in (("paper", np.asarray(paper.upper_faulty)), ("exact", np.asarray(exact.p_up))):
             path = out_dir / f"scenario_{name}_{mode}.png"
             plots.plot_posterior_timeline(probs[b, :T, :n_models], names, starts, labels, status, path,

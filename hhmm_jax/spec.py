@@ -293,7 +293,7 @@ def instantiate_models(spec: Spec, object_classes: Sequence[str],
       object_names: display names (default ``A, B, C, ...``).
     """
     if object_names is None:
-        object_names = [_default_object_name(i) for i in range(len(object_classes))]
+        object_names = [default_object_name(i) for i in range(len(object_classes))]
     if len(object_names) != len(object_classes):
         raise ValueError(f"objects: {len(object_names)} names for {len(object_classes)} classes")
     for i, c in enumerate(object_classes):
@@ -312,6 +312,7 @@ def instantiate_models(spec: Spec, object_classes: Sequence[str],
     return tuple(out)
 
 
-def _default_object_name(i: int) -> str:
+def default_object_name(i: int) -> str:
+    """``A, B, ..., Z``, then ``O26, O27, ...``: the display name of object ``i`` of a plan."""
     letters = "ABCDEFGHIJKLMNOPQRSTUVWXYZ"
     return letters[i] if i < 26 else f"O{i}"
