@@ -213,6 +213,10 @@ VARIANTS = {
     "pallas_bb32_w8": ("fast", dict(method="pallas", block_plans=32, num_warps=8)),
     "pallas_bf16": ("fast", dict(method="pallas", out_dtype=jnp.bfloat16)),
     "pallas_end": ("fast", dict(method="pallas", outputs=("p_up_action_end",))),
+    "pallas_end_bb32": ("fast", dict(method="pallas", block_plans=32, outputs=("p_up_action_end",))),
+    "pallas_end_bb64": ("fast", dict(method="pallas", block_plans=64, outputs=("p_up_action_end",))),
+    "pallas_end_w2": ("fast", dict(method="pallas", num_warps=2, outputs=("p_up_action_end",))),
+    "pallas_end_bb32_w8": ("fast", dict(method="pallas", block_plans=32, num_warps=8, outputs=("p_up_action_end",))),
     "scan_end": ("fast", dict(method="scan", outputs=("p_up_action_end",))),
 }
 

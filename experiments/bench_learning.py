@@ -52,21 +52,46 @@ def _best(fn, repeats):
     return min(times)
 
 
-def bench_batch_sizes(sizes, iters, dtype, repeats, T=64, K=8, M=8):
+def bench_batch_sizes(sizes, iters, dtype, repeats, T=64, K=8, M=8, engines=("auto",), unique=1 << 16):
+    """Seconds per EM iteration on the reference workload, per engine.
+
+    The batch is validated, transferred and compiled for once per (size,
+    engine) (:func:`learning.em.prepare_em`); the timed call is the compiled
+    loop alone (:func:`learning.em.run_prepared`): ``iters`` E- and M-steps plus
+    the final log-likelihood pass. Above ``unique`` plans the sampled plans
+    are repeated (sampling a million plans on the host is the slow part; the
+    E-step does not see the repetition).
+    """
+    from learning.em import choose_engine, prepare_em, run_prepared
     spec = reference_spec()
     init = default_params(spec)
     rows = []
     for B in sizes:
-        batch = reference_workload(jax.random.key(0), B, T=T, K=K, M=M)
+        batch = reference_workload(jax.random.key(0), min(B, unique), T=T, K=K, M=M)
         batch = type(batch)(*(np.asarray(x) for x in batch))
-
-        def run():
-            r = fit_em(init, batch, spec, tol=0.0, max_iter=iters, reorder=False, dtype=dtype)
-            jax.block_until_ready(r.params)
-
-        s = _best(run, repeats)
-        rows.append({"B": B, "T": T, "M": M, "seconds_per_iter": s / iters})
-        print(f"  B={B:6d} T={T} M={M}: {s / iters * 1e3:8.2f} ms/iter")
+        if B > unique:
+            idx = np.arange(B) % unique
+            batch = type(batch)(*(x[idx] for x in batch))
+        for engine in engines:
+            try:
+                chosen, why = choose_engine(batch, None, jnp.dtype(dtype), engine)
+                prep = prepare_em(init, batch, spec, tol=0.0, max_iter=iters, dtype=dtype, engine=engine,
+                                  validate=B <= unique)
+                t0 = time.perf_counter()
+                jax.block_until_ready(run_prepared(prep).params)
+                first = time.perf_counter() - t0
+                s = _best(lambda: jax.block_until_ready(run_prepared(prep).params), repeats)
+            except Exception as e:  # noqa: BLE001 -- e.g. out of memory: record it and go on
+                rows.append({"B": B, "T": T, "K": K, "M": M, "engine": engine, "error": f"{type(e).__name__}: "
+                             f"{str(e)[:300]}"})
+                print(f"  B={B:8d} engine={engine}: failed ({type(e).__name__}: {str(e)[:200]})")
+                continue
+            finally:
+                prep = None
+            rows.append({"B": B, "T": T, "K": K, "M": M, "engine": chosen, "engine_reason": why,
+                         "iters": iters, "first_call_s": first, "seconds": s, "seconds_per_iter": s / iters})
+            print(f"  B={B:8d} T={T} K={K} M={M} engine={chosen:7s}: {s / iters * 1e3:9.2f} ms/iter "
+                  f"({iters} iterations + final log-likelihood in {s:.3f} s; first call {first:.1f} s)")
     return rows
 
 
@@ -157,13 +182,15 @@ def main(argv=None):
     ap.add_argument("--ref-T", type=int, default=64, help="steps of the batch-size sweep's plans (default 64)")
     ap.add_argument("--ref-K", type=int, default=8, help="actions of the batch-size sweep's plans (default 8)")
     ap.add_argument("--sweep-iters", type=int, default=5, help="EM iterations timed per size in the sweep")
+    ap.add_argument("--engines", default="auto", help="comma-separated E-step engines for the sweep: auto, xla, pallas")
     ap.add_argument("--no-flat", action="store_true", help="skip the flat hmmlearn/dynamax comparison")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     print(f"devices: {jax.devices()}, dtype {args.dtype}")
     print("EM seconds per iteration vs batch size (reference workload):")
     rows = bench_batch_sizes([int(float(s)) for s in args.sizes.split(",") if s], args.sweep_iters, args.dtype,
-                             args.repeats, T=args.ref_T, K=args.ref_K)
+                             args.repeats, T=args.ref_T, K=args.ref_K,
+                             engines=[e for e in args.engines.split(",") if e])
     flat = {}
     if args.no_flat:
         args_out(args, rows, flat)

@@ -7,6 +7,14 @@ C MuJoCo: ``mujoco.rollout`` stepping the same model with the same per-robot
 control sequences (recorded from... a fixed open-loop drive/grasp control
 pattern, same length) on ``--threads`` host threads.
 
+``--variants`` times the same rollout on modified models (speed levers,
+not adopted physics: see BENCHMARKS.md): ``iter2`` (2 solver iterations, 4
+line-search iterations), ``cg`` (the CG solver), ``capsule_fingers``
+(finger boxes as capsules: capsule-sphere/capsule-capsule collisions instead
+of the convex routines), ``cylinder_foot`` (the pin's box foot as a cylinder),
+``lean`` (all of ``iter2``, ``capsule_fingers`` and ``cylinder_foot``). C
+MuJoCo runs for the ``base`` variant only.
+
 Example (CPU, small)::
 
     .venv/bin/python experiments/bench_sim.py --sizes 4 16 --steps 40 --json out.json
@@ -28,6 +36,8 @@ def main(argv=None):
     ap.add_argument("--device", default=None, help="JAX platform: cpu, gpu (default: JAX's default)")
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--json", default=None, help="write results here")
+    ap.add_argument("--variants", nargs="+", default=["base"], help="model variants to time (module docstring)")
+    ap.add_argument("--c-max-robots", type=int, default=1 << 30, help="run C MuJoCo only up to this fleet size")
     ap.add_argument("--fleet", type=int, default=0,
                     help="also time a whole plan of a fleet of this many robots (SimConfig defaults, one chunk) "
                          "simulated and turned into traces, cold (with compile) and warm")
@@ -42,8 +52,60 @@ def main(argv=None):
     from mjx_env import env, faults as F, plans as P, world
 
     cfg = env.SimConfig(n_steps=a.steps, substeps=a.substeps)
-    m = world.load_model()
+    load_base = world.load_model
+    m = load_base()
     ix = world.index(m)
+    rows = []
+    for variant in a.variants:
+        _use_variant(world, env, load_base, variant)
+        rows += _bench_sizes(a, cfg, m, ix, variant, jax, mujoco, mj_rollout, np, env, F, P)
+    _use_variant(world, env, load_base, "base")
+    print(f"{'variant':>16} {'robots':>7} {'MJX steps/s':>12} {'MJX run s':>10} {'compile s':>10} "
+          f"{'C steps/s':>12} {'C threads':>9}")
+    for r_ in rows:
+        c = f"{r_['c_steps_per_s']:>12.0f} {r_['c_threads']:>9}" if r_.get("c_steps_per_s") else f"{'-':>12} {'-':>9}"
+        print(f"{r_['variant']:>16} {r_['robots']:>7} {r_['mjx_steps_per_s']:>12.0f} {r_['mjx_run_s']:>10.2f} "
+              f"{r_['mjx_compile_s']:>10.1f} {c}")
+    print("device:", rows[0]["device"])
+    fleet(a, rows, env, jax)
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump(rows, fh, indent=2)
+
+
+def _modify(m, variant):
+    """Apply a speed-lever ``variant`` (module docstring) to a C model in place."""
+    import mujoco
+    parts = {"lean": ("iter2", "capsule_fingers", "cylinder_foot")}.get(variant, (variant,))
+    for part in parts:
+        if part == "base":
+            pass
+        elif part == "iter2":
+            m.opt.iterations, m.opt.ls_iterations = 2, 4
+        elif part == "cg":
+            m.opt.solver = mujoco.mjtSolver.mjSOL_CG
+        elif part == "capsule_fingers":
+            for name in ("finger_l", "finger_r"):
+                g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
+                m.geom_type[g] = mujoco.mjtGeom.mjGEOM_CAPSULE
+                m.geom_size[g] = [0.015, 0.055, 0.0]
+        elif part == "cylinder_foot":
+            g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "pin_foot")
+            m.geom_type[g] = mujoco.mjtGeom.mjGEOM_CYLINDER
+            m.geom_size[g] = [0.04, 0.01, 0.0]
+        else:
+            raise SystemExit(f"--variants: unknown variant {part!r}")
+    return m
+
+
+def _use_variant(world, env, load_base, variant):
+    """Make the simulator use the ``variant`` model: patch the loader, drop the cached model and compilations."""
+    world.load_model = lambda timestep=None: _modify(load_base(timestep), variant)
+    env._model.cache_clear()
+    env._rollout.clear_cache()
+
+
+def _bench_sizes(a, cfg, m, ix, variant, jax, mujoco, mj_rollout, np, env, F, P):
     rows = []
     for n in a.sizes:
         rng = np.random.default_rng(0)
@@ -69,19 +131,21 @@ def main(argv=None):
         state0 = np.zeros((n, mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS)))
         mujoco.mj_getState(m, d, state0[0], mujoco.mjtState.mjSTATE_FULLPHYSICS)
         state0[:] = state0[0]
-        datas = [mujoco.MjData(m) for _ in range(a.threads)]
-        with mj_rollout.Rollout(nthread=a.threads) as r:
-            t0 = time.perf_counter()
-            r.rollout([m] * n, datas, state0, ctrl)
-            c_time = time.perf_counter() - t0
-        rows.append(dict(robots=n, physics_steps=nsteps, mjx_compile_s=first - run, mjx_run_s=run,
-                         mjx_steps_per_s=nsteps / run, c_run_s=c_time, c_steps_per_s=nsteps / c_time,
-                         c_threads=a.threads, device=str(jax.devices()[0])))
-    print(f"{'robots':>7} {'MJX steps/s':>12} {'MJX run s':>10} {'compile s':>10} {'C steps/s':>12} {'C threads':>9}")
-    for r_ in rows:
-        print(f"{r_['robots']:>7} {r_['mjx_steps_per_s']:>12.0f} {r_['mjx_run_s']:>10.2f} {r_['mjx_compile_s']:>10.1f} "
-              f"{r_['c_steps_per_s']:>12.0f} {r_['c_threads']:>9}")
-    print("device:", rows[0]["device"])
+        row = dict(variant=variant, robots=n, physics_steps=nsteps, mjx_compile_s=first - run, mjx_run_s=run,
+                   mjx_steps_per_s=nsteps / run, device=str(jax.devices()[0]))
+        print(f"  {variant} {n} robots: MJX {nsteps / run:.3g} steps/s (compile {first - run:.1f} s)", flush=True)
+        if variant == "base" and n <= a.c_max_robots:
+            datas = [mujoco.MjData(m) for _ in range(a.threads)]
+            with mj_rollout.Rollout(nthread=a.threads) as r:
+                t0 = time.perf_counter()
+                r.rollout([m] * n, datas, state0, ctrl)
+                c_time = time.perf_counter() - t0
+            row.update(c_run_s=c_time, c_steps_per_s=nsteps / c_time, c_threads=a.threads)
+        rows.append(row)
+    return rows
+
+
+def fleet(a, rows, env, jax):
     if a.fleet:
         from mjx_env.fleet import simulate_fleet
         fleet_rows = []
@@ -95,9 +159,6 @@ def main(argv=None):
                                    physics_steps=a.fleet * T * env.SimConfig().substeps))
             print(f"fleet of {a.fleet} robots, {T} observation steps, whole plan -> traces ({attempt}): {secs:.1f} s")
         rows.append({"fleet": fleet_rows})
-    if a.json:
-        with open(a.json, "w") as fh:
-            json.dump(rows, fh, indent=2)
 
 
 if __name__ == "__main__":

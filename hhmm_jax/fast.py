@@ -92,12 +92,13 @@ def _related_bits(related) -> jax.Array:
 
 # ---- one step on lanes (shared by both engines) ------------------------------------------------------
 
-def _step_math(a, ll, started, sa_t, sa_prev, rel, act_given, bnd_given, ys, prm, E, C, V):
-    """One filter step on lane arrays of any common shape.
+def _predict_lanes(a, started, sa_t, sa_prev, rel, act_given, bnd_given, prm):
+    """The predicted state of one step on lane arrays of any common shape.
 
-    ``a``: 4 arrays (``a00, a01, a10, a11``); ``sa_t``/``sa_prev`` broadcast to the
-    lane shape; ``ys``: ``C`` int arrays of symbols. Returns the new carry and
-    the validity of the step.
+    ``a``: 4 arrays (``a00, a01, a10, a11``) of the previous belief; ``sa_t``/``sa_prev``
+    broadcast to the lane shape; ``started``: the lane has had a boundary before
+    this step. Returns ``(pred, act, bnd, start, step_ok)``: ``pred`` 4 arrays,
+    ``act``/``bnd``/``start`` the step's masks, ``step_ok`` the step is on the plan.
     """
     pi_up, A_up, pi_low, A_low = prm
     a00, a01, a10, a11 = a
@@ -118,14 +119,16 @@ def _step_math(a, ll, started, sa_t, sa_prev, rel, act_given, bnd_given, ys, prm
     pu0, pu1 = a00 + a01, a10 + a11
     q0 = pu0 * A_up[0][0] + pu1 * A_up[1][0]
     q1 = pu0 * A_up[0][1] + pu1 * A_up[1][1]
-    new = []
-    for (u, z), low, q, s in (((0, 0), l00, q0, None), ((0, 1), l01, q0, None),
-                              ((1, 0), l10, q1, None), ((1, 1), l11, q1, None)):
+    pred = []
+    for (u, z), low, q in (((0, 0), l00, q0), ((0, 1), l01, q0), ((1, 0), l10, q1), ((1, 1), l11, q1)):
         up = q * pi_low[u][z]
         st = pi_up[u] * pi_low[u][z]
-        old = a[2 * u + z]
-        new.append(jnp.where(start, st, jnp.where(bnd, up, jnp.where(act, low, old))))
-    p00, p01, p10, p11 = new
+        pred.append(jnp.where(start, st, jnp.where(bnd, up, jnp.where(act, low, a[2 * u + z]))))
+    return tuple(pred), act, bnd, start, step_ok
+
+
+def _emission_lanes(ys, E, C, V):
+    """``(lik0, lik1)``: P(y_t | z) on lanes, from ``C`` int symbol arrays (``-1``: unobserved, factor 1)."""
     lik0 = lik1 = None
     for c in range(C):
         y = ys[c]
@@ -139,6 +142,19 @@ def _step_math(a, ll, started, sa_t, sa_prev, rel, act_given, bnd_given, ys, prm
         e1 = jnp.where(miss, 1.0, e1)
         lik0 = e0 if lik0 is None else lik0 * e0
         lik1 = e1 if lik1 is None else lik1 * e1
+    return lik0, lik1
+
+
+def _step_math(a, ll, started, sa_t, sa_prev, rel, act_given, bnd_given, ys, prm, E, C, V):
+    """One filter step on lane arrays of any common shape.
+
+    ``a``: 4 arrays (``a00, a01, a10, a11``); ``sa_t``/``sa_prev`` broadcast to the
+    lane shape; ``ys``: ``C`` int arrays of symbols. Returns the new carry and
+    the validity of the step.
+    """
+    (p00, p01, p10, p11), act, bnd, _, step_ok = _predict_lanes(a, started, sa_t, sa_prev, rel, act_given,
+                                                                 bnd_given, prm)
+    lik0, lik1 = _emission_lanes(ys, E, C, V)
     j00, j01, j10, j11 = p00 * lik0, p01 * lik1, p10 * lik0, p11 * lik1
     cn = (j00 + j01) + (j10 + j11)
     ok = act & (cn > 0) & (cn < jnp.inf)
@@ -220,32 +236,44 @@ def _scan_impl(params, batch: PlanBatch, outputs, out_dtype, unroll, masks):
 
 # ---- engine 2: a Pallas (Triton) kernel -----------------------------------------------------------------
 
+def kernel_lanes(prm_ref, rel_ref, P, C, V):
+    """A lane kernel's per-block set-up from its parameter and related-bits blocks.
+
+    Returns ``(mm, prm, E, rel, a0)``: the model mask ``[BB, M]``, the named
+    parameter rows (:func:`_unpack`), the emission rows, the related bits and
+    the start state ``pi_up x pi_low`` (4 arrays), all ``[BB, M]``.
+    """
+    lane = [prm_ref[j] for j in range(P)]                       # each [BB, M]
+    prm = _unpack(lane)
+    pi_up, _, pi_low, _ = prm
+    a0 = tuple(pi_up[u] * pi_low[u][z] for u in range(2) for z in range(2))
+    return lane[P - 1] > 0.5, prm, _emission_rows(lane, C, V), rel_ref[...], a0
+
+
 def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K, C, V, P, flags, out_dtype):
     want_up, want_low, want_end, want_ll = flags
-    lane = [prm_ref[j] for j in range(P)]                       # each [BB, M]
-    mm = lane[P - 1] > 0.5
-    prm = _unpack(lane)
-    E = _emission_rows(lane, C, V)
-    pi_up, _, pi_low, _ = prm
-    rel = rel_ref[...]
+    mm, prm, E, rel, a0 = kernel_lanes(prm_ref, rel_ref, P, C, V)
     BB, M = rel.shape
-    a0 = tuple(pi_up[u] * pi_low[u][z] for u in range(2) for z in range(2))
     zeros = jnp.zeros((BB, M), jnp.float32)
-    kio = jax.lax.broadcasted_iota(jnp.int32, (BB, K, M), 1)
-    end0 = jnp.zeros((BB, K, M), jnp.float32) if want_end else jnp.zeros((1,), jnp.float32)
     outs = list(out_refs)
     up_ref = outs.pop(0) if want_up else None
     low_ref = outs.pop(0) if want_low else None
     end_ref = outs.pop(0) if want_end else None
     ll_ref = outs.pop(0) if want_ll else None
 
+    if want_end:
+        from jax.experimental.pallas import triton as plgpu
+        plan_i = jax.lax.broadcasted_iota(jnp.int32, (BB, M), 0)
+        model_i = jax.lax.broadcasted_iota(jnp.int32, (BB, M), 1)
+        # slots of actions the plan does not have are never scattered to: zero them (disjoint addresses,
+        # so no ordering is needed against the scatters below)
+        keep = (amask_ref[...] > 0)[:, :, None]                    # [BB, K, 1]
+        plgpu.store(end_ref, jnp.zeros((BB, K, M), out_dtype), mask=jnp.broadcast_to(~keep, (BB, K, M)))
+
     def body(t, carry):
-        a, ll, started, sa_prev, end = carry
+        a, ll, started, sa_prev = carry
         sa_t = sa_ref[:, t][:, None]                           # [BB, 1] (scalar ref indexing: no value slicing)
-        if C == 1:
-            ys = [sym_ref[:, t, :].astype(jnp.int32)]
-        else:
-            ys = [sym_ref[:, t, :, c].astype(jnp.int32) for c in range(C)]
+        ys = symbols_at(sym_ref, t, C)
         a, ll, started, step_ok = _step_math(a, ll, started, sa_t, sa_prev, rel, None, None, ys, prm, E, C, V)
         valid = step_ok & mm
         p_up = jnp.where(valid, a[2] + a[3], 0.0)
@@ -254,16 +282,16 @@ def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K
         if want_low:
             low_ref[:, t, :] = jnp.where(valid, a[1] + a[3], 0.0).astype(out_dtype)
         if want_end:
-            hit = kio == jnp.broadcast_to(sa_t[:, :, None], (BB, K, M))
-            end = jnp.where(hit, jnp.broadcast_to(p_up[:, None, :], (BB, K, M)), end)
-        return a, ll, started, jnp.broadcast_to(sa_t, (BB, M)), end
+            # the last step of an action: scatter p_up to its slot [b, sa_t[b], m] (one masked store)
+            sa_next = sa_ref[:, jnp.minimum(t + 1, T - 1)][:, None]
+            last = (sa_t >= 0) & ((sa_next != sa_t) | (t == T - 1))
+            slot = jnp.broadcast_to(jnp.maximum(sa_t, 0), (BB, M))
+            plgpu.store(end_ref.at[plan_i, slot, model_i], p_up.astype(out_dtype),
+                        mask=jnp.broadcast_to(last, (BB, M)))
+        return a, ll, started, jnp.broadcast_to(sa_t, (BB, M))
 
-    init = (a0, zeros, jnp.zeros((BB, M), jnp.bool_), jnp.full((BB, M), -1, jnp.int32), end0)
-    a, ll, started, _, end = jax.lax.fori_loop(0, T, body, init)
-    if want_end:
-        am = amask_ref[...] > 0                                      # [BB, K]
-        keep = am[:, :, None] & mm[:, None, :]
-        end_ref[...] = jnp.where(keep, end, 0.0).astype(out_dtype)
+    init = (a0, zeros, jnp.zeros((BB, M), jnp.bool_), jnp.full((BB, M), -1, jnp.int32))
+    a, ll, started, _ = jax.lax.fori_loop(0, T, body, init)
     if want_ll:
         ll_ref[...] = jnp.where(mm, ll, 0.0)
 
@@ -284,20 +312,43 @@ def pallas_applicable(batch: PlanBatch, params: HHMMParams | None = None) -> tup
     return True, ""
 
 
-def _pallas_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, num_warps, interpret=False):
-    from jax.experimental import pallas as pl
+def kernel_inputs(params: HHMMParams, batch: PlanBatch):
+    """The arrays a lane kernel reads: ``(sym, sa, rel, lane, V)``.
+
+    ``sym [B, T, M]`` (one channel) or ``[B, T, M, C]`` int8 symbols, ``sa [B, T]``
+    int32 step actions, ``rel [B, M]`` int32 related-action bits, ``lane [P, B, M]``
+    float32 per-lane parameter rows (:func:`_param_table` order, then the model
+    mask as 0/1 in the last row), ``V`` the symbols per channel.
+    """
     B, T, K, M, C = batch.shape
     table, _, V = _param_table(params, jnp.float32)
     g = jnp.clip(batch.model_group, 0, None)
     mmf = batch.model_mask.astype(jnp.float32)[..., None]
     lane = jnp.moveaxis(jnp.concatenate([table[g], mmf], axis=-1), -1, 0)   # [P, B, M]
-    P = lane.shape[0]
-    rel = _related_bits(batch.related)
-    amask = batch.action_mask.astype(jnp.int32)
     sym = batch.symbols if C > 1 else batch.symbols[..., 0]                 # [B, T, M(, C)]
-    sa = batch.step_action.astype(jnp.int32)
-    bp = 1 << (max(int(block_plans), 1).bit_length() - 1)          # Triton tensors: powers of two
-    BB = int(min(bp, 1 << (max(B, 1) - 1).bit_length()))
+    return sym, batch.step_action.astype(jnp.int32), _related_bits(batch.related), lane, V
+
+
+def block_size(block_plans: int, B: int) -> int:
+    """Plans per kernel program: ``block_plans`` rounded down to a power of two (Triton), at most ``B``'s."""
+    bp = 1 << (max(int(block_plans), 1).bit_length() - 1)
+    return int(min(bp, 1 << (max(B, 1) - 1).bit_length()))
+
+
+def symbols_at(sym_ref, t, C):
+    """The ``C`` int32 symbol arrays ``[BB, M]`` of step ``t`` from a kernel's symbol block."""
+    if C == 1:
+        return [sym_ref[:, t, :].astype(jnp.int32)]
+    return [sym_ref[:, t, :, c].astype(jnp.int32) for c in range(C)]
+
+
+def _pallas_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, num_warps, interpret=False):
+    from jax.experimental import pallas as pl
+    B, T, K, M, C = batch.shape
+    sym, sa, rel, lane, V = kernel_inputs(params, batch)
+    P = lane.shape[0]
+    amask = batch.action_mask.astype(jnp.int32)
+    BB = block_size(block_plans, B)
     flags = ("p_up" in outputs, "p_low" in outputs, "p_up_action_end" in outputs, "log_likelihood" in outputs)
     grid = (pl.cdiv(B, BB),)
     sym_block = (BB, T, M) if C == 1 else (BB, T, M, C)

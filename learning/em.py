@@ -54,6 +54,7 @@ from hhmm_jax.params import HHMMParams
 from hhmm_jax.spec import Spec
 from hhmm_jax.traces import Labels
 from learning.estep import e_step, log_likelihood
+from learning.estep_pallas import e_step_pallas
 from learning.inputs import check_batch, check_labels, check_loop_settings, checked_fit_inputs
 from learning.order import canonical_order
 from learning.stats import (Counts, check_group_coverage, check_params_for, models_per_group, normalise,
@@ -97,32 +98,77 @@ def clamp_from_labels(batch: PlanBatch, labels: Labels, dtype=jnp.float32) -> ja
     return (ok | passive).astype(dtype)
 
 
-def _e_step(params, batch, clamp, n_groups, dtype):
-    return e_step(params, batch, None if clamp is None else jnp.asarray(clamp, dtype), n_groups, dtype)
+ENGINES = ("auto", "xla", "pallas", "pallas_interpret")
+"""E-step engines: ``"xla"`` (:mod:`learning.estep`, every case), ``"pallas"`` (the GPU
+kernel of :mod:`learning.estep_pallas`), ``"pallas_interpret"`` (that kernel in Pallas'
+interpreter, for tests on a CPU), ``"auto"`` (Pallas where it applies, else XLA)."""
 
 
-@functools.partial(jax.jit, static_argnames=("n_groups", "dtype"))
-def _expected_counts_jit(params, batch, clamp, n_groups, dtype):
+def choose_engine(batch: PlanBatch, labels: Labels | None, dtype, engine: str = "auto") -> tuple[str, str]:
+    """The E-step engine that will run: ``("xla" | "pallas" | "pallas_interpret", reason)``."""
+    from hhmm_jax.fast import MAX_K_BITS, pallas_applicable
+    if engine not in ENGINES:
+        raise ValueError(f"engine: {engine!r}; choose from {ENGINES}")
+    if engine == "xla":
+        return "xla", "asked for"
+    why = None
+    if labels is not None:
+        why = "labels clamp the evidence (the kernel has no evidence input)"
+    elif jnp.dtype(dtype) != jnp.float32:
+        why = f"dtype {jnp.dtype(dtype)}: the kernel is float32"
+    elif batch.shape[2] > MAX_K_BITS:
+        why = f"K={batch.shape[2]} > {MAX_K_BITS} (related-action bit mask)"
+    elif engine != "pallas_interpret":
+        ok, reason = pallas_applicable(batch)
+        why = None if ok else reason
+    if why is None:
+        return engine if engine != "auto" else "pallas", "GPU" if engine == "auto" else "asked for"
+    if engine == "auto":
+        return "xla", why
+    raise ValueError(f"engine={engine!r} does not apply: {why}; use engine='auto' or 'xla'")
+
+
+def _e_step(params, batch, clamp, n_groups, dtype, engine="xla"):
+    if engine == "xla":
+        return e_step(params, batch, None if clamp is None else jnp.asarray(clamp, dtype), n_groups, dtype)
+    return e_step_pallas(params, batch, n_groups, interpret=engine == "pallas_interpret")
+
+
+def _log_likelihood(params, batch, clamp, dtype, engine):
+    if engine == "xla":
+        return log_likelihood(params, batch, None if clamp is None else jnp.asarray(clamp, dtype), dtype)
+    from hhmm_jax.fast import filter_fast
+    res = filter_fast(params, batch, outputs=("log_likelihood",), method="pallas",
+                      interpret=engine == "pallas_interpret")
+    return res.log_likelihood.sum()
+
+
+@functools.partial(jax.jit, static_argnames=("n_groups", "dtype", "engine"))
+def _expected_counts_jit(params, batch, clamp, n_groups, dtype, engine):
     TRACE_COUNT["expected_counts"] += 1
     params = HHMMParams(*(jnp.asarray(x, dtype) for x in params))
-    return _e_step(params, batch, clamp, n_groups, dtype)
+    return _e_step(params, batch, clamp, n_groups, dtype, engine)
 
 
 def expected_counts(params: HHMMParams, batch: PlanBatch, spec: Spec, labels: Labels | None = None,
-                    dtype=None, validate: bool = True) -> tuple[Counts, jax.Array]:
-    """One E-step: expected :class:`Counts` ``[G, ...]`` and the log-likelihood ``[]`` (jitted)."""
+                    dtype=None, validate: bool = True, engine: str = "auto") -> tuple[Counts, jax.Array]:
+    """One E-step: expected :class:`Counts` ``[G, ...]`` and the log-likelihood ``[]`` (jitted).
+
+    ``engine``: see :data:`ENGINES` and :func:`choose_engine`.
+    """
     dtype = resolve_dtype(dtype)
     if validate:
         check_params_for(params, spec)
         check_batch(batch, spec, "batch")
         if labels is not None:
             check_labels(batch, labels, "labels")
+    engine, _ = choose_engine(batch, labels, dtype, engine)
     clamp = None if labels is None else clamp_from_labels(batch, labels, dtype)
-    return _expected_counts_jit(params, batch, clamp, len(spec.groups), dtype)
+    return _expected_counts_jit(params, batch, clamp, len(spec.groups), dtype, engine)
 
 
-@functools.partial(jax.jit, static_argnames=("n_groups", "max_iter", "dtype"))
-def _fit_em_jit(params0, batch, clamp, structure, prior, tol, n_groups, max_iter, dtype):
+@functools.partial(jax.jit, static_argnames=("n_groups", "max_iter", "dtype", "engine"))
+def _fit_em_jit(params0, batch, clamp, structure, prior, tol, n_groups, max_iter, dtype, engine):
     TRACE_COUNT["fit_em"] += 1
     params0 = HHMMParams(*(jnp.asarray(x, dtype) for x in params0))
     tol = jnp.asarray(tol, dtype)
@@ -133,7 +179,7 @@ def _fit_em_jit(params0, batch, clamp, structure, prior, tol, n_groups, max_iter
 
     def body(state):
         p, it, hist, _ = state
-        counts, ll = _e_step(p, batch, clamp, n_groups, dtype)
+        counts, ll = _e_step(p, batch, clamp, n_groups, dtype, engine)
         new = normalise(counts, structure, p, prior)
         prev = hist[jnp.maximum(it - 1, 0)]
         rel = jnp.abs(ll - prev) / jnp.maximum(jnp.abs(prev), jnp.finfo(dtype).tiny)
@@ -143,14 +189,14 @@ def _fit_em_jit(params0, batch, clamp, structure, prior, tol, n_groups, max_iter
     hist0 = jnp.full((max_iter,), jnp.nan, dtype)
     params, n_iter, hist, done = jax.lax.while_loop(cond, body, (params0, jnp.asarray(0), hist0,
                                                                  jnp.asarray(False)))
-    final_ll = log_likelihood(params, batch, None if clamp is None else jnp.asarray(clamp, dtype), dtype)
+    final_ll = _log_likelihood(params, batch, clamp, dtype, engine)
     return EMResult(params, hist, n_iter, done, final_ll)
 
 
 def fit_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels | None = None,
            tol: float = 1e-6, max_iter: int = 100, prior: float | Counts | None = None,
            structure: Counts | None = None, on_empty: str = "keep", reorder: bool = True,
-           dtype=None) -> EMResult:
+           dtype=None, engine: str = "auto") -> EMResult:
     """Fit the CPTs by EM from ``init`` (unsupervised, or semi-supervised with ``labels``).
 
     Args:
@@ -168,23 +214,70 @@ def fit_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels | N
       on_empty: ``"keep"`` or ``"error"`` for a group with no data and no prior.
       reorder: apply :func:`learning.order.canonical_order` to the result (label switching).
       dtype: float32 or float64 (default float64 if x64 is enabled).
+      engine: the E-step (:data:`ENGINES`): ``"auto"`` runs the Pallas kernel on a
+        GPU for float32 fits without labels, else the XLA E-step.
     Returns:
       :class:`EMResult`.
     """
+    prepared = prepare_em(init, batch, spec, labels=labels, tol=tol, max_iter=max_iter, prior=prior,
+                          structure=structure, on_empty=on_empty, dtype=dtype, engine=engine)
+    res = run_prepared(prepared)
+    if reorder:
+        res = res._replace(params=canonical_order(res.params, prepared.structure))
+    return res
+
+
+class PreparedEM(NamedTuple):
+    """A validated EM problem on the device, ready for :func:`run_prepared` (see :func:`prepare_em`)."""
+
+    init: HHMMParams
+    batch: PlanBatch
+    clamp: jax.Array | None
+    structure: Counts
+    prior: Counts | None
+    tol: float
+    n_groups: int
+    max_iter: int
+    dtype: object
+    engine: str
+
+
+def prepare_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels | None = None,
+               tol: float = 1e-6, max_iter: int = 100, prior: float | Counts | None = None,
+               structure: Counts | None = None, on_empty: str = "keep", dtype=None, engine: str = "auto",
+               validate: bool = True) -> PreparedEM:
+    """The host-side half of :func:`fit_em` (same arguments): checks, masks, engine choice, device transfer.
+
+    ``validate=False`` skips the checks of the batch, labels and ``init``
+    against ``spec`` (for benchmarks on batches known to be valid); the
+    loop settings, group coverage and engine are always checked. The Pallas
+    engine does not read the ``[B, T, M]`` masks, so they are not sent to the device.
+    """
     tol, max_iter = check_loop_settings(tol, max_iter)
     dtype = resolve_dtype(dtype)
-    structure = checked_fit_inputs(init, batch, spec, labels, structure)
+    if validate:
+        structure = checked_fit_inputs(init, batch, spec, labels, structure)
+    elif structure is None:
+        from learning.stats import structure_mask
+        structure = structure_mask(init, spec)
+    engine, _ = choose_engine(batch, labels, dtype, engine)
     a = None if prior is None else pseudo_counts(structure, prior)
     check_group_coverage(spec, models_per_group(batch.model_group, batch.model_mask, len(spec.groups)), a,
                          on_empty)
     clamp = None if labels is None else clamp_from_labels(batch, labels, dtype)
     structure = Counts(*(jnp.asarray(s) for s in structure))
     a = None if a is None else Counts(*(jnp.asarray(x, dtype) for x in a))
-    batch = PlanBatch(*(jnp.asarray(x) for x in batch))
-    res = _fit_em_jit(init, batch, clamp, structure, a, tol, len(spec.groups), max_iter, dtype)
-    if reorder:
-        res = res._replace(params=canonical_order(res.params, structure))
-    return res
+    if engine != "xla":
+        batch = batch._replace(active=None, boundary=None, step_mask=None)
+    batch = PlanBatch(*(None if x is None else jnp.asarray(x) for x in batch))
+    return PreparedEM(init, batch, clamp, structure, a, tol, len(spec.groups), max_iter, dtype, engine)
 
 
-__all__ = ["EMResult", "fit_em", "expected_counts", "clamp_from_labels", "TRACE_COUNT"]
+def run_prepared(p: PreparedEM) -> EMResult:
+    """Run the compiled EM loop on a :class:`PreparedEM` (no reordering; see :func:`fit_em`)."""
+    return _fit_em_jit(p.init, p.batch, p.clamp, p.structure, p.prior, p.tol, p.n_groups, p.max_iter, p.dtype,
+                       p.engine)
+
+
+__all__ = ["EMResult", "fit_em", "prepare_em", "run_prepared", "PreparedEM", "expected_counts", "clamp_from_labels",
+           "choose_engine", "ENGINES", "TRACE_COUNT"]

@@ -60,9 +60,10 @@ def test_pallas_kernel_interpret(block_plans):
 def test_reduced_outputs_and_bf16():
     params, batch = _case(4)
     ref = filter_exact(params, batch)
-    got = filter_fast(params, batch, method="scan", outputs=("p_up_action_end",))
-    assert got.p_up is None and got.p_low is None and got.log_likelihood is None
-    _assert_close(got, ref, ("p_up_action_end",))
+    for kw in (dict(method="scan"), dict(method="pallas", interpret=True, block_plans=4)):
+        got = filter_fast(params, batch, outputs=("p_up_action_end",), **kw)
+        assert got.p_up is None and got.p_low is None and got.log_likelihood is None
+        _assert_close(got, ref, ("p_up_action_end",))
     for kw in (dict(method="scan"), dict(method="pallas", interpret=True)):
         got = filter_fast(params, batch, outputs=("p_up",), out_dtype=jnp.bfloat16, **kw)
         assert got.p_up.dtype == jnp.bfloat16

@@ -1,0 +1,116 @@
+"""The Pallas E-step kernel (learning.estep_pallas, interpret mode on the CPU) against the XLA E-step."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hhmm_jax.batch import build_batch
+from hhmm_jax.params import HHMMParams
+from hhmm_jax.spec import paper_spec
+from learning.em import choose_engine, expected_counts, fit_em
+from learning.estep import e_step
+from learning.estep_pallas import e_step_pallas
+from tests.helpers import random_params, random_plan
+
+SPEC = paper_spec()
+G = len(SPEC.groups)
+
+
+def _case(seed, n=7, zeros=False):
+    rng = np.random.default_rng(seed)
+    params = random_params(rng, SPEC, concentration=0.7, structural_zeros=zeros)
+    plans = [random_plan(rng, SPEC, max_objects=3, max_actions=8, max_len=4, missing=0.1) for _ in range(n)]
+    return params, build_batch(plans, SPEC, shape=(8, 32, 8, 8))
+
+
+def _as(params, dtype):
+    return HHMMParams(*(jnp.asarray(x, dtype) for x in params))
+
+
+def _assert_counts_close(got, ref, atol=2e-5):
+    for name, a, b in zip(ref._fields, got, ref):
+        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        assert a.shape == b.shape, name
+        assert np.all(np.isfinite(a)), name
+        np.testing.assert_allclose(a, b, rtol=2e-5, atol=atol, err_msg=name)
+
+
+@pytest.mark.parametrize("seed,zeros,kw", [(0, False, dict(block_plans=4)), (1, True, dict(block_plans=16)),
+                                           (2, False, dict(block_plans=2, chunk_plans=3))])
+def test_kernel_matches_xla_e_step(seed, zeros, kw):
+    # block 16 > B masks the last block; chunk_plans=3 pads 7 plans to 9 with empty ones
+    params, batch = _case(seed, zeros=zeros)
+    ref, ll_ref = e_step(_as(params, jnp.float64), batch, None, G, jnp.float64)
+    got, ll = e_step_pallas(_as(params, jnp.float32), batch, G, interpret=True, **kw)
+    _assert_counts_close(got, ref)
+    np.testing.assert_allclose(float(ll), float(ll_ref), rtol=1e-6)
+
+
+def test_impossible_models_give_no_counts_and_no_nan():
+    params, batch = _case(3)
+    # symbol 0 of channel 0 impossible for group 0 in both states
+    em = np.asarray(params.emission).copy()
+    em[0, 0, :, 0] = 0.0
+    em[0, 0] /= em[0, 0].sum(-1, keepdims=True)
+    params = params._replace(emission=em)
+    sym = np.asarray(batch.symbols).copy()
+    hit = (np.asarray(batch.model_group) == 0)[:, None, :] & np.asarray(batch.active)
+    assert hit.any()
+    sym[..., 0] = np.where(hit, 0, sym[..., 0])
+    batch = batch._replace(symbols=sym)
+    ref, ll_ref = e_step(_as(params, jnp.float64), batch, None, G, jnp.float64)
+    got, ll = e_step_pallas(_as(params, jnp.float32), batch, G, interpret=True, block_plans=4)
+    assert float(ll) == float(ll_ref) == -np.inf
+    _assert_counts_close(got, ref)
+
+
+def test_em_with_the_kernel_matches_xla_em():
+    params, batch = _case(4, zeros=True)
+    from hhmm_jax.sampling import sample_traces
+    batch = sample_traces(jax.random.key(4), SPEC, params, batch).batch
+    batch = type(batch)(*(np.asarray(x) for x in batch))
+    init = random_params(np.random.default_rng(40), SPEC, concentration=2.0)
+    kw = dict(tol=0.0, max_iter=3, reorder=False, dtype=jnp.float32)
+    a = fit_em(init, batch, SPEC, engine="xla", **kw)
+    b = fit_em(init, batch, SPEC, engine="pallas_interpret", **kw)
+    np.testing.assert_allclose(np.asarray(b.log_likelihood), np.asarray(a.log_likelihood), rtol=2e-6)
+    np.testing.assert_allclose(float(b.final_log_likelihood), float(a.final_log_likelihood), rtol=2e-6)
+    for name, x, y in zip(a.params._fields, b.params, a.params):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=5e-5, err_msg=name)
+    counts, ll = expected_counts(init, batch, SPEC, dtype=jnp.float32, engine="pallas_interpret")
+    ref, ll_ref = expected_counts(init, batch, SPEC, dtype=jnp.float64, engine="xla")
+    _assert_counts_close(counts, ref)
+
+
+def test_engine_choice():
+    params, batch = _case(5)
+    assert choose_engine(batch, None, jnp.float32, "auto")[0] == "xla"            # no GPU here
+    assert choose_engine(batch, None, jnp.float32, "pallas_interpret")[0] == "pallas_interpret"
+    with pytest.raises(ValueError, match="engine='pallas' does not apply"):
+        choose_engine(batch, None, jnp.float32, "pallas")
+    with pytest.raises(ValueError, match="dtype float64"):
+        choose_engine(batch, None, jnp.float64, "pallas_interpret")
+    with pytest.raises(ValueError, match="engine: 'nope'"):
+        choose_engine(batch, None, jnp.float32, "nope")
+    from hhmm_jax.traces import Labels
+    B, T, K, M, C = batch.shape
+    labels = Labels(np.full((B, T, M), -1, np.int8), np.full((B, T, M), -1, np.int8), np.full((B, K, M), -1, np.int8))
+    engine, why = choose_engine(batch, labels, jnp.float32, "auto")
+    assert engine == "xla" and "labels" in why
+
+
+def test_kernel_lowers_to_triton(monkeypatch):
+    # as tests/test_fast.py: lower for CUDA with a stand-in H100, which runs the Pallas -> Triton lowering
+    try:
+        from jax._src.gpu_info import GpuInfo
+        from jax._src.pallas.triton import pallas_call_registration as reg
+        reg.gpu_info_lib.get_gpu_info
+    except (ImportError, AttributeError) as e:
+        pytest.skip(f"Pallas Triton internals not available: {e}")
+    monkeypatch.setattr(reg.gpu_info_lib, "get_gpu_info",
+                        lambda: GpuInfo(gpu_version=None, arch_name="9.0", compute_capability=90))
+    params, batch = _case(6)
+    fn = jax.jit(lambda p, b: e_step_pallas(p, b, G, chunk_plans=4))
+    text = fn.trace(_as(params, jnp.float32), batch).lower(lowering_platforms=("cuda",)).as_text()
+    assert "triton" in text.lower()
