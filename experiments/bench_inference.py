@@ -218,7 +218,36 @@ VARIANTS = {
     "pallas_end_w2": ("fast", dict(method="pallas", num_warps=2, outputs=("p_up_action_end",))),
     "pallas_end_bb32_w8": ("fast", dict(method="pallas", block_plans=32, num_warps=8, outputs=("p_up_action_end",))),
     "scan_end": ("fast", dict(method="scan", outputs=("p_up_action_end",))),
+    # Viterbi (hhmm_jax.fast_viterbi): all ViterbiResult fields; checked against viterbi_exact's log_prob
+    "viterbi_exact": ("viterbi", dict(method="exact")),
+    "viterbi_scan": ("viterbi", dict(method="scan")),
+    "viterbi_pallas": ("viterbi", dict(method="pallas")),
 }
+
+
+def run_viterbi(B, batch_np, variants, repeat, params, max_exact, record):
+    """The Viterbi rows (full batch: the result's -1 conventions read the batch's masks)."""
+    from hhmm_jax.fast_viterbi import choose_method as choose_viterbi, viterbi_fast
+    dev = jax.devices()[0]
+    ref = None
+    for name in variants:
+        kw = VARIANTS[name][1]
+        if name == "viterbi_exact" and B > max_exact:
+            continue
+        full = jax.device_put(batch_np, dev)
+        fn = lambda p, b, kw=kw: viterbi_fast(p, b, **kw)
+        try:
+            c, med, ts, out, pb = time_jitted(fn, (params, full), repeat)
+        except Exception as e:
+            record(name, None, None, [], None, nbytes(full), None, None, f"failed: {type(e).__name__}: {str(e)[:300]}")
+            continue
+        err = None if ref is None else float(jnp.max(jnp.abs(out.log_prob - ref) / jnp.maximum(1.0, jnp.abs(ref))))
+        if ref is None:
+            ref = out.log_prob
+        engine = choose_viterbi(params, full, kw["method"])
+        record(name, c, med, ts, pb, nbytes(full), nbytes(out), err,
+               f"engine={engine[0]} ({engine[1]}); max_abs_err = max relative log_prob difference from the first row")
+        del out, full
 
 
 def run_size(B, variants, repeat, params, max_exact, max_dynamax, max_numpy, log, whole=None):
@@ -235,7 +264,8 @@ def run_size(B, variants, repeat, params, max_exact, max_dynamax, max_numpy, log
         rows.append(row)
         log(row)
 
-    order = [v for v in variants if v not in ("exact", "dynamax", "numpy")]
+    vit = [v for v in variants if v in VARIANTS and VARIANTS[v][0] == "viterbi"]
+    order = [v for v in variants if v not in ("exact", "dynamax", "numpy") and v not in vit]
     # the exact path first (it is the reference the others are checked against)
     if "exact" in variants and B <= max_exact:
         full = jax.device_put(batch_np, dev)
@@ -308,6 +338,8 @@ def run_size(B, variants, repeat, params, max_exact, max_dynamax, max_numpy, log
                 record("dynamax", None, None, [], None, nbytes((pi, A, ll)), None, None,
                        f"failed: {type(e).__name__}: {str(e)[:200]}")
             del pi, A, ll
+    if vit:
+        run_viterbi(B, batch_np, vit, repeat, params, max_exact, record)
     return rows
 
 
