@@ -42,8 +42,7 @@ action the upper state ``u`` is drawn once and stays fixed, so each class model
 is a two-component mixture (``u``) of 2-state HMMs over ``z`` whose emissions
 (per channel, given ``z``) are shared by the components: 4 hidden states in
 the flattened chain. Per class, parameters are fitted by Baum-Welch EM
-(the project's ``learning.em`` when importable, else the clearly-labelled
-local fallback :func:`_fallback_em`) on all training traces of that class
+(:func:`learning.em.fit_em`, MAP with pseudo-count 0.5) on all training traces of that class
 batched into one :class:`~hhmm_jax.batch.PlanBatch`. A held-out trace goes to
 ``argmax_c log p(y | class c) + log prior_c`` with ``log p`` from
 :func:`hhmm_jax.inference.filter_exact` and the prior the class frequency in
@@ -419,145 +418,27 @@ def init_params(spec, symbols: np.ndarray, rng: np.random.Generator, pseudo: flo
     return HHMMParams(pi_up, A_up, pi_low, A_low, emission, np.array([0.5]), np.asarray(0.0))
 
 
-def _fallback_em(params, batch, n_iter: int = 30, pseudo: float = 0.5):
-    """FALLBACK (used only when ``learning.em`` is not importable): Baum-Welch on the flat spec.
-
-    The 4-state chain ``(u, z)`` of one always-active model over one action:
-    start ``pi_up[u] pi_low[u, z]``, transition ``A_low[u]`` (block-diagonal),
-    emission ``prod_c B_c[z, y_c]`` (missing symbols contribute 1). Dirichlet
-    pseudo-count ``pseudo`` on every free entry. Returns ``(params, loglik
-    trace [n_iter])`` where ``loglik[i]`` is the total log-likelihood under the
-    parameters before update ``i`` (a MAP objective with the prior).
-    """
+def _fit_em(p0, batch, spec, n_iter, pseudo: float = 0.5):
+    """MAP EM (:func:`learning.em.fit_em`): ``(params, log-likelihood history + final)``."""
     import jax.numpy as jnp
-    from hhmm_jax.params import HHMMParams
-    out = _fallback_em_jit(tuple(jnp.asarray(p, jnp.float64) for p in params[:5]),
-                           jnp.asarray(batch.symbols[:, :, 0, :]), jnp.asarray(batch.step_mask),
-                           jnp.asarray(batch.model_mask[:, 0]), n_iter, pseudo)
-    (pi_up, A_up, pi_low, A_low, em), ll = out
-    return HHMMParams(np.asarray(pi_up), np.asarray(A_up), np.asarray(pi_low), np.asarray(A_low),
-                      np.asarray(em), np.asarray(params.cause_strength), np.asarray(params.leak)), np.asarray(ll)
-
-
-def _make_fallback_em():
-    import functools
-    import jax
-    import jax.numpy as jnp
-
-    @functools.partial(jax.jit, static_argnames=("n_iter",))
-    def run(p, sym, step_mask, plan_mask, n_iter, pseudo):
-        B, T, C = sym.shape
-        V = p[4].shape[-1]
-        onehot = (sym[..., None] == jnp.arange(V)).astype(jnp.float64)      # [B,T,C,V], missing -> 0
-        present = (sym >= 0).astype(jnp.float64)
-        valid = step_mask & plan_mask[:, None]
-        emask = (p[4][0] > 0).astype(jnp.float64)                            # [C,2,V] symbols that exist
-
-        def one(p, _):
-            pi_up, A_up, pi_low, A_low, em = p
-            # log emission per z: [B,T,2]
-            lem = jnp.einsum("btcv,czv->btz", onehot, jnp.log(jnp.where(em[0] > 0, em[0], 1.0)))
-            lem = jnp.where(valid[..., None], lem, 0.0)
-            le = jnp.concatenate([lem, lem], -1)                              # states (u,z) -> 2u+z
-            start = (pi_up[0][:, None] * pi_low[0]).reshape(4)
-            trans = jnp.zeros((4, 4)).at[:2, :2].set(A_low[0, 0]).at[2:, 2:].set(A_low[0, 1])
-
-            def fwd(carry, xs):
-                a, ll = carry
-                le_t, v_t, first = xs
-                pred = jnp.where(first[:, None], start[None], a @ trans)
-                pred = jnp.where(v_t[:, None], pred, a)
-                m = le_t.max(-1, keepdims=True)
-                w = pred * jnp.exp(le_t - m)
-                s = w.sum(-1)
-                a_new = jnp.where(v_t[:, None], w / s[:, None], a)
-                ll = ll + jnp.where(v_t, jnp.log(s) + m[:, 0], 0.0)
-                return (a_new, ll), (a_new, jnp.where(v_t, s, 1.0), m[:, 0])
-
-            first = (jnp.arange(T) == 0)[:, None] & jnp.ones((T, B), bool)
-            xs = (jnp.moveaxis(le, 1, 0), valid.T, first)
-            (a_T, ll), (alphas, scales, ms) = jax.lax.scan(fwd, (jnp.full((B, 4), 0.25), jnp.zeros(B)), xs)
-
-            def bwd(beta, xs):
-                le_next, v_next, s_next, m_next = xs
-                b = (trans @ (jnp.exp(le_next - m_next[:, None]) * beta).T).T / s_next[:, None]
-                b = jnp.where(v_next[:, None], b, beta)
-                return b, b
-
-            xs_b = (jnp.moveaxis(le, 1, 0)[1:], valid.T[1:], scales[1:], ms[1:])
-            _, betas = jax.lax.scan(bwd, jnp.ones((B, 4)), xs_b, reverse=True)
-            betas = jnp.concatenate([betas, jnp.ones((1, B, 4))], 0)          # [T,B,4]
-            gamma = alphas * betas
-            gamma = gamma / jnp.maximum(gamma.sum(-1, keepdims=True), 1e-300)
-            gamma = jnp.where(valid.T[..., None], gamma, 0.0)
-            # pairwise: xi[t] ∝ alpha_t[i] trans[i,j] e_{t+1}[j] beta_{t+1}[j] / s_{t+1}
-            e_next = jnp.exp(jnp.moveaxis(le, 1, 0)[1:] - ms[1:, :, None])
-            xi = (alphas[:-1, :, :, None] * trans[None, None] * (e_next * betas[1:])[:, :, None, :]
-                  / scales[1:, :, None, None])
-            xi = jnp.where(valid.T[1:, :, None, None], xi, 0.0).sum((0, 1))   # [4,4]
-            g0 = gamma[0].sum(0)                                               # [4]
-            gz = gamma.reshape(T, B, 2, 2).sum(2)                              # [T,B,z]
-            e_cnt = jnp.einsum("tbz,btcv->czv", gz, onehot * present[..., None])
-            # M-step with Dirichlet pseudo-counts (never on structurally absent symbols)
-            nu = g0.reshape(2, 2)
-            pi_up_n = (nu.sum(1) + pseudo) / (nu.sum() + 2 * pseudo)
-            pi_low_n = (nu + pseudo) / (nu.sum(1, keepdims=True) + 2 * pseudo)
-            blocks = jnp.stack([xi[:2, :2], xi[2:, 2:]])
-            A_low_n = (blocks + pseudo) / (blocks.sum(-1, keepdims=True) + 2 * pseudo)
-            e_n = (e_cnt + pseudo) * emask
-            e_n = e_n / e_n.sum(-1, keepdims=True)
-            new = (pi_up_n[None], A_up, pi_low_n[None], A_low_n[None], e_n[None])
-            return new, jnp.where(plan_mask, ll, 0.0).sum()
-
-        return jax.lax.scan(one, p, None, length=n_iter)
-
-    return run
-
-
-_fallback_em_jit_cache = []
-
-
-def _fallback_em_jit(*args):
-    if not _fallback_em_jit_cache:
-        _fallback_em_jit_cache.append(_make_fallback_em())
-    return _fallback_em_jit_cache[0](*args)
-
-
-def _learning_em():
-    """The project's EM (:func:`learning.em.fit_em`) as ``fit(params, batch, spec, n_iter) -> (params,
-    loglik history)``, or None when the learning package is not importable."""
-    try:
-        from learning.em import fit_em
-    except Exception:
-        return None
-
-    def fit(p0, batch, spec, n_iter, pseudo: float = 0.5):
-        import jax.numpy as jnp
-        res = fit_em(p0, batch, spec, tol=1e-5, max_iter=n_iter, prior=pseudo, dtype=jnp.float64)
-        params = type(p0)(*(np.asarray(x) for x in res.params))
-        hist = np.asarray(res.log_likelihood)
-        hist = hist[np.isfinite(hist)]
-        return params, np.r_[hist, float(res.final_log_likelihood)]
-
-    return fit
+    from learning.em import fit_em
+    res = fit_em(p0, batch, spec, tol=1e-5, max_iter=n_iter, prior=pseudo, dtype=jnp.float64)
+    params = type(p0)(*(np.asarray(x) for x in res.params))
+    hist = np.asarray(res.log_likelihood)
+    hist = hist[np.isfinite(hist)]
+    return params, np.r_[hist, float(res.final_log_likelihood)]
 
 
 def fit_class_model(symbols: np.ndarray, spec, rng: np.random.Generator, n_iter: int,
-                    pad_to: int | None = None, em: str = "auto"):
+                    pad_to: int | None = None):
     """EM-fitted parameters for one class from its ``[N, 15, C]`` training symbols.
 
     Returns ``(params, info)``; ``info`` says which EM ran and its log-likelihood trace.
     """
     batch = make_batch(symbols, spec, pad_to)
     p0 = init_params(spec, symbols, rng)
-    fit = _learning_em() if em in ("auto", "learning") else None
-    if fit is None and em == "learning":
-        raise RuntimeError("em='learning' but learning.em is not importable")
-    if fit is not None:
-        params, ll = fit(p0, batch, spec, n_iter)
-        return params, {"em": "learning.em", "loglik": [float(x) for x in np.atleast_1d(ll)]}
-    params, ll = _fallback_em(p0, batch, n_iter)
-    return params, {"em": "fallback (experiments.uci._fallback_em)", "loglik": [float(x) for x in ll]}
+    params, ll = _fit_em(p0, batch, spec, n_iter)
+    return params, {"em": "learning.em", "loglik": [float(x) for x in np.atleast_1d(ll)]}
 
 
 def score(params_by_class: Mapping[str, object], symbols: np.ndarray, spec) -> np.ndarray:
@@ -614,7 +495,6 @@ class StudyConfig:
     features: str = "force_torque"
     n_iter: int = 25
     n_restarts: int = 1
-    em: str = "auto"
 
 
 def _log_prior(train_labels: np.ndarray, classes: Sequence[str]) -> np.ndarray:
@@ -633,7 +513,7 @@ def _fit_classes(sym_train, lab_train, classes, spec, rng, cfg, info_sink):
             continue
         best = None
         for _ in range(cfg.n_restarts):
-            p, info = fit_class_model(s, spec, rng, cfg.n_iter, em=cfg.em)
+            p, info = fit_class_model(s, spec, rng, cfg.n_iter)
             if best is None or info["loglik"][-1] > best[1]["loglik"][-1]:
                 best = (p, info)
         out[c] = best[0]
@@ -734,7 +614,7 @@ def _brief(rep: dict) -> dict:
 def run_uci_study(data_dir: str | os.PathLike | None = None, out_dir: str | os.PathLike = "results/uci",
                   seed: int = 0, n_folds: int = 5, problems: Sequence[str] = PROBLEMS,
                   hierarchical: bool = True, n_bins: int = 4, features: str = "force_torque",
-                  n_iter: int = 25, n_restarts: int = 1, em: str = "auto") -> dict:
+                  n_iter: int = 25, n_restarts: int = 1) -> dict:
     """Run the whole study; write ``summary.json``, ``per_class.csv``, ``predictions.csv`` and
     ``confusion_<name>.png`` under ``out_dir``; return the summary dict.
 
@@ -746,7 +626,7 @@ def run_uci_study(data_dir: str | os.PathLike | None = None, out_dir: str | os.P
     t0 = time.time()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = StudyConfig(seed, n_folds, n_bins, features, n_iter, n_restarts, em)
+    cfg = StudyConfig(seed, n_folds, n_bins, features, n_iter, n_restarts)
     need = list(dict.fromkeys(list(problems) + (["lp4", "lp5"] if hierarchical else [])))
     data = load_uci(data_dir, need)
     cmap = refinement_map(data) if hierarchical else None
@@ -809,10 +689,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     ap.add_argument("--features", default="force_torque", choices=["force_torque", "components"])
     ap.add_argument("--em-iters", type=int, default=25)
     ap.add_argument("--restarts", type=int, default=1)
-    ap.add_argument("--em", default="auto", choices=["auto", "learning", "fallback"])
     a = ap.parse_args(argv)
     s = run_uci_study(a.uci_data, a.out, a.seed, a.folds, a.problems, not a.no_hierarchical, a.bins,
-                      a.features, a.em_iters, a.restarts, a.em)
+                      a.features, a.em_iters, a.restarts)
     for p, e in s["problems"].items():
         h, b = e["hmm"], e["majority_baseline"]
         line = (f"{p}: acc {h['accuracy']:.3f} [{h['accuracy_ci95'][0]:.3f}, {h['accuracy_ci95'][1]:.3f}] "

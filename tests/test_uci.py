@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from experiments import uci
+from tests.reference_flat_em import flat_map_em
 
 DATA = Path(os.environ.get(uci.DATA_ENV) or
             Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "uci-robot-execution-failures")
@@ -168,7 +169,7 @@ def test_discretiser_fitted_on_training_fold_only(data, monkeypatch):
         return real_fit(self, traces, ids)
 
     monkeypatch.setattr(uci.QuantileDiscretiser, "fit", spy)
-    cfg = uci.StudyConfig(seed=0, n_folds=3, n_iter=2, em="fallback")
+    cfg = uci.StudyConfig(seed=0, n_folds=3, n_iter=2)
     res = uci.run_problem(lp1, cfg)
     assert len(seen) == 3
     for fold, traces in zip(res["folds"], seen):
@@ -197,7 +198,8 @@ def test_wilson_and_report():
 
 # ---- EM and scoring -------------------------------------------------------------------------------------------
 
-def test_fallback_em_likelihood_matches_engine_and_improves():
+def test_reference_em_likelihood_matches_engine_and_improves():
+    # the oracle itself: its log-likelihood trace agrees with the engine's filter, and it climbs
     import jax.numpy as jnp
     from hhmm_jax.inference import filter_exact
     rng = np.random.default_rng(0)
@@ -206,7 +208,7 @@ def test_fallback_em_likelihood_matches_engine_and_improves():
     spec = uci.flat_spec(2, 3)
     p0 = uci.init_params(spec, sym, rng)
     batch = uci.make_batch(sym, spec)
-    p, ll = uci._fallback_em(p0, batch, n_iter=15)
+    p, ll = flat_map_em(p0, batch, n_iter=15)
     ref0 = float(np.asarray(filter_exact(p0, batch, dtype=jnp.float64).log_likelihood).sum())
     assert ll[0] == pytest.approx(ref0, abs=1e-8)
     ref1 = float(np.asarray(filter_exact(p, batch, dtype=jnp.float64).log_likelihood).sum())
@@ -242,21 +244,18 @@ def test_hierarchical_lp4_lp5_well_formed(tmp_path):
     assert (tmp_path / "confusion_lp4_lp5_hier.png").is_file()
 
 
-def test_learning_em_agrees_with_fallback():
-    """The project's EM (learning.em) and this module's fallback are the same MAP Baum-Welch."""
-    pytest.importorskip("learning.em")
+def test_learning_em_agrees_with_reference_em():
+    """The study's EM (learning.em) and the independent oracle are the same MAP Baum-Welch."""
     import jax.numpy as jnp
     from hhmm_jax.inference import filter_exact
-    fit = uci._learning_em()
-    assert fit is not None
     rng = np.random.default_rng(1)
     sym = rng.integers(0, 3, size=(10, 15, 2))
     sym[:5, :, 1] = 2
     spec = uci.flat_spec(2, 3)
     p0 = uci.init_params(spec, sym, rng)
     batch = uci.make_batch(sym, spec)
-    p_fb, ll_fb = uci._fallback_em(p0, batch, n_iter=6)
-    p_le, ll_le = fit(p0, batch, spec, 6)
+    p_fb, ll_fb = flat_map_em(p0, batch, n_iter=6)
+    p_le, ll_le = uci._fit_em(p0, batch, spec, 6)
     np.testing.assert_allclose(ll_le[:6], ll_fb, rtol=1e-8)
     lik = [float(np.asarray(filter_exact(p, batch, dtype=jnp.float64).log_likelihood).sum()) for p in (p_fb, p_le)]
     assert lik[0] == pytest.approx(lik[1], rel=1e-8)
