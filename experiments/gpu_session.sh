@@ -33,6 +33,16 @@ case "${1:-jax}" in
       --variants base iter2 capsule_fingers lean --json "$OUT/sim_sweep.json" 2>&1 \
       | tee "$OUT/sim_sweep.log" | grep -v "import warp" | tail -7
     ;;
+  core)   # the issue targets only, for a short lease (inference + Viterbi + EM), carry .bench_site
+    PYTHONPATH=.bench_site:. timeout 150 python3 experiments/bench_inference.py --sizes 1e5,1e6 \
+      --variants exact,pallas,pallas_end,pallas_end_bb32,dynamax,viterbi_exact,viterbi_pallas \
+      --repeat 3 --max-exact 1e5 --max-dynamax 1e5 \
+      --out "$OUT/inference_gpu.json" 2>&1 | tee "$OUT/inference_gpu.log" | grep -v Warning | tail -18
+    PYTHONPATH=. timeout 100 python3 experiments/bench_learning.py --no-flat --sizes 1e6 --ref-T 256 --ref-K 16 \
+      --engines auto --sweep-iters 3 --repeats 1 --out "$OUT/em_gpu.json" 2>&1 | tee "$OUT/em_gpu.log" | tail -3
+    PYTHONPATH=. timeout 60 python3 experiments/bench_learning.py --no-flat --sizes 1e5 --ref-T 256 --ref-K 16 \
+      --engines auto,xla --sweep-iters 1 --repeats 1 --out "$OUT/em_gpu_1e5.json" 2>&1 | tee "$OUT/em_gpu_1e5.log" | tail -3
+    ;;
   quick)   # the same measurements, fewer variants and sizes (for a short lease)
     PYTHONPATH=.bench_site:. timeout 170 python3 experiments/bench_inference.py --sizes 1e5,1e6 \
       --variants scan,pallas,pallas_end,dynamax --repeat 3 --max-exact 1e5 --max-dynamax 1e5 \

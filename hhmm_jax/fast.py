@@ -335,6 +335,28 @@ def block_size(block_plans: int, B: int) -> int:
     return int(min(bp, 1 << (max(B, 1) - 1).bit_length()))
 
 
+def pad_to_blocks(BB: int, sym, sa, rel, lane, *more):
+    """Pad the plan axis of a lane kernel's inputs to a multiple of the block ``BB``: ``(Bp, arrays)``.
+
+    On an H100 a partly filled last block (``B`` not a multiple of ``BB``)
+    corrupted outputs of *other* blocks (seen with this module's kernel at
+    B = 4093, block 16, and with the Viterbi kernel), so every kernel runs on
+    whole blocks and the caller slices ``[:B]``. Padded plans have no steps
+    (``step_action = -1``), no related actions and no models (lane rows 0).
+    ``more``: ``(array, axis, fill)`` triples padded the same way.
+    """
+    B = sa.shape[0]
+    Bp = -(-B // BB) * BB
+
+    def grow(x, axis, fill):
+        if Bp == B:
+            return x
+        return jnp.pad(x, [(0, Bp - B) if a == axis else (0, 0) for a in range(x.ndim)], constant_values=fill)
+
+    return Bp, (grow(sym, 0, -1), grow(sa, 0, -1), grow(rel, 0, 0), grow(lane, 1, 0.0),
+                *(grow(x, axis, fill) for x, axis, fill in more))
+
+
 def symbols_at(sym_ref, t, C):
     """The ``C`` int32 symbol arrays ``[BB, M]`` of step ``t`` from a kernel's symbol block."""
     if C == 1:
@@ -347,8 +369,10 @@ def _pallas_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, num_
     B, T, K, M, C = batch.shape
     sym, sa, rel, lane, V = kernel_inputs(params, batch)
     P = lane.shape[0]
-    amask = batch.action_mask.astype(jnp.int32)
     BB = block_size(block_plans, B)
+    B0 = B
+    B, (sym, sa, rel, lane, amask) = pad_to_blocks(BB, sym, sa, rel, lane,
+                                                   (batch.action_mask.astype(jnp.int32), 0, 0))
     flags = ("p_up" in outputs, "p_low" in outputs, "p_up_action_end" in outputs, "log_likelihood" in outputs)
     grid = (pl.cdiv(B, BB),)
     sym_block = (BB, T, M) if C == 1 else (BB, T, M, C)
@@ -377,7 +401,7 @@ def _pallas_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, num_
         kw["compiler_params"] = _triton_params(num_warps)
     outs = pl.pallas_call(kernel, out_shape=out_shape, grid=grid, in_specs=in_specs, out_specs=out_specs,
                           interpret=interpret, **kw)(sym, sa, rel, lane, amask)
-    outs = list(outs)
+    outs = [x[:B0] for x in outs]
     res = {}
     for name, f in zip(("p_up", "p_low", "p_up_action_end"), flags[:3]):
         if f:

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 
 from hhmm_jax.batch import PlanBatch
 from hhmm_jax.fast import (_emission_lanes, _predict_lanes, _step_math, _triton_params, block_size, kernel_inputs,
-                           kernel_lanes, symbols_at)
+                           kernel_lanes, pad_to_blocks, symbols_at)
 from hhmm_jax.params import HHMMParams
 from learning.stats import Counts
 
@@ -123,10 +123,11 @@ def _kernel(sym_ref, sa_ref, rel_ref, prm_ref, alpha_ref, cnt_ref, ll_ref, *, T,
 def _launch(sym, sa, rel, lane, *, T, M, C, V, block_plans, num_warps, interpret):
     """One ``pallas_call`` over ``B`` plans: ``(counts [S, B, M], ll [B, M])``."""
     from jax.experimental import pallas as pl
-    B = sa.shape[0]
+    B0 = sa.shape[0]
     P = lane.shape[0]
     S = n_stats(C, V)
-    BB = block_size(block_plans, B)
+    BB = block_size(block_plans, B0)
+    B, (sym, sa, rel, lane) = pad_to_blocks(BB, sym, sa, rel, lane)
     sym_block = (BB, T, M) if C == 1 else (BB, T, M, C)
     sym_map = (lambda i: (i, 0, 0)) if C == 1 else (lambda i: (i, 0, 0, 0))
     in_specs = [pl.BlockSpec(sym_block, sym_map),
@@ -143,7 +144,7 @@ def _launch(sym, sa, rel, lane, *, T, M, C, V, block_plans, num_warps, interpret
     kernel = functools.partial(_kernel, T=T, C=C, V=V, P=P)
     _, counts, ll = pl.pallas_call(kernel, out_shape=out_shape, grid=(pl.cdiv(B, BB),), in_specs=in_specs,
                                    out_specs=out_specs, interpret=interpret, **kw)(sym, sa, rel, lane)
-    return counts, ll
+    return counts[:, :B0], ll[:B0]
 
 
 def e_step_pallas(params: HHMMParams, batch: PlanBatch, n_groups: int, *, block_plans: int = 16,

@@ -60,3 +60,27 @@ def random_plan(rng: np.random.Generator, spec: Spec, max_objects: int = 2, max_
                 draw = rng.integers(0, nsym[m, c], size=t)
                 sym[:, m, c] = np.where(rng.random(t) < missing, -1, draw)
     return Plan(objects, tuple(actions), sym)
+
+
+def without_low_similarity(params: HHMMParams) -> HHMMParams:
+    """``params`` with vision similarity symbol 2 ("low") impossible under both lower states (group 0,
+    channel 0), renormalised: a plan that shows it has probability 0 (the ``-inf``-not-NaN tests)."""
+    em = np.array(params.emission)
+    em[0, 0, :, 2] = 0.0
+    em[0, 0, :, :2] /= em[0, 0, :, :2].sum(-1, keepdims=True)
+    return params._replace(emission=em)
+
+
+def stand_in_h100(monkeypatch) -> None:
+    """Make Pallas' Triton lowering believe it runs on an H100 (compute capability 9.0), so that a
+    kernel can be lowered to Triton IR on a machine without a GPU; skips if the private API moved.
+    (PTX compilation and running still need the GPU: see experiments/bench_inference.py.)"""
+    import pytest
+    try:
+        from jax._src.gpu_info import GpuInfo
+        from jax._src.pallas.triton import pallas_call_registration as reg
+        reg.gpu_info_lib.get_gpu_info
+    except (ImportError, AttributeError) as e:      # private API moved: nothing to check
+        pytest.skip(f"Pallas Triton internals not available: {e}")
+    monkeypatch.setattr(reg.gpu_info_lib, "get_gpu_info",
+                        lambda: GpuInfo(gpu_version=None, arch_name="9.0", compute_capability=90))

@@ -11,7 +11,7 @@ from hhmm_jax.spec import paper_spec
 from learning.em import choose_engine, expected_counts, fit_em
 from learning.estep import e_step
 from learning.estep_pallas import e_step_pallas
-from tests.helpers import random_params, random_plan
+from tests.helpers import random_params, random_plan, stand_in_h100
 
 SPEC = paper_spec()
 G = len(SPEC.groups)
@@ -102,15 +102,18 @@ def test_engine_choice():
 
 def test_kernel_lowers_to_triton(monkeypatch):
     # as tests/test_fast.py: lower for CUDA with a stand-in H100, which runs the Pallas -> Triton lowering
-    try:
-        from jax._src.gpu_info import GpuInfo
-        from jax._src.pallas.triton import pallas_call_registration as reg
-        reg.gpu_info_lib.get_gpu_info
-    except (ImportError, AttributeError) as e:
-        pytest.skip(f"Pallas Triton internals not available: {e}")
-    monkeypatch.setattr(reg.gpu_info_lib, "get_gpu_info",
-                        lambda: GpuInfo(gpu_version=None, arch_name="9.0", compute_capability=90))
+    stand_in_h100(monkeypatch)
     params, batch = _case(6)
     fn = jax.jit(lambda p, b: e_step_pallas(p, b, G, chunk_plans=4))
     text = fn.trace(_as(params, jnp.float32), batch).lower(lowering_platforms=("cuda",)).as_text()
     assert "triton" in text.lower()
+
+
+def test_kernel_pads_a_partial_last_block():
+    from hhmm_jax.batch import take_plans
+    params, batch = _case(7)
+    part = take_plans(batch, np.arange(6))
+    ref, ll_ref = e_step(_as(params, jnp.float64), part, None, G, jnp.float64)
+    got, ll = e_step_pallas(_as(params, jnp.float32), part, G, interpret=True, block_plans=4)
+    _assert_counts_close(got, ref)
+    np.testing.assert_allclose(float(ll), float(ll_ref), rtol=1e-6)

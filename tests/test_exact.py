@@ -11,7 +11,7 @@ from hhmm_jax.inference import filter_exact, smooth_exact, viterbi_exact
 from hhmm_jax.params import HHMMParams, default_params
 from hhmm_jax.spec import ChannelSpec, FailureTypeSpec, Spec, paper_spec
 from tests.brute_force import brute_force
-from tests.helpers import random_params, random_plan
+from tests.helpers import random_params, random_plan, without_low_similarity
 from tests.reference_exact import exact_reference, path_log_prob
 
 SPEC = paper_spec()
@@ -142,10 +142,7 @@ def test_long_plan_is_stable_float32():
 
 def test_impossible_evidence_gives_minus_inf_not_nan():
     params = default_params(SPEC)
-    em = np.array(params.emission)
-    em[0, 0, :, 2] = 0.0                        # vision similarity "low" impossible under both states
-    em[0, 0, :, :2] /= em[0, 0, :, :2].sum(-1, keepdims=True)
-    params = params._replace(emission=em)
+    params = without_low_similarity(params)
     sym = np.zeros((4, 4, 2), int)
     sym[:, 1:, 1] = -1
     sym[2, 0, 0] = 2

@@ -10,7 +10,7 @@ from hhmm_jax.batch import build_batch
 from hhmm_jax.fast import ALL_OUTPUTS, choose_method, filter_fast
 from hhmm_jax.inference import filter_exact
 from hhmm_jax.spec import paper_spec
-from tests.helpers import random_params, random_plan
+from tests.helpers import random_params, random_plan, stand_in_h100
 
 SPEC = paper_spec()
 SHAPE = (8, 32, 8, 8)
@@ -108,18 +108,21 @@ def test_pallas_kernel_lowers_to_triton(monkeypatch):
     # No GPU here: lower the kernel for CUDA with a stand-in H100 (compute capability 9.0), which
     # runs the Pallas -> Triton IR lowering (unsupported ops, non-power-of-two shapes fail here).
     # PTX compilation and running need the GPU (experiments/bench_inference.py).
-    try:
-        from jax._src.gpu_info import GpuInfo
-        from jax._src.pallas.triton import pallas_call_registration as reg
-        reg.gpu_info_lib.get_gpu_info
-    except (ImportError, AttributeError) as e:      # private API moved: nothing to check
-        pytest.skip(f"Pallas Triton internals not available: {e}")
     from hhmm_jax.fast import _fast
-    monkeypatch.setattr(reg.gpu_info_lib, "get_gpu_info",
-                        lambda: GpuInfo(gpu_version=None, arch_name="9.0", compute_capability=90))
+    stand_in_h100(monkeypatch)
     params, batch = _case(8)
     params = type(params)(*(np.asarray(x, np.float32) for x in params))
     for outputs, od in ((("p_up",), jnp.bfloat16), (ALL_OUTPUTS, jnp.float32)):
         low = _fast.trace(params, batch, "pallas", outputs, jnp.dtype(od), 1, "derive", 16, 4, False, 0)
         text = low.lower(lowering_platforms=("cuda",)).as_text()
         assert "triton" in text.lower()
+
+
+def test_pallas_pads_a_partial_last_block():
+    # B = 6 with blocks of 4: the kernel runs on 8 padded plans and the outputs are sliced back
+    from hhmm_jax.batch import take_plans
+    params, batch = _case(9, n=8)
+    part = take_plans(batch, np.arange(6))
+    got = filter_fast(params, part, method="pallas", interpret=True, block_plans=4)
+    _assert_close(got, filter_exact(params, part))
+    assert got.p_up.shape[0] == 6
