@@ -43,6 +43,12 @@ case "${1:-jax}" in
     PYTHONPATH=. timeout 60 python3 experiments/bench_learning.py --no-flat --sizes 1e5 --ref-T 256 --ref-K 16 \
       --engines auto,xla --sweep-iters 1 --repeats 1 --out "$OUT/em_gpu_1e5.json" 2>&1 | tee "$OUT/em_gpu_1e5.log" | tail -3
     ;;
+  tiny)   # the two unmet targets only, for a lease of ~3 minutes: EM at 1e6, per-action output and Viterbi at 1e6
+    PYTHONPATH=. timeout 85 python3 experiments/bench_learning.py --no-flat --sizes 1e6 --ref-T 256 --ref-K 16 \
+      --engines auto --sweep-iters 2 --repeats 1 --out "$OUT/em_gpu.json" 2>&1 | tee "$OUT/em_gpu.log" | tail -3
+    PYTHONPATH=. timeout 85 python3 experiments/bench_inference.py --sizes 1e6 --variants pallas,pallas_end,viterbi_pallas \
+      --repeat 3 --out "$OUT/inference_gpu.json" 2>&1 | tee "$OUT/inference_gpu.log" | grep -v Warning | tail -5
+    ;;
   quick)   # the same measurements, fewer variants and sizes (for a short lease)
     PYTHONPATH=.bench_site:. timeout 170 python3 experiments/bench_inference.py --sizes 1e5,1e6 \
       --variants scan,pallas,pallas_end,dynamax --repeat 3 --max-exact 1e5 --max-dynamax 1e5 \
