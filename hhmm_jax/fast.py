@@ -173,17 +173,30 @@ def _divisor_at_most(n: int, cap: int) -> int:
     return 1
 
 
-def _scan_chunked(params, batch: PlanBatch, outputs, out_dtype, unroll, masks, chunk):
-    """:func:`_scan_impl` over consecutive chunks of ``chunk`` plans (``lax.map``): on a CPU
-    the carry and per-lane parameters of a chunk stay in cache across the time loop."""
+def over_plan_chunks(fn, batch: PlanBatch, chunk: int):
+    """``fn(batch)`` run over consecutive chunks of about ``chunk`` plans (a divisor of ``B``, via
+    ``lax.map``) and reassembled; ``fn`` returns a pytree of arrays with a leading plan axis. On a
+    CPU the carry and per-lane parameters of a chunk stay in cache across the time loop.
+    ``chunk`` 0, or no divisor of at least 64: one call."""
     B = batch.symbols.shape[0]
     c = _divisor_at_most(B, chunk) if chunk else B
     if c >= B or c < 64:
-        return _scan_impl(params, batch, outputs, out_dtype, unroll, masks)
+        return fn(batch)
     split = lambda x: None if x is None else x.reshape(B // c, c, *x.shape[1:])
-    chunks = PlanBatch(*(split(x) for x in batch))
-    res = jax.lax.map(lambda b: _scan_impl(params, b, outputs, out_dtype, unroll, masks), chunks)
-    return {k: v.reshape(B, *v.shape[2:]) for k, v in res.items()}
+    res = jax.lax.map(fn, PlanBatch(*(split(x) for x in batch)))
+    return jax.tree_util.tree_map(lambda v: v.reshape(B, *v.shape[2:]), res)
+
+
+def default_chunk_plans(chunk_plans: int | None) -> int:
+    """The ``chunk_plans`` convention of the scan engines: ``-1`` -> 1024 on a CPU, 0 elsewhere."""
+    if chunk_plans == -1:
+        return 1024 if jax.default_backend() == "cpu" else 0
+    return int(chunk_plans or 0)
+
+
+def _scan_chunked(params, batch: PlanBatch, outputs, out_dtype, unroll, masks, chunk):
+    """:func:`_scan_impl` over chunks of plans (:func:`over_plan_chunks`)."""
+    return over_plan_chunks(lambda b: _scan_impl(params, b, outputs, out_dtype, unroll, masks), batch, chunk)
 
 
 def _scan_impl(params, batch: PlanBatch, outputs, out_dtype, unroll, masks):
@@ -502,10 +515,8 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
                 "p_up_action_end": "p_up_action_end" in outputs,
                 "log_likelihood": "log_likelihood" in outputs, "model_log_likelihood": "log_likelihood" in outputs}
         return FilterResult(*(v if keep[k] else None for k, v in full._asdict().items()))
-    if chunk_plans == -1:
-        chunk_plans = 1024 if jax.default_backend() == "cpu" else None
     return _fast(params, batch, chosen, outputs, jnp.dtype(out_dtype), int(unroll), masks,
-                 int(block_plans), int(num_warps), bool(interpret), int(chunk_plans or 0))
+                 int(block_plans), int(num_warps), bool(interpret), default_chunk_plans(chunk_plans))
 
 
 __all__ = ["filter_fast", "choose_method", "pallas_applicable", "ALL_OUTPUTS"]

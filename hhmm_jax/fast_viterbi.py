@@ -31,8 +31,8 @@ import jax
 import jax.numpy as jnp
 
 from hhmm_jax.batch import PlanBatch
-from hhmm_jax.fast import (MAX_K_BITS, _emission_rows, _triton_params, _unpack, block_size, kernel_inputs,
-                           pad_to_blocks, pallas_applicable, symbols_at)
+from hhmm_jax.fast import (MAX_K_BITS, _emission_rows, _triton_params, _unpack, block_size, default_chunk_plans,
+                           kernel_inputs, over_plan_chunks, pad_to_blocks, pallas_applicable, symbols_at)
 from hhmm_jax.inference import ViterbiResult, _gather_steps, check_compatible, resolve_dtype, viterbi_exact
 from hhmm_jax.params import HHMMParams
 
@@ -258,12 +258,13 @@ def _result(batch: PlanBatch, states, best) -> ViterbiResult:
     return ViterbiResult(u, z, u_action, jnp.where(batch.model_mask, best, 0.0).sum(-1))
 
 
-@functools.partial(jax.jit, static_argnames=("method", "block_plans", "num_warps", "interpret", "fused"))
-def _fast_viterbi(params, batch, method, block_plans, num_warps, interpret, fused):
+@functools.partial(jax.jit, static_argnames=("method", "block_plans", "num_warps", "interpret", "fused",
+                                             "chunk_plans"))
+def _fast_viterbi(params, batch, method, block_plans, num_warps, interpret, fused, chunk_plans=0):
     if method == "pallas":
         _, states, best = _pallas_impl(params, batch, block_plans, num_warps, interpret, fused)
     else:
-        states, best = _scan_impl(params, batch)
+        states, best = over_plan_chunks(lambda b: _scan_impl(params, b), batch, chunk_plans)
     return _result(batch, states, best)
 
 
@@ -289,7 +290,7 @@ def choose_method(params: HHMMParams, batch: PlanBatch, method: str = "auto",
 
 def viterbi_fast(params: HHMMParams, batch: PlanBatch, *, method: str = "auto", dtype=jnp.float32,
                  block_plans: int = 16, num_warps: int = 4, interpret: bool = False,
-                 fused: bool = True) -> ViterbiResult:
+                 fused: bool = True, chunk_plans: int | None = -1) -> ViterbiResult:
     """Jointly most probable ``(u, z)`` paths, as :func:`~hhmm_jax.inference.viterbi_exact`, faster.
 
     Args:
@@ -302,6 +303,8 @@ def viterbi_fast(params: HHMMParams, batch: PlanBatch, *, method: str = "auto", 
       interpret: run the Pallas kernel in interpret mode (tests on a CPU).
       fused: Pallas: forward and backtrack in one kernel (default), or in two (the backpointers
         pass through global memory between launches).
+      chunk_plans: the scan engine runs over chunks of about this many plans (as
+        :func:`~hhmm_jax.fast.filter_fast`; ``-1``: 1024 on a CPU, one chunk elsewhere).
     Returns:
       :class:`ViterbiResult`: ``u``, ``z`` ``[B, T, M]`` int8, ``u_action`` ``[B, K, M]`` int8,
       ``log_prob`` ``[B]`` float32. Labels equal the reference's except where paths tie
@@ -315,7 +318,8 @@ def viterbi_fast(params: HHMMParams, batch: PlanBatch, *, method: str = "auto", 
         chosen, _ = choose_method(params, batch, method, dtype)
     if chosen == "exact":
         return viterbi_exact(params, batch, dtype=dtype)
-    return _fast_viterbi(params, batch, chosen, int(block_plans), int(num_warps), bool(interpret), bool(fused))
+    return _fast_viterbi(params, batch, chosen, int(block_plans), int(num_warps), bool(interpret), bool(fused),
+                         default_chunk_plans(chunk_plans))
 
 
 __all__ = ["viterbi_fast", "choose_method"]

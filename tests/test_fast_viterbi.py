@@ -169,3 +169,13 @@ def test_pallas_kernel_lowers_to_triton(monkeypatch):
     for fused in (True, False):
         low = _fast_viterbi.trace(params, take_plans(batch, np.arange(6)), "pallas", 4, 4, False, fused)
         assert "triton" in low.lower(lowering_platforms=("cuda",)).as_text().lower()
+
+
+def test_scan_in_chunks_of_plans_equals_one_pass():
+    params, plans, batch = _case(11, n=8)
+    big = take_plans(batch, np.arange(128) % 8)
+    one = viterbi_fast(params, big, method="scan", chunk_plans=0)
+    for chunk in (64, 100):
+        got = viterbi_fast(params, big, method="scan", chunk_plans=chunk)
+        for k in FIELDS:
+            np.testing.assert_array_equal(np.asarray(getattr(got, k)), np.asarray(getattr(one, k)), err_msg=k)
