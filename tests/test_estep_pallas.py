@@ -103,10 +103,14 @@ def test_engine_choice():
 def test_kernel_lowers_to_triton(monkeypatch):
     # as tests/test_fast.py: lower for CUDA with a stand-in H100, which runs the Pallas -> Triton lowering
     stand_in_h100(monkeypatch)
-    params, batch = _case(6)
-    fn = jax.jit(lambda p, b: e_step_pallas(p, b, G, chunk_plans=4))
-    text = fn.trace(_as(params, jnp.float32), batch).lower(lowering_platforms=("cuda",)).as_text()
-    assert "triton" in text.lower()
+    from hhmm_jax.params import default_params
+    from hhmm_jax.sampling import reference_spec, reference_workload
+    params, batch = _case(6)                                       # two channels, chunked
+    ref_batch = reference_workload(jax.random.key(0), 8, T=32, K=8, M=8)     # one channel (the benchmark's)
+    for p, b, g in ((params, batch, G), (default_params(reference_spec()), ref_batch, len(reference_spec().groups))):
+        fn = jax.jit(lambda p, b, g=g: e_step_pallas(p, b, g, chunk_plans=4))
+        text = fn.trace(_as(p, jnp.float32), b).lower(lowering_platforms=("cuda",)).as_text()
+        assert "triton" in text.lower()
 
 
 def test_kernel_pads_a_partial_last_block():
