@@ -12,8 +12,9 @@ not adopted physics: see BENCHMARKS.md): ``iter2`` (2 solver iterations, 4
 line-search iterations), ``cg`` (the CG solver), ``capsule_fingers``
 (finger boxes as capsules: capsule-sphere/capsule-capsule collisions instead
 of the convex routines), ``cylinder_foot`` (the pin's box foot as a cylinder),
-``lean`` (all of ``iter2``, ``capsule_fingers`` and ``cylinder_foot``). C
-MuJoCo runs for the ``base`` variant only.
+``lean`` (all of ``iter2``, ``capsule_fingers`` and ``cylinder_foot``),
+``valid`` (``iter2`` and ``cylinder_foot``: the two that keep the simulator's
+tests passing, BENCHMARKS.md). C MuJoCo runs for the ``base`` variant only.
 
 Example (CPU, small)::
 
@@ -76,7 +77,8 @@ def main(argv=None):
 def _modify(m, variant):
     """Apply a speed-lever ``variant`` (module docstring) to a C model in place."""
     import mujoco
-    parts = {"lean": ("iter2", "capsule_fingers", "cylinder_foot")}.get(variant, (variant,))
+    parts = {"lean": ("iter2", "capsule_fingers", "cylinder_foot"),
+             "valid": ("iter2", "cylinder_foot")}.get(variant, (variant,))
     for part in parts:
         if part == "base":
             pass

@@ -33,7 +33,10 @@ class SimConfig:
     """Static simulator configuration (hashable; one compilation per distinct config and shape).
 
     Attributes:
-      n_steps: observation steps simulated per robot (``T``).
+      n_steps: observation steps simulated per robot (``T``). The default, 240,
+        fits a one-object fetch-and-place with retries: healthy robots took
+        109-173 steps (one 237, after a retry) in a 32-robot fleet; at 160, 12-25%
+        of healthy plans were still running at the end.
       substeps: physics steps per observation step.
       max_plan_actions: plan actions per robot (``Kp``, padding).
       max_exec_actions: executed actions recorded (``K``; retries add actions).
@@ -42,7 +45,7 @@ class SimConfig:
       thresholds, noise: sensor symbolisation and noise (:mod:`mjx_env.sensors`).
     """
 
-    n_steps: int = 160
+    n_steps: int = 240
     substeps: int = 10
     max_plan_actions: int = 8
     max_exec_actions: int = 16

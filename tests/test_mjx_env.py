@@ -110,6 +110,21 @@ def test_localization_and_external_faults(scen):
 
 @pytest.mark.mjx
 @pytest.mark.timeout(400)
+def test_healthy_fleet_rarely_fails():
+    # A physics regression guard: with no faults, picks and places must hold. Measured with the
+    # pinned model: 0, 3 and 1 failures in 32-robot healthy fleets on three seeds; a solver with
+    # 2 iterations (bench_sim variant iter2, which passes every other test here) failed 8 of 32.
+    # This seed: 25 succeeded, 2 failed, 5 still running at step 160.
+    tr = fleet.simulate_fleet(jax.random.key(11), CFG, n_robots=4 * B, rates=F.FaultRates(0.0, 0.0, 0.0, 0.0),
+                              chunk_size=B, progress=False)
+    st, am = np.asarray(tr.batch.action_status), np.asarray(tr.batch.action_mask)
+    last = np.asarray([st[b][am[b]][-1] for b in range(4 * B)])
+    assert np.sum(last == 1) <= 5, f"{np.sum(last == 1)} of {4 * B} healthy plans failed"
+    assert np.sum(last == 0) >= 20, f"only {np.sum(last == 0)} of {4 * B} healthy plans succeeded in 160 steps"
+
+
+@pytest.mark.mjx
+@pytest.mark.timeout(400)
 def test_fleet_deterministic_roundtrip_resume(tmp_path, scen):
     rates = F.FaultRates(0.3, 0.3, 0.3, 0.3)
     key = jax.random.key(7)
