@@ -121,3 +121,19 @@ def test_kernel_pads_a_partial_last_block():
     got, ll = e_step_pallas(_as(params, jnp.float32), part, G, interpret=True, block_plans=4)
     _assert_counts_close(got, ref)
     np.testing.assert_allclose(float(ll), float(ll_ref), rtol=1e-6)
+
+
+def test_kernel_on_long_plans_of_the_benchmark_workload():
+    # T = 256, K = 16, M = 8, one channel: float32 counts stay within ~1e-6 relative of float64
+    from hhmm_jax.params import default_params
+    from hhmm_jax.sampling import reference_spec, reference_workload
+    spec = reference_spec()
+    g = len(spec.groups)
+    params = default_params(spec)
+    batch = reference_workload(jax.random.key(3), 4, T=256, K=16, M=8)
+    ref, ll_ref = e_step(_as(params, jnp.float64), batch, None, g, jnp.float64)
+    got, ll = e_step_pallas(_as(params, jnp.float32), batch, g, interpret=True, block_plans=4)
+    for name, a, b in zip(ref._fields, got, ref):
+        a, b = np.asarray(a, np.float64), np.asarray(b)
+        np.testing.assert_array_less(np.abs(a - b) / np.maximum(1.0, np.abs(b)), 1e-5, err_msg=name)
+    np.testing.assert_allclose(float(ll), float(ll_ref), rtol=1e-6)
