@@ -43,6 +43,7 @@ same shapes, dtypes and ``max_iter`` reuses the compiled loop.
 from __future__ import annotations
 
 import functools
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -215,13 +216,24 @@ def fit_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels | N
       reorder: apply :func:`learning.order.canonical_order` to the result (label switching).
       dtype: float32 or float64 (default float64 if x64 is enabled).
       engine: the E-step (:data:`ENGINES`): ``"auto"`` runs the Pallas kernel on a
-        GPU for float32 fits without labels, else the XLA E-step.
+        GPU for float32 fits without labels, else the XLA E-step; if the kernel
+        fails (compilation or run), ``"auto"`` warns and reruns with the XLA E-step.
     Returns:
       :class:`EMResult`.
     """
-    prepared = prepare_em(init, batch, spec, labels=labels, tol=tol, max_iter=max_iter, prior=prior,
-                          structure=structure, on_empty=on_empty, dtype=dtype, engine=engine)
-    res = run_prepared(prepared)
+    kw = dict(labels=labels, tol=tol, max_iter=max_iter, prior=prior, structure=structure, on_empty=on_empty,
+              dtype=dtype)
+    prepared = prepare_em(init, batch, spec, engine=engine, **kw)
+    try:
+        res = run_prepared(prepared)
+    except Exception as e:  # noqa: BLE001 -- only the automatic choice of the kernel falls back
+        if engine != "auto" or prepared.engine == "xla":
+            raise
+        warnings.warn(f"fit_em: the Pallas E-step failed ({type(e).__name__}: {str(e)[:300]}); running the "
+                      f"XLA E-step instead (pass engine='xla' to skip the kernel, engine='pallas' to see the "
+                      f"error)", RuntimeWarning, stacklevel=2)
+        prepared = prepare_em(init, batch, spec, engine="xla", **kw)
+        res = run_prepared(prepared)
     if reorder:
         res = res._replace(params=canonical_order(res.params, prepared.structure))
     return res

@@ -137,3 +137,23 @@ def test_kernel_on_long_plans_of_the_benchmark_workload():
         a, b = np.asarray(a, np.float64), np.asarray(b)
         np.testing.assert_array_less(np.abs(a - b) / np.maximum(1.0, np.abs(b)), 1e-5, err_msg=name)
     np.testing.assert_allclose(float(ll), float(ll_ref), rtol=1e-6)
+
+
+def test_auto_falls_back_to_xla_with_a_warning_if_the_kernel_fails(monkeypatch):
+    import learning.em as em
+    params, batch = _case(8)
+    real_choose = em.choose_engine
+    monkeypatch.setattr(em, "choose_engine", lambda b, l, d, engine="auto": (
+        ("pallas_interpret", "stand-in GPU") if engine == "auto" else real_choose(b, l, d, engine)))
+
+    def broken(*a, **k):
+        raise RuntimeError("stand-in Triton compile failure")
+
+    monkeypatch.setattr(em, "e_step_pallas", broken)
+    kw = dict(tol=0.0, max_iter=2, reorder=False, dtype=jnp.float32)
+    with pytest.warns(RuntimeWarning, match="stand-in Triton compile failure"):
+        got = fit_em(params, batch, SPEC, engine="auto", **kw)
+    ref = fit_em(params, batch, SPEC, engine="xla", **kw)
+    np.testing.assert_array_equal(np.asarray(got.log_likelihood), np.asarray(ref.log_likelihood))
+    with pytest.raises(RuntimeError, match="stand-in"):          # asked for explicitly: no fallback
+        fit_em(params, batch, SPEC, engine="pallas_interpret", **kw)
