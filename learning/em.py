@@ -112,18 +112,18 @@ def choose_engine(batch: PlanBatch, labels: Labels | None, dtype, engine: str = 
         raise ValueError(f"engine: {engine!r}; choose from {ENGINES}")
     if engine == "xla":
         return "xla", "asked for"
-    why = None
     if labels is not None:
         why = "labels clamp the evidence (the kernel has no evidence input)"
     elif jnp.dtype(dtype) != jnp.float32:
         why = f"dtype {jnp.dtype(dtype)}: the kernel is float32"
     elif batch.shape[2] > MAX_K_BITS:
         why = f"K={batch.shape[2]} > {MAX_K_BITS} (related-action bit mask)"
-    elif engine != "pallas_interpret":
-        ok, reason = pallas_applicable(batch)
-        why = None if ok else reason
-    if why is None:
-        return engine if engine != "auto" else "pallas", "GPU" if engine == "auto" else "asked for"
+    elif engine == "pallas_interpret":
+        return engine, "asked for"
+    else:
+        ok, why = pallas_applicable(batch)
+        if ok:
+            return "pallas", "GPU" if engine == "auto" else "asked for"
     if engine == "auto":
         return "xla", why
     raise ValueError(f"engine={engine!r} does not apply: {why}; use engine='auto' or 'xla'")

@@ -50,9 +50,49 @@ def n_stats(C: int, V: int) -> int:
     return 18 + 2 * C * V
 
 
+def backward_step(beta, acc, ap, started, sa_t, sa_prev, ys, rel, prm, E, C, V, good):
+    """One step ``t`` of the scaled backward recursion with the expected counts, on lanes.
+
+    ``beta``: 4 arrays ``beta_t``; ``acc``: the ``S`` per-lane statistics (module
+    docstring); ``ap``: 4 arrays ``alpha_{t-1}`` (the start state at ``t = 0``);
+    ``started``: the lane had its first boundary before ``t``; ``good``: the
+    lane's evidence is possible (its counts are kept). Returns ``(beta_{t-1}, acc)``.
+    """
+    pi_up, A_up, pi_low, A_low = prm
+    pred, act, bnd, start, _ = _predict_lanes(ap, started, sa_t, sa_prev, rel, None, None, prm)
+    lik0, lik1 = _emission_lanes(ys, E, C, V)
+    e = (lik0, lik1, lik0, lik1)
+    cn = (pred[0] * e[0] + pred[1] * e[1]) + (pred[2] * e[2] + pred[3] * e[3])
+    ok = act & (cn > 0) & (cn < jnp.inf)
+    safe = jnp.where(ok, cn, 1.0)
+    w = tuple(jnp.where(ok, beta[j] * e[j] / safe, beta[j]) for j in range(4))
+    gamma = tuple(pred[j] * w[j] for j in range(4))              # alpha_t beta_t
+    m = ok & good
+    per_u = tuple(pi_low[v][0] * w[2 * v] + pi_low[v][1] * w[2 * v + 1] for v in range(2))
+    later = m & bnd & jnp.logical_not(start)
+    inside = m & jnp.logical_not(bnd)
+    add = lambda mask, x: jnp.where(mask, x, 0.0)
+    new = [add(m & start, gamma[2 * u] + gamma[2 * u + 1]) for u in range(2)]
+    new += [add(later, (ap[2 * u] + ap[2 * u + 1]) * A_up[u][v] * per_u[v]) for u in range(2) for v in range(2)]
+    new += [add(m & bnd, gamma[j]) for j in range(4)]
+    new += [add(inside, ap[2 * u + z] * A_low[u][z][z2] * w[2 * u + z2])
+            for u in range(2) for z in range(2) for z2 in range(2)]
+    for c in range(C):
+        for z in range(2):
+            gz = gamma[z] + gamma[2 + z]
+            new += [add(m & (ys[c] == v), gz) for v in range(V)]
+    acc = tuple(x + d for x, d in zip(acc, new))
+    upper_b = tuple(A_up[u][0] * per_u[0] + A_up[u][1] * per_u[1] for u in range(2))
+    restart = pi_up[0] * per_u[0] + pi_up[1] * per_u[1]
+    beta = tuple(jnp.where(start, restart, jnp.where(
+        bnd, upper_b[u], jnp.where(act, A_low[u][z][0] * w[2 * u] + A_low[u][z][1] * w[2 * u + 1],
+                                   w[2 * u + z])))
+        for u in range(2) for z in range(2))
+    return beta, acc
+
+
 def _kernel(sym_ref, sa_ref, rel_ref, prm_ref, alpha_ref, cnt_ref, ll_ref, *, T, C, V, P):
     mm, prm, E, rel, a0 = kernel_lanes(prm_ref, rel_ref, P, C, V)
-    pi_up, A_up, pi_low, A_low = prm
     BB, M = rel.shape
 
     # 1. forward: normalised alpha_t to the scratch; the step of each lane's first boundary
@@ -80,37 +120,8 @@ def _kernel(sym_ref, sa_ref, rel_ref, prm_ref, alpha_ref, cnt_ref, ll_ref, *, T,
         sa_t = sa_ref[:, t][:, None]
         sa_prev = jnp.where(t > 0, sa_ref[:, tp][:, None], -1)
         ap = tuple(jnp.where(t > 0, alpha_ref[j, :, tp, :], a0[j]) for j in range(4))   # alpha_{t-1}
-        pred, act, bnd, start, _ = _predict_lanes(ap, t > first, sa_t, sa_prev, rel, None, None, prm)
-        ys = symbols_at(sym_ref, t, C)
-        lik0, lik1 = _emission_lanes(ys, E, C, V)
-        e = (lik0, lik1, lik0, lik1)
-        cn = (pred[0] * e[0] + pred[1] * e[1]) + (pred[2] * e[2] + pred[3] * e[3])
-        ok = act & (cn > 0) & (cn < jnp.inf)
-        safe = jnp.where(ok, cn, 1.0)
-        w = tuple(jnp.where(ok, beta[j] * e[j] / safe, beta[j]) for j in range(4))
-        gamma = tuple(pred[j] * w[j] for j in range(4))              # alpha_t beta_t
-        m = ok & good
-        per_u = tuple(pi_low[v][0] * w[2 * v] + pi_low[v][1] * w[2 * v + 1] for v in range(2))
-        later = m & bnd & jnp.logical_not(start)
-        inside = m & jnp.logical_not(bnd)
-        add = lambda mask, x: jnp.where(mask, x, 0.0)
-        new = [add(m & start, gamma[2 * u] + gamma[2 * u + 1]) for u in range(2)]
-        new += [add(later, (ap[2 * u] + ap[2 * u + 1]) * A_up[u][v] * per_u[v]) for u in range(2) for v in range(2)]
-        new += [add(m & bnd, gamma[j]) for j in range(4)]
-        new += [add(inside, ap[2 * u + z] * A_low[u][z][z2] * w[2 * u + z2])
-                for u in range(2) for z in range(2) for z2 in range(2)]
-        for c in range(C):
-            for z in range(2):
-                gz = gamma[z] + gamma[2 + z]
-                new += [add(m & (ys[c] == v), gz) for v in range(V)]
-        acc = tuple(x + d for x, d in zip(acc, new))
-        upper_b = tuple(A_up[u][0] * per_u[0] + A_up[u][1] * per_u[1] for u in range(2))
-        restart = pi_up[0] * per_u[0] + pi_up[1] * per_u[1]
-        beta = tuple(jnp.where(start, restart, jnp.where(
-            bnd, upper_b[u], jnp.where(act, A_low[u][z][0] * w[2 * u] + A_low[u][z][1] * w[2 * u + 1],
-                                       w[2 * u + z])))
-            for u in range(2) for z in range(2))
-        return beta, acc
+        return backward_step(beta, acc, ap, t > first, sa_t, sa_prev, symbols_at(sym_ref, t, C), rel, prm, E,
+                             C, V, good)
 
     ones = jnp.ones((BB, M), jnp.float32)
     S = n_stats(C, V)
@@ -145,6 +156,13 @@ def _launch(sym, sa, rel, lane, *, T, M, C, V, block_plans, num_warps, interpret
     _, counts, ll = pl.pallas_call(kernel, out_shape=out_shape, grid=(pl.cdiv(B, BB),), in_specs=in_specs,
                                    out_specs=out_specs, interpret=interpret, **kw)(sym, sa, rel, lane)
     return counts[:, :B0], ll[:B0]
+
+
+def _split_stats(per_group, n_groups: int, C: int, V: int) -> Counts:
+    S = n_stats(C, V)
+    o = [0, 2, 6, 10, 18, S]
+    shapes = [(2,), (2, 2), (2, 2), (2, 2, 2), (C, 2, V)]
+    return Counts(*(per_group[:, o[i]:o[i + 1]].reshape((n_groups,) + shapes[i]) for i in range(5)))
 
 
 def e_step_pallas(params: HHMMParams, batch: PlanBatch, n_groups: int, *, block_plans: int = 16,
@@ -189,9 +207,7 @@ def e_step_pallas(params: HHMMParams, batch: PlanBatch, n_groups: int, *, block_
               split(gid, 0, n_groups))
         per_group, ll = jax.lax.map(lambda a: pooled(*a), xs)
         per_group, ll = per_group.sum(0), ll.sum()
-    o = [0, 2, 6, 10, 18, S]
-    shapes = [(2,), (2, 2), (2, 2), (2, 2, 2), (C, 2, V)]
-    return Counts(*(per_group[:, o[i]:o[i + 1]].reshape((n_groups,) + shapes[i]) for i in range(5))), ll
+    return _split_stats(per_group, n_groups, C, V), ll
 
 
-__all__ = ["e_step_pallas", "n_stats", "DEFAULT_CHUNK_PLANS"]
+__all__ = ["e_step_pallas", "backward_step", "n_stats", "DEFAULT_CHUNK_PLANS"]
