@@ -13,8 +13,9 @@ line-search iterations), ``cg`` (the CG solver), ``capsule_fingers``
 (finger boxes as capsules: capsule-sphere/capsule-capsule collisions instead
 of the convex routines), ``cylinder_foot`` (the pin's box foot as a cylinder),
 ``lean`` (all of ``iter2``, ``capsule_fingers`` and ``cylinder_foot``),
-``valid`` (``iter2`` and ``cylinder_foot``: the two that keep the simulator's
-tests passing, BENCHMARKS.md). C MuJoCo runs for the ``base`` variant only.
+``iter3`` (3 and 6 iterations), ``ls4`` (4 line-search iterations, solver
+iterations unchanged), ``valid`` (``iter3``, ``ls4`` and ``cylinder_foot``: the
+levers that kept the simulator's tests and healthy-fleet outcomes, BENCHMARKS.md). C MuJoCo runs for the ``base`` variant only.
 
 Example (CPU, small)::
 
@@ -78,12 +79,16 @@ def _modify(m, variant):
     """Apply a speed-lever ``variant`` (module docstring) to a C model in place."""
     import mujoco
     parts = {"lean": ("iter2", "capsule_fingers", "cylinder_foot"),
-             "valid": ("iter2", "cylinder_foot")}.get(variant, (variant,))
+             "valid": ("iter3", "ls4", "cylinder_foot")}.get(variant, (variant,))
     for part in parts:
         if part == "base":
             pass
         elif part == "iter2":
             m.opt.iterations, m.opt.ls_iterations = 2, 4
+        elif part == "iter3":
+            m.opt.iterations, m.opt.ls_iterations = 3, 6
+        elif part == "ls4":
+            m.opt.ls_iterations = 4
         elif part == "cg":
             m.opt.solver = mujoco.mjtSolver.mjSOL_CG
         elif part == "capsule_fingers":
