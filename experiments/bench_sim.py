@@ -152,6 +152,15 @@ def _bench_sizes(a, cfg, m, ix, variant, jax, mujoco, mj_rollout, np, env, F, P)
     return rows
 
 
+def plans_finished(batch):
+    """``[B]`` bool: the robot's last executed action ended (success or failure), not still running."""
+    import numpy as np
+    from hhmm_jax.spec import STATUS_CODES
+    st, am = np.asarray(batch.action_status), np.asarray(batch.action_mask)
+    last = np.take_along_axis(st, np.maximum(am.sum(1) - 1, 0)[:, None], axis=1)[:, 0]
+    return am.any(1) & (last != STATUS_CODES["running"])
+
+
 def fleet(a, rows, env, jax):
     if a.fleet:
         from mjx_env.fleet import simulate_fleet
@@ -162,9 +171,12 @@ def fleet(a, rows, env, jax):
                                 progress=False)
             secs = time.perf_counter() - t0
             T = tr.batch.symbols.shape[1]
+            done = plans_finished(tr.batch)
             fleet_rows.append(dict(fleet=a.fleet, attempt=attempt, seconds=secs, obs_steps=T,
-                                   physics_steps=a.fleet * T * env.SimConfig().substeps))
-            print(f"fleet of {a.fleet} robots, {T} observation steps, whole plan -> traces ({attempt}): {secs:.1f} s")
+                                   physics_steps=a.fleet * T * env.SimConfig().substeps,
+                                   plans_finished=int(done.sum())))
+            print(f"fleet of {a.fleet} robots, {T} observation steps, whole plan -> traces ({attempt}): {secs:.1f} s; "
+                  f"{int(done.sum())} of {a.fleet} plans finished (the others still running at the last step)")
         rows.append({"fleet": fleet_rows})
 
 
