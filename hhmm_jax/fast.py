@@ -92,6 +92,19 @@ def _related_bits(related) -> jax.Array:
 
 # ---- one step on lanes (shared by both engines) ------------------------------------------------------
 
+def step_masks(sa_t, sa_prev, rel):
+    """``(act, bnd, step_ok)`` of one step on lanes, derived from the step actions and related bits.
+
+    ``sa_t``/``sa_prev``: this and the previous step's action (``-1`` off the plan),
+    broadcasting to the lanes; ``rel``: the lanes' related-action bits. A lane is
+    active where its model is related to the step's action, and at a boundary on
+    an active step whose action differs from the previous step's.
+    """
+    step_ok = sa_t >= 0
+    act = (jnp.bitwise_and(jnp.right_shift(rel, jnp.maximum(sa_t, 0)), 1) != 0) & step_ok
+    return act, act & (sa_t != sa_prev), step_ok
+
+
 def _predict_lanes(a, started, sa_t, sa_prev, rel, act_given, bnd_given, prm):
     """The predicted state of one step on lane arrays of any common shape.
 
@@ -102,13 +115,10 @@ def _predict_lanes(a, started, sa_t, sa_prev, rel, act_given, bnd_given, prm):
     """
     pi_up, A_up, pi_low, A_low = prm
     a00, a01, a10, a11 = a
-    step_ok = sa_t >= 0
     if act_given is None:
-        sh = jnp.maximum(sa_t, 0)
-        act = (jnp.bitwise_and(jnp.right_shift(rel, sh), 1) != 0) & step_ok
-        bnd = act & (sa_t != sa_prev)
+        act, bnd, step_ok = step_masks(sa_t, sa_prev, rel)
     else:
-        act, bnd = act_given, bnd_given
+        act, bnd, step_ok = act_given, bnd_given, sa_t >= 0
     start = bnd & jnp.logical_not(started)
     # inside an action: u kept, z -> w
     l00 = a00 * A_low[0][0][0] + a01 * A_low[0][1][0]

@@ -31,9 +31,10 @@ import jax
 import jax.numpy as jnp
 
 from hhmm_jax.batch import PlanBatch
-from hhmm_jax.fast import (MAX_K_BITS, _emission_rows, _triton_params, _unpack, block_size, default_chunk_plans,
-                           kernel_inputs, over_plan_chunks, pad_to_blocks, pallas_applicable, symbols_at)
-from hhmm_jax.inference import ViterbiResult, _gather_steps, check_compatible, resolve_dtype, viterbi_exact
+from hhmm_jax.fast import (MAX_K_BITS, _emission_lanes, _emission_rows, _triton_params, _unpack, block_size,
+                           default_chunk_plans, kernel_inputs, over_plan_chunks, pad_to_blocks, pallas_applicable,
+                           step_masks, symbols_at)
+from hhmm_jax.inference import ViterbiResult, check_compatible, resolve_dtype, viterbi_exact, viterbi_result
 from hhmm_jax.params import HHMMParams
 
 N_TRANS = 18
@@ -44,21 +45,6 @@ N_TRANS = 18
 
 def _i32(x):
     return jnp.int32(x)
-
-
-def _log_emission(ys, E, C, V):
-    """``[log P(y_t | z=0), log P(y_t | z=1)]`` on lanes: the product over channels (a missing
-    symbol, ``-1``, contributes 1), then the log, as :func:`~hhmm_jax.chain.emission_likelihood`."""
-    out = []
-    for z in range(2):
-        prod = None
-        for c in range(C):
-            f = jnp.where(ys[c] < 0, jnp.float32(1), jnp.float32(0))
-            for v in range(V):
-                f = jnp.where(ys[c] == v, E[c][z][v], f)
-            prod = f if prod is None else prod * f
-        out.append(jnp.log(prod))
-    return out
 
 
 def _first_max(x0, x1):
@@ -76,9 +62,7 @@ def _vstep(d, offset, started, sa_t, sa_prev, rel, ys, lprm, E, C, V):
     Returns ``(d, offset, started, bp)`` with ``bp`` the packed backpointers (int32 in 0..255).
     """
     pi_up, A_up, pi_low, A_low = lprm
-    ok = sa_t >= 0
-    act = (jnp.bitwise_and(jnp.right_shift(rel, jnp.maximum(sa_t, 0)), 1) != 0) & ok
-    bnd = act & (sa_t != sa_prev)
+    act, bnd, _ = step_masks(sa_t, sa_prev, rel)
     start = bnd & jnp.logical_not(started)
     # boundary: best z for each u, then the best u for each u'
     top = [_first_max(d[2 * u], d[2 * u + 1]) for u in range(2)]
@@ -88,7 +72,7 @@ def _vstep(d, offset, started, sa_t, sa_prev, rel, ys, lprm, E, C, V):
         up_val.append(val)
         up_prev.append(jnp.where(pick, _i32(2) + top[1][1].astype(jnp.int32), top[0][1].astype(jnp.int32)))
     keep = start | jnp.logical_not(act)
-    ll = _log_emission(ys, E, C, V)
+    ll = [jnp.log(x) for x in _emission_lanes(ys, E, C, V)]
     new, bps = [], []
     for s in range(4):
         u, w = divmod(s, 2)
@@ -247,17 +231,6 @@ def _pallas_impl(params, batch: PlanBatch, block_plans, num_warps, interpret=Fal
 
 # ---- labels, the entry point ------------------------------------------------------------------------------
 
-def _result(batch: PlanBatch, states, best) -> ViterbiResult:
-    """The :class:`ViterbiResult` of a state path ``[B, T, M]`` (``2 u + z``) and per-lane best ``[B, M]``,
-    with the masks and ``-1`` conventions of :func:`viterbi_exact`."""
-    s = states.astype(jnp.int32)
-    has_u = (jnp.cumsum(batch.boundary, axis=1) > 0) & batch.step_mask[:, :, None]
-    u = jnp.where(has_u, jnp.right_shift(s, 1), -1).astype(jnp.int8)
-    z = jnp.where(batch.active, jnp.bitwise_and(s, 1), -1).astype(jnp.int8)
-    u_action = jnp.where(batch.related, _gather_steps(u, batch.action_start), -1).astype(jnp.int8)
-    return ViterbiResult(u, z, u_action, jnp.where(batch.model_mask, best, 0.0).sum(-1))
-
-
 @functools.partial(jax.jit, static_argnames=("method", "block_plans", "num_warps", "interpret", "fused",
                                              "chunk_plans"))
 def _fast_viterbi(params, batch, method, block_plans, num_warps, interpret, fused, chunk_plans=0):
@@ -265,7 +238,7 @@ def _fast_viterbi(params, batch, method, block_plans, num_warps, interpret, fuse
         _, states, best = _pallas_impl(params, batch, block_plans, num_warps, interpret, fused)
     else:
         states, best = over_plan_chunks(lambda b: _scan_impl(params, b), batch, chunk_plans)
-    return _result(batch, states, best)
+    return viterbi_result(batch, states, best)
 
 
 def choose_method(params: HHMMParams, batch: PlanBatch, method: str = "auto",

@@ -311,14 +311,19 @@ def _viterbi(params, batch, dtype):
         return s_prev.astype(jnp.int32), s_next
 
     _, states = jax.lax.scan(back, last.astype(jnp.int32), bps, reverse=True)   # [T, B, M]
-    states = jnp.moveaxis(states, 0, 1)
+    return viterbi_result(batch, jnp.moveaxis(states, 0, 1), best)
+
+
+def viterbi_result(batch: PlanBatch, states: jax.Array, best: jax.Array) -> ViterbiResult:
+    """The :class:`ViterbiResult` of a decoded path: ``states [B, T, M]`` (``2 u + z``, any int
+    dtype) and the per-model best log-probability ``best [B, M]``, with the masks and ``-1``
+    conventions documented there (shared by :func:`viterbi_exact` and the fast decoder)."""
+    s = states.astype(jnp.int32)
     started = jnp.cumsum(batch.boundary, axis=1) > 0
-    u = jnp.where(started & batch.step_mask[:, :, None], states // 2, -1).astype(jnp.int8)
-    z = jnp.where(batch.active, states % 2, -1).astype(jnp.int8)
-    u_act = _gather_steps(u, batch.action_start)
-    u_act = jnp.where(batch.related, u_act, -1).astype(jnp.int8)
-    log_prob = jnp.where(batch.model_mask, best, 0.0).sum(-1)
-    return ViterbiResult(u, z, u_act, log_prob)
+    u = jnp.where(started & batch.step_mask[:, :, None], s // 2, -1).astype(jnp.int8)
+    z = jnp.where(batch.active, s % 2, -1).astype(jnp.int8)
+    u_act = jnp.where(batch.related, _gather_steps(u, batch.action_start), -1).astype(jnp.int8)
+    return ViterbiResult(u, z, u_act, jnp.where(batch.model_mask, best, 0.0).sum(-1))
 
 
 def viterbi_exact(params: HHMMParams, batch: PlanBatch, dtype=jnp.float32) -> ViterbiResult:
@@ -330,4 +335,4 @@ def viterbi_exact(params: HHMMParams, batch: PlanBatch, dtype=jnp.float32) -> Vi
 
 __all__ = ["FilterResult", "SmoothResult", "ViterbiResult", "FilterState", "filter_exact", "smooth_exact",
            "viterbi_exact", "init_filter_state", "filter_update", "forward_scan", "backward_scan",
-           "check_compatible", "resolve_dtype"]
+           "check_compatible", "resolve_dtype", "viterbi_result"]
