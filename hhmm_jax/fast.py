@@ -212,15 +212,10 @@ def _scan_chunked(params, batch: PlanBatch, outputs, out_dtype, unroll, masks, c
 def _scan_impl(params, batch: PlanBatch, outputs, out_dtype, unroll, masks):
     B, T, K, M, C = batch.shape
     dtype = jnp.float32
-    table, C_, V = _param_table(params, dtype)
-    g = jnp.clip(batch.model_group, 0, None)
-    lane = jnp.moveaxis(table[g], -1, 0)                      # [P, B, M]
-    prm = _unpack(lane)
-    E = _emission_rows(lane, C, V)
-    pi_up, _, pi_low, _ = prm
-    start_state = tuple(pi_up[u] * pi_low[u][z] for u in range(2) for z in range(2))
+    _, _, rel, lane, V = kernel_inputs(params, batch)           # lane [P, B, M]
+    _, prm, E, _, start_state = kernel_lanes(lane, rel, lane.shape[0], C, V)
     mm = batch.model_mask
-    rel = _related_bits(batch.related) if masks == "derive" else None
+    rel = rel if masks == "derive" else None
     sym_tm = jnp.moveaxis(batch.symbols, 1, 0)                 # [T, B, M, C] (int8)
     sa_tm = jnp.moveaxis(batch.step_action.astype(jnp.int32), 1, 0)   # [T, B]
     want_up, want_low = "p_up" in outputs or "p_up_action_end" in outputs, "p_low" in outputs
@@ -260,7 +255,8 @@ def _scan_impl(params, batch: PlanBatch, outputs, out_dtype, unroll, masks):
 # ---- engine 2: a Pallas (Triton) kernel -----------------------------------------------------------------
 
 def kernel_lanes(prm_ref, rel_ref, P, C, V):
-    """A lane kernel's per-block set-up from its parameter and related-bits blocks.
+    """A lane kernel's per-block set-up from its parameter and related-bits blocks (refs in a
+    kernel, or the :func:`kernel_inputs` arrays themselves in the scan engine).
 
     Returns ``(mm, prm, E, rel, a0)``: the model mask ``[BB, M]``, the named
     parameter rows (:func:`_unpack`), the emission rows, the related bits and
@@ -380,6 +376,16 @@ def pad_to_blocks(BB: int, sym, sa, rel, lane, *more):
                 *(grow(x, axis, fill) for x, axis, fill in more))
 
 
+def kernel_in_specs(BB: int, T: int, M: int, C: int, P: int) -> list:
+    """The ``BlockSpec`` of each :func:`kernel_inputs` array (``sym, sa, rel, lane``): one program
+    reads a block of ``BB`` plans, all steps and models."""
+    from jax.experimental import pallas as pl
+    sym_block = (BB, T, M) if C == 1 else (BB, T, M, C)
+    sym_map = (lambda i: (i, 0, 0)) if C == 1 else (lambda i: (i, 0, 0, 0))
+    return [pl.BlockSpec(sym_block, sym_map), pl.BlockSpec((BB, T), lambda i: (i, 0)),
+            pl.BlockSpec((BB, M), lambda i: (i, 0)), pl.BlockSpec((P, BB, M), lambda i: (0, i, 0))]
+
+
 def symbols_at(sym_ref, t, C):
     """The ``C`` int32 symbol arrays ``[BB, M]`` of step ``t`` from a kernel's symbol block."""
     if C == 1:
@@ -398,13 +404,7 @@ def _pallas_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, num_
                                                    (batch.action_mask.astype(jnp.int32), 0, 0))
     flags = ("p_up" in outputs, "p_low" in outputs, "p_up_action_end" in outputs, "log_likelihood" in outputs)
     grid = (pl.cdiv(B, BB),)
-    sym_block = (BB, T, M) if C == 1 else (BB, T, M, C)
-    sym_map = (lambda i: (i, 0, 0)) if C == 1 else (lambda i: (i, 0, 0, 0))
-    in_specs = [pl.BlockSpec(sym_block, sym_map),
-                pl.BlockSpec((BB, T), lambda i: (i, 0)),
-                pl.BlockSpec((BB, M), lambda i: (i, 0)),
-                pl.BlockSpec((P, BB, M), lambda i: (0, i, 0)),
-                pl.BlockSpec((BB, K), lambda i: (i, 0))]
+    in_specs = kernel_in_specs(BB, T, M, C, P) + [pl.BlockSpec((BB, K), lambda i: (i, 0))]
     out_shape, out_specs = [], []
     if flags[0]:
         out_shape.append(jax.ShapeDtypeStruct((B, T, M), out_dtype))

@@ -32,8 +32,8 @@ import jax.numpy as jnp
 
 from hhmm_jax.batch import PlanBatch
 from hhmm_jax.fast import (MAX_K_BITS, _emission_lanes, _emission_rows, _triton_params, _unpack, block_size,
-                           default_chunk_plans, kernel_inputs, over_plan_chunks, pad_to_blocks, pallas_applicable,
-                           step_masks, symbols_at)
+                           default_chunk_plans, kernel_in_specs, kernel_inputs, over_plan_chunks, pad_to_blocks,
+                           pallas_applicable, step_masks, symbols_at)
 from hhmm_jax.inference import ViterbiResult, check_compatible, resolve_dtype, viterbi_exact, viterbi_result
 from hhmm_jax.params import HHMMParams
 
@@ -204,12 +204,9 @@ def _pallas_impl(params, batch: PlanBatch, block_plans, num_warps, interpret=Fal
     P = lane.shape[0]
     BB = block_size(block_plans, B)
     Bp, (sym, sa, rel, lane) = pad_to_blocks(BB, sym, sa, rel, lane)
-    sym_block = (BB, T, M) if C == 1 else (BB, T, M, C)
-    sym_map = (lambda i: (i, 0, 0)) if C == 1 else (lambda i: (i, 0, 0, 0))
     btm = pl.BlockSpec((BB, T, M), lambda i: (i, 0, 0))
     bm = pl.BlockSpec((BB, M), lambda i: (i, 0))
-    in_specs = [pl.BlockSpec(sym_block, sym_map), pl.BlockSpec((BB, T), lambda i: (i, 0)), bm,
-                pl.BlockSpec((P, BB, M), lambda i: (0, i, 0))]
+    in_specs = kernel_in_specs(BB, T, M, C, P)
     int8_btm = jax.ShapeDtypeStruct((Bp, T, M), jnp.int8)
     best_shape = jax.ShapeDtypeStruct((Bp, M), jnp.float32)
     call = functools.partial(pl.pallas_call, grid=(pl.cdiv(Bp, BB),), interpret=interpret,

@@ -36,8 +36,8 @@ import jax
 import jax.numpy as jnp
 
 from hhmm_jax.batch import PlanBatch
-from hhmm_jax.fast import (_emission_lanes, _predict_lanes, _step_math, _triton_params, block_size, kernel_inputs,
-                           kernel_lanes, pad_to_blocks, symbols_at)
+from hhmm_jax.fast import (_emission_lanes, _predict_lanes, _step_math, _triton_params, block_size, kernel_in_specs,
+                           kernel_inputs, kernel_lanes, pad_to_blocks, symbols_at)
 from hhmm_jax.params import HHMMParams
 from learning.stats import Counts
 
@@ -139,12 +139,7 @@ def _launch(sym, sa, rel, lane, *, T, M, C, V, block_plans, num_warps, interpret
     S = n_stats(C, V)
     BB = block_size(block_plans, B0)
     B, (sym, sa, rel, lane) = pad_to_blocks(BB, sym, sa, rel, lane)
-    sym_block = (BB, T, M) if C == 1 else (BB, T, M, C)
-    sym_map = (lambda i: (i, 0, 0)) if C == 1 else (lambda i: (i, 0, 0, 0))
-    in_specs = [pl.BlockSpec(sym_block, sym_map),
-                pl.BlockSpec((BB, T), lambda i: (i, 0)),
-                pl.BlockSpec((BB, M), lambda i: (i, 0)),
-                pl.BlockSpec((P, BB, M), lambda i: (0, i, 0))]
+    in_specs = kernel_in_specs(BB, T, M, C, P)
     out_shape = [jax.ShapeDtypeStruct((4, B, T, M), jnp.float32),
                  jax.ShapeDtypeStruct((S, B, M), jnp.float32),
                  jax.ShapeDtypeStruct((B, M), jnp.float32)]
