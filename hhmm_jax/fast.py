@@ -355,7 +355,8 @@ def block_size(block_plans: int, B: int) -> int:
 
 
 def pad_to_blocks(BB: int, sym, sa, rel, lane, *more):
-    """Pad the plan axis of a lane kernel's inputs to a multiple of the block ``BB``: ``(Bp, arrays)``.
+    """Pad the plan axis of a lane kernel's inputs to a multiple of the block ``BB`` (or of a chunk of
+    launches): ``(Bp, arrays)``.
 
     On an H100 a partly filled last block (``B`` not a multiple of ``BB``)
     corrupted outputs of *other* blocks (seen with this module's kernel at

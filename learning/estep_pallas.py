@@ -39,7 +39,7 @@ from hhmm_jax.batch import PlanBatch
 from hhmm_jax.fast import (_emission_lanes, _predict_lanes, _step_math, _triton_params, block_size, kernel_in_specs,
                            kernel_inputs, kernel_lanes, pad_to_blocks, symbols_at)
 from hhmm_jax.params import HHMMParams
-from learning.stats import Counts
+from learning.stats import Counts, pool_by_group
 
 DEFAULT_CHUNK_PLANS = 1 << 17
 """Plans per kernel launch (the scratch of a launch is ``16 T M`` bytes per plan)."""
@@ -153,11 +153,12 @@ def _launch(sym, sa, rel, lane, *, T, M, C, V, block_plans, num_warps, interpret
     return counts[:, :B0], ll[:B0]
 
 
-def _split_stats(per_group, n_groups: int, C: int, V: int) -> Counts:
-    S = n_stats(C, V)
-    o = [0, 2, 6, 10, 18, S]
+def _per_model(counts, C: int, V: int) -> Counts:
+    """The kernel's per-lane statistics ``[S, B, M]`` as :class:`Counts` of ``[B, M, ...]`` arrays."""
+    x = jnp.moveaxis(counts, 0, -1)
+    o = [0, 2, 6, 10, 18, n_stats(C, V)]
     shapes = [(2,), (2, 2), (2, 2), (2, 2, 2), (C, 2, V)]
-    return Counts(*(per_group[:, o[i]:o[i + 1]].reshape((n_groups,) + shapes[i]) for i in range(5)))
+    return Counts(*(x[..., o[i]:o[i + 1]].reshape(x.shape[:-1] + shapes[i]) for i in range(5)))
 
 
 def e_step_pallas(params: HHMMParams, batch: PlanBatch, n_groups: int, *, block_plans: int = 16,
@@ -172,37 +173,23 @@ def e_step_pallas(params: HHMMParams, batch: PlanBatch, n_groups: int, *, block_
     """
     B, T, K, M, C = batch.shape
     sym, sa, rel, lane, V = kernel_inputs(params, batch)
-    S = n_stats(C, V)
-    gid = jnp.where(batch.model_mask, jnp.clip(batch.model_group, 0, None), n_groups)       # [B, M]
     run = functools.partial(_launch, T=T, M=M, C=C, V=V, block_plans=block_plans, num_warps=num_warps,
                             interpret=interpret)
 
-    def pooled(sym, sa, rel, lane, gid):
+    def pooled(sym, sa, rel, lane, group, mask):
         counts, ll = run(sym, sa, rel, lane)
-        flat = jnp.moveaxis(counts, 0, -1).reshape(-1, S)                                  # [B M, S]
-        per_group = jax.ops.segment_sum(flat, gid.reshape(-1), num_segments=n_groups + 1)[:n_groups]
-        return per_group, ll.sum()
+        return pool_by_group(_per_model(counts, C, V), group, mask, n_groups), ll.sum()
 
     chunk = int(chunk_plans or 0)
     if chunk <= 0 or B <= chunk:
-        per_group, ll = pooled(sym, sa, rel, lane, gid)
-    else:
-        n = -(-B // chunk)
-        pad = n * chunk - B
-
-        def split(x, axis, fill):
-            widths = [(0, 0)] * x.ndim
-            widths[axis] = (0, pad)
-            x = jnp.pad(x, widths, constant_values=fill)
-            x = x.reshape(x.shape[:axis] + (n, chunk) + x.shape[axis + 1:])
-            return jnp.moveaxis(x, axis, 0)
-
-        # padded plans: no steps (sa = -1), no models (mask row 0, group = dropped segment)
-        xs = (split(sym, 0, -1), split(sa, 0, -1), split(rel, 0, 0), split(lane, 1, 0.0),
-              split(gid, 0, n_groups))
-        per_group, ll = jax.lax.map(lambda a: pooled(*a), xs)
-        per_group, ll = per_group.sum(0), ll.sum()
-    return _split_stats(per_group, n_groups, C, V), ll
+        return pooled(sym, sa, rel, lane, batch.model_group, batch.model_mask)
+    # whole chunks: the padded plans have no steps and no models, so they add nothing
+    Bp, arrays = pad_to_blocks(chunk, sym, sa, rel, lane, (batch.model_group, 0, 0), (batch.model_mask, 0, False))
+    n = Bp // chunk
+    xs = tuple(jnp.moveaxis(x.reshape(x.shape[:axis] + (n, chunk) + x.shape[axis + 1:]), axis, 0)
+               for x, axis in zip(arrays, (0, 0, 0, 1, 0, 0)))
+    counts, ll = jax.lax.map(lambda a: pooled(*a), xs)
+    return jax.tree_util.tree_map(lambda x: x.sum(0), counts), ll.sum()
 
 
 __all__ = ["e_step_pallas", "backward_step", "n_stats", "DEFAULT_CHUNK_PLANS"]
