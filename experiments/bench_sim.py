@@ -3,9 +3,9 @@
 MJX: ``mjx_env.env.rollout`` (controller + sensors + physics, the full fleet
 simulator) for ``--steps`` observation steps; reported as physics steps per
 second = robots x steps x substeps / run time. Compile time is separate.
-C MuJoCo: ``mujoco.rollout`` stepping the same model with the same per-robot
-control sequences (recorded from... a fixed open-loop drive/grasp control
-pattern, same length) on ``--threads`` host threads.
+C MuJoCo: ``mujoco.rollout`` stepping the same model for the same number of
+physics steps with a fixed open-loop drive/grasp control pattern (physics
+only, no controller or sensors) on ``--threads`` host threads.
 
 ``--variants`` times the same rollout on modified models (speed levers,
 not adopted physics: see BENCHMARKS.md): ``iter2`` (2 solver iterations, 4
@@ -15,7 +15,8 @@ of the convex routines), ``cylinder_foot`` (the pin's box foot as a cylinder),
 ``lean`` (all of ``iter2``, ``capsule_fingers`` and ``cylinder_foot``),
 ``iter3`` (3 and 6 iterations), ``ls4`` (4 line-search iterations, solver
 iterations unchanged), ``valid`` (``iter3``, ``ls4`` and ``cylinder_foot``: the
-levers that kept the simulator's tests and healthy-fleet outcomes, BENCHMARKS.md). C MuJoCo runs for the ``base`` variant only.
+levers that kept the simulator's tests and healthy-fleet outcomes, BENCHMARKS.md).
+C MuJoCo runs for the ``base`` variant only.
 
 Example (CPU, small)::
 
@@ -46,12 +47,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     if a.device:
         os.environ["JAX_PLATFORMS"] = a.device
-    import jax
-    import mujoco
-    import numpy as np
-    from mujoco import rollout as mj_rollout
-
-    from mjx_env import env, faults as F, plans as P, world
+    from mjx_env import env, world
 
     cfg = env.SimConfig(n_steps=a.steps, substeps=a.substeps)
     load_base = world.load_model
@@ -60,7 +56,7 @@ def main(argv=None):
     rows = []
     for variant in a.variants:
         _use_variant(world, env, load_base, variant)
-        rows += _bench_sizes(a, cfg, m, ix, variant, jax, mujoco, mj_rollout, np, env, F, P)
+        rows += _bench_sizes(a, cfg, m, ix, variant)
     _use_variant(world, env, load_base, "base")
     print(f"{'variant':>16} {'robots':>7} {'MJX steps/s':>12} {'MJX run s':>10} {'compile s':>10} "
           f"{'C steps/s':>12} {'C threads':>9}")
@@ -69,7 +65,7 @@ def main(argv=None):
         print(f"{r_['variant']:>16} {r_['robots']:>7} {r_['mjx_steps_per_s']:>12.0f} {r_['mjx_run_s']:>10.2f} "
               f"{r_['mjx_compile_s']:>10.1f} {c}")
     print("device:", rows[0]["device"])
-    fleet(a, rows, env, jax)
+    fleet(a, rows)
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(rows, fh, indent=2)
@@ -112,7 +108,14 @@ def _use_variant(world, env, load_base, variant):
     env._rollout.clear_cache()
 
 
-def _bench_sizes(a, cfg, m, ix, variant, jax, mujoco, mj_rollout, np, env, F, P):
+def _bench_sizes(a, cfg, m, ix, variant):
+    """The MJX rows of one variant (and C MuJoCo's for ``base``) at every ``--sizes`` fleet size."""
+    import jax
+    import mujoco
+    import numpy as np
+    from mujoco import rollout as mj_rollout
+
+    from mjx_env import env, faults as F, plans as P
     rows = []
     for n in a.sizes:
         rng = np.random.default_rng(0)
@@ -127,21 +130,21 @@ def _bench_sizes(a, cfg, m, ix, variant, jax, mujoco, mj_rollout, np, env, F, P)
         jax.block_until_ready(env.rollout(cfg, pa, fl, keys))
         run = time.perf_counter() - t0
         nsteps = n * a.steps * a.substeps
-        # C MuJoCo: same model, an open-loop control pattern of the same length, per robot
-        T = a.steps * a.substeps
-        ctrl = np.zeros((n, T, m.nu))
-        ctrl[:, :, ix.ctrl_drive[0]] = 0.3
-        ctrl[:, :, ix.ctrl_drive[2]] = rng.uniform(-0.5, 0.5, (n, 1))
-        ctrl[:, :, ix.ctrl_lift] = 0.3
-        ctrl[:, :, list(ix.ctrl_finger)] = 0.15
-        d = mujoco.MjData(m)
-        state0 = np.zeros((n, mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS)))
-        mujoco.mj_getState(m, d, state0[0], mujoco.mjtState.mjSTATE_FULLPHYSICS)
-        state0[:] = state0[0]
         row = dict(variant=variant, robots=n, physics_steps=nsteps, mjx_compile_s=first - run, mjx_run_s=run,
                    mjx_steps_per_s=nsteps / run, device=str(jax.devices()[0]))
         print(f"  {variant} {n} robots: MJX {nsteps / run:.3g} steps/s (compile {first - run:.1f} s)", flush=True)
         if variant == "base" and n <= a.c_max_robots:
+            # C MuJoCo: same model, an open-loop control pattern of the same length, per robot
+            T = a.steps * a.substeps
+            ctrl = np.zeros((n, T, m.nu))
+            ctrl[:, :, ix.ctrl_drive[0]] = 0.3
+            ctrl[:, :, ix.ctrl_drive[2]] = rng.uniform(-0.5, 0.5, (n, 1))
+            ctrl[:, :, ix.ctrl_lift] = 0.3
+            ctrl[:, :, list(ix.ctrl_finger)] = 0.15
+            d = mujoco.MjData(m)
+            state0 = np.zeros((n, mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS)))
+            mujoco.mj_getState(m, d, state0[0], mujoco.mjtState.mjSTATE_FULLPHYSICS)
+            state0[:] = state0[0]
             datas = [mujoco.MjData(m) for _ in range(a.threads)]
             with mj_rollout.Rollout(nthread=a.threads) as r:
                 t0 = time.perf_counter()
@@ -161,8 +164,12 @@ def plans_finished(batch):
     return am.any(1) & (last != STATUS_CODES["running"])
 
 
-def fleet(a, rows, env, jax):
+def fleet(a, rows):
+    """With ``--fleet N``: time a whole plan of N robots, simulated and turned into traces (cold, warm)."""
     if a.fleet:
+        import jax
+
+        from mjx_env import env
         from mjx_env.fleet import simulate_fleet
         fleet_rows = []
         for attempt in ("cold", "warm"):

@@ -59,7 +59,8 @@ class RunConfig:
       theta: isolation threshold for the over-threshold set.
       at: isolate at the ``"first"`` or ``"last"`` failed action of each plan.
       max_objects: objects per random plan (1 to ``max_objects``, random classes); the simulator
-        runs ``150 x max_objects`` observation steps, enough for every object's fetch-and-place.
+        runs ``200 x max_objects`` observation steps (:func:`sim_config`), enough for every object's
+        fetch-and-place.
       uci_data: folder of the UCI data set (``None``: :func:`default_uci_dir`); skipped if absent.
       scenarios: reproduce the paper's scenarios and Table 2.
     """

@@ -59,7 +59,7 @@ from learning.estep_pallas import e_step_pallas
 from learning.inputs import check_batch, check_labels, check_loop_settings, checked_fit_inputs
 from learning.order import canonical_order
 from learning.stats import (Counts, check_group_coverage, check_params_for, models_per_group, normalise,
-                            pseudo_counts)
+                            pseudo_counts, structure_mask)
 
 TRACE_COUNT = {"fit_em": 0, "expected_counts": 0}
 """How often the jitted functions were traced (a test checks that a second call does not retrace)."""
@@ -270,7 +270,6 @@ def prepare_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels
     if validate:
         structure = checked_fit_inputs(init, batch, spec, labels, structure)
     elif structure is None:
-        from learning.stats import structure_mask
         structure = structure_mask(init, spec)
     engine, _ = choose_engine(batch, labels, dtype, engine)
     a = None if prior is None else pseudo_counts(structure, prior)

@@ -181,6 +181,11 @@ def _chunked(fn, chunk: int, N: int, args, dtype):
     return jax.tree_util.tree_map(join, out)
 
 
+def _evidence_state_major(ev, T: int, N: int):
+    """``ev [B, T, M, 2, 2]`` (or None) -> ``[T, 2, 2, N]``, the layout of the scans."""
+    return None if ev is None else jnp.moveaxis(jnp.moveaxis(ev, 1, 0).reshape(T, N, 2, 2), 1, -1)
+
+
 def e_step(params: HHMMParams, batch: PlanBatch, ev, n_groups: int, dtype):
     """Expected :class:`Counts` ``[G, ...]`` and the log-likelihood ``[]`` of the batch (jit-able).
 
@@ -190,8 +195,7 @@ def e_step(params: HHMMParams, batch: PlanBatch, ev, n_groups: int, dtype):
     B, T, K, M, C = batch.shape
     N = B * M
     P, lik, act, bnd, st, y = _inputs(params, batch, dtype)
-    pi_up, A_up, pi_low, A_low = P
-    ev_t = None if ev is None else jnp.moveaxis(jnp.moveaxis(ev, 1, 0).reshape(T, N, 2, 2), 1, -1)
+    ev_t = _evidence_state_major(ev, T, N)
     mask = batch.model_mask.reshape(N)
     chunk = CHUNK_CHAINS if jax.default_backend() == "cpu" else GPU_CHUNK_CHAINS
     acc, gz, ll = _chunked(_chain_pass, chunk, N, (P, lik, act, bnd, st, ev_t, mask), dtype)
@@ -214,7 +218,7 @@ def log_likelihood(params: HHMMParams, batch: PlanBatch, ev, dtype) -> jax.Array
     B, T, K, M, C = batch.shape
     N = B * M
     P, lik, act, bnd, st, _ = _inputs(params, batch, dtype)
-    ev_t = None if ev is None else jnp.moveaxis(jnp.moveaxis(ev, 1, 0).reshape(T, N, 2, 2), 1, -1)
+    ev_t = _evidence_state_major(ev, T, N)
     _, _, _, ll = forward(P, lik, act, bnd, st, ev_t, dtype)
     return jnp.where(batch.model_mask.reshape(N), ll, 0.0).sum()
 

@@ -87,9 +87,6 @@ def check_loop_settings(tol, max_iter, max_allowed: int = 100_000) -> tuple[floa
     return tol_f, int(max_iter)
 
 
-__all__ = ["check_batch", "check_labels", "check_loop_settings"]
-
-
 def checked_fit_inputs(init, batch: PlanBatch, spec: Spec, labels: Labels | None, structure):
     """Validate a fit's inputs; returns the structure mask (default: ``init``'s non-zeros)."""
     from learning.stats import check_params_for, check_structure, structure_mask
@@ -100,3 +97,6 @@ def checked_fit_inputs(init, batch: PlanBatch, spec: Spec, labels: Labels | None
     structure = structure_mask(init, spec) if structure is None else structure
     check_structure(structure, spec)
     return structure
+
+
+__all__ = ["check_batch", "check_labels", "check_loop_settings", "checked_fit_inputs"]
