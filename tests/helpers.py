@@ -84,3 +84,13 @@ def stand_in_h100(monkeypatch) -> None:
         pytest.skip(f"Pallas Triton internals not available: {e}")
     monkeypatch.setattr(reg.gpu_info_lib, "get_gpu_info",
                         lambda: GpuInfo(gpu_version=None, arch_name="9.0", compute_capability=90))
+
+
+def many_actions_case(spec: Spec, seed: int = 6):
+    """``(params, plans, batch)``: 3 plans of up to 40 actions padded to K = 64 (past the fast
+    paths' 31-action bit mask), for the fallback tests."""
+    from hhmm_jax.batch import build_batch
+    rng = np.random.default_rng(seed)
+    params = random_params(rng, spec)
+    plans = [random_plan(rng, spec, max_objects=2, max_actions=40, max_len=2) for _ in range(3)]
+    return params, plans, build_batch(plans, spec, shape=(4, 128, 64, 8))

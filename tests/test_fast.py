@@ -10,7 +10,7 @@ from hhmm_jax.batch import build_batch
 from hhmm_jax.fast import ALL_OUTPUTS, choose_method, filter_fast
 from hhmm_jax.inference import filter_exact
 from hhmm_jax.spec import paper_spec
-from tests.helpers import random_params, random_plan, stand_in_h100
+from tests.helpers import many_actions_case, random_params, random_plan, stand_in_h100
 
 SPEC = paper_spec()
 SHAPE = (8, 32, 8, 8)
@@ -85,10 +85,7 @@ def test_fallbacks():
 
 
 def test_many_actions_fall_back_or_use_given_masks():
-    rng = np.random.default_rng(6)
-    params = random_params(rng, SPEC)
-    plans = [random_plan(rng, SPEC, max_objects=2, max_actions=40, max_len=2) for _ in range(3)]
-    batch = build_batch(plans, SPEC, shape=(4, 128, 64, 8))
+    params, _, batch = many_actions_case(SPEC)
     assert choose_method(params, batch)[0] == "exact"
     ref = filter_exact(params, batch)
     _assert_close(filter_fast(params, batch), ref)

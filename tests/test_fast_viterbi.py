@@ -17,7 +17,7 @@ from hhmm_jax.fast_viterbi import choose_method, viterbi_fast
 from hhmm_jax.inference import viterbi_exact
 from hhmm_jax.params import default_params
 from hhmm_jax.spec import paper_spec
-from tests.helpers import random_params, random_plan, stand_in_h100, without_low_similarity
+from tests.helpers import many_actions_case, random_params, random_plan, stand_in_h100, without_low_similarity
 from tests.reference_exact import path_log_prob
 
 SPEC = paper_spec()
@@ -138,10 +138,7 @@ def test_choice_and_fallbacks():
 
 
 def test_many_actions_fall_back_to_exact():
-    rng = np.random.default_rng(6)
-    params = random_params(rng, SPEC)
-    plans = [random_plan(rng, SPEC, max_objects=2, max_actions=40, max_len=2) for _ in range(3)]
-    batch = build_batch(plans, SPEC, shape=(4, 128, 64, 8))
+    params, _, batch = many_actions_case(SPEC)
     assert choose_method(params, batch)[0] == "exact"
     ref = viterbi_exact(params, batch)
     for k in FIELDS:
