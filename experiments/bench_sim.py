@@ -15,8 +15,8 @@ of the convex routines), ``cylinder_foot`` (the pin's box foot as a cylinder),
 ``lean`` (all of ``iter2``, ``capsule_fingers`` and ``cylinder_foot``),
 ``iter3`` (3 and 6 iterations), ``ls4`` (4 line-search iterations, solver
 iterations unchanged), ``valid`` (``iter3``, ``ls4`` and ``cylinder_foot``: the
-levers that kept the simulator's tests and healthy-fleet outcomes, BENCHMARKS.md).
-C MuJoCo runs for the ``base`` variant only.
+levers that kept the simulator's tests and healthy-fleet outcomes, BENCHMARKS.md);
+``a+b`` applies both. C MuJoCo runs for the ``base`` variant only.
 
 Example (CPU, small)::
 
@@ -74,8 +74,8 @@ def main(argv=None):
 def _modify(m, variant):
     """Apply a speed-lever ``variant`` (module docstring) to a C model in place."""
     import mujoco
-    parts = {"lean": ("iter2", "capsule_fingers", "cylinder_foot"),
-             "valid": ("iter3", "ls4", "cylinder_foot")}.get(variant, (variant,))
+    named = {"lean": "iter2+capsule_fingers+cylinder_foot", "valid": "iter3+ls4+cylinder_foot"}
+    parts = named.get(variant, variant).split("+")
     for part in parts:
         if part == "base":
             pass
