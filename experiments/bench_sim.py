@@ -40,6 +40,8 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--json", default=None, help="write results here")
     ap.add_argument("--variants", nargs="+", default=["base"], help="model variants to time (module docstring)")
+    ap.add_argument("--impl", default="jax", choices=("jax", "warp"),
+                    help="MJX implementation (SimConfig.impl; 'warp' needs warp-lang)")
     ap.add_argument("--c-max-robots", type=int, default=1 << 30, help="run C MuJoCo only up to this fleet size")
     ap.add_argument("--fleet", type=int, default=0,
                     help="also time a whole plan of a fleet of this many robots (SimConfig defaults, one chunk) "
@@ -49,7 +51,7 @@ def main(argv=None):
         os.environ["JAX_PLATFORMS"] = a.device
     from mjx_env import env, world
 
-    cfg = env.SimConfig(n_steps=a.steps, substeps=a.substeps)
+    cfg = env.SimConfig(n_steps=a.steps, substeps=a.substeps, impl=a.impl)
     load_base = world.load_model
     m = load_base()
     ix = world.index(m)
@@ -130,9 +132,9 @@ def _bench_sizes(a, cfg, m, ix, variant):
         jax.block_until_ready(env.rollout(cfg, pa, fl, keys))
         run = time.perf_counter() - t0
         nsteps = n * a.steps * a.substeps
-        row = dict(variant=variant, robots=n, physics_steps=nsteps, mjx_compile_s=first - run, mjx_run_s=run,
+        row = dict(variant=variant, impl=a.impl, robots=n, physics_steps=nsteps, mjx_compile_s=first - run, mjx_run_s=run,
                    mjx_steps_per_s=nsteps / run, device=str(jax.devices()[0]))
-        print(f"  {variant} {n} robots: MJX {nsteps / run:.3g} steps/s (compile {first - run:.1f} s)", flush=True)
+        print(f"  {variant} ({a.impl}) {n} robots: MJX {nsteps / run:.3g} steps/s (compile {first - run:.1f} s)", flush=True)
         if variant == "base" and n <= a.c_max_robots:
             # C MuJoCo: same model, an open-loop control pattern of the same length, per robot
             T = a.steps * a.substeps
@@ -174,7 +176,7 @@ def fleet(a, rows):
         fleet_rows = []
         for attempt in ("cold", "warm"):
             t0 = time.perf_counter()
-            tr = simulate_fleet(jax.random.key(1), env.SimConfig(), n_robots=a.fleet, chunk_size=a.fleet,
+            tr = simulate_fleet(jax.random.key(1), env.SimConfig(impl=a.impl), n_robots=a.fleet, chunk_size=a.fleet,
                                 progress=False)
             secs = time.perf_counter() - t0
             T = tr.batch.symbols.shape[1]

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib.util
 from typing import Any, NamedTuple
 
 import jax
@@ -26,6 +27,10 @@ from mjx_env.faults import Faults
 from mjx_env.plans import MOVE_TO_LOC, PlanArrays
 from mjx_env import sensors as S
 from mjx_env.sensors import F32
+
+
+IMPLS = ("jax", "warp")
+"""MJX implementations the simulator runs on (:attr:`SimConfig.impl`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,6 +48,13 @@ class SimConfig:
       retries: retries per action type, in ``ACTION_TYPES`` order (paper scenario I: pick_up 2).
       abort_on_failure: stop the plan when an action fails with no retries left.
       thresholds, noise: sensor symbolisation and noise (:mod:`mjx_env.sensors`).
+      impl: MJX implementation, ``"jax"`` (the default, runs everywhere) or
+        ``"warp"`` (MuJoCo Warp through MJX; needs the ``warp-lang`` package,
+        ``pip install mujoco-mjx[warp]``; a speed lever on NVIDIA GPUs, see BENCHMARKS.md).
+      warp_contacts_per_robot, warp_constraints_per_robot: the Warp backend's
+        preallocated contact and constraint capacity (``naconmax`` is this times
+        the fleet size). The defaults are twice what the JAX implementation
+        allocates for this model (14 contacts, 59 constraint rows).
     """
 
     n_steps: int = 240
@@ -53,8 +65,16 @@ class SimConfig:
     abort_on_failure: bool = True
     thresholds: S.Thresholds = S.Thresholds()
     noise: S.Noise = S.Noise()
+    impl: str = "jax"
+    warp_contacts_per_robot: int = 28
+    warp_constraints_per_robot: int = 128
 
     def __post_init__(self):
+        if self.impl not in IMPLS:
+            raise ValueError(f"SimConfig.impl: one of {IMPLS}, got {self.impl!r}")
+        if self.impl == "warp" and importlib.util.find_spec("warp") is None:
+            raise ValueError("SimConfig.impl='warp' needs the warp-lang package: pip install 'mujoco-mjx[warp]' "
+                             "(warp-lang==1.18.0 for mujoco-mjx 3.17.0), or use impl='jax'")
         for f in ("n_steps", "substeps", "max_plan_actions", "max_exec_actions"):
             if int(getattr(self, f)) < 1:
                 raise ValueError(f"SimConfig.{f}: must be >= 1, got {getattr(self, f)}")
@@ -88,10 +108,10 @@ class Record(NamedTuple):
     touch: Any         # [2] true touch (N)
 
 
-@functools.lru_cache(maxsize=2)
-def _model():
+@functools.lru_cache(maxsize=4)
+def _model(impl: str = "jax"):
     m = world.load_model()
-    return m, world.put_model(m), world.index(m)
+    return m, world.put_model(m, impl=impl), world.index(m)
 
 
 def _cast(tree):
@@ -99,10 +119,13 @@ def _cast(tree):
         lambda x: x.astype(F32) if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
 
 
-def reset(object_xy, key) -> EnvState:
-    """Initial state of one robot: robot at the origin facing +x, objects at ``object_xy`` [3, 2]."""
+def reset(object_xy, key, data0=None) -> EnvState:
+    """Initial state of one robot: robot at the origin facing +x, objects at ``object_xy`` [3, 2].
+
+    ``data0``: the ``mjx.Data`` to start from (the Warp backend's fleet-sized
+    template); by default a fresh JAX-implementation ``Data``."""
     m, mx, ix = _model()
-    d = _cast(mjx.make_data(mx))
+    d = _cast(mjx.make_data(mx)) if data0 is None else data0
     qpos = d.qpos
     for s in range(3):
         a = ix.obj_q[s]
@@ -118,7 +141,7 @@ def reset(object_xy, key) -> EnvState:
 
 def step(cfg: SimConfig, plan, faults: Faults, state: EnvState, t):
     """One observation step of one robot. ``plan``: a row of :class:`PlanArrays`; ``faults``: a row of Faults."""
-    m, mx, ix = _model()
+    m, mx, ix = _model(cfg.impl)
     nz, th = cfg.noise, cfg.thresholds
     d, ctl = state.data, state.ctl
     g = jax.random.normal(jax.random.fold_in(state.key, t), (16,), F32)
@@ -242,7 +265,7 @@ def rollout(cfg: SimConfig, plans: PlanArrays, faults: Faults, keys):
     (MJX's internals mix dtypes under x64).
     """
     with jax.enable_x64(False):
-        _model()
+        _model(cfg.impl)
         plans = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32 if np.asarray(x).dtype.kind == "f"
                                                             else (bool if np.asarray(x).dtype == bool else np.int32)), plans)
         faults = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32 if np.asarray(x).dtype.kind == "f"
@@ -255,8 +278,14 @@ def _rollout(cfg: SimConfig, plans: PlanArrays, faults: Faults, keys):
     plans = _cast(plans)
     faults = _cast(faults)
 
+    data0 = None
+    if cfg.impl == "warp":   # Warp preallocates contacts for the whole fleet: one template, batched by vmap
+        n_robots = keys.shape[0]
+        data0 = mjx.make_data(_model(cfg.impl)[0], impl="warp", naconmax=n_robots * cfg.warp_contacts_per_robot,
+                              njmax=cfg.warp_constraints_per_robot)
+
     def one(plan, flt, key):
-        st = reset(plan.object_xy, key)
+        st = reset(plan.object_xy, key, data0)
         _, recs = jax.lax.scan(lambda s_, t: step(cfg, plan, flt, s_, t), st,
                                jnp.arange(cfg.n_steps, dtype=jnp.int32))
         return recs

@@ -107,12 +107,16 @@ def index(m: mujoco.MjModel) -> Index:
         ctrl_finger=(a("finger_l"), a("finger_r")))
 
 
-def put_model(m: mujoco.MjModel, dtype=jnp.float32):
+def put_model(m: mujoco.MjModel, dtype=jnp.float32, impl: str = "jax"):
     """The MJX model, with float arrays cast to ``dtype`` (float32 by default,
-    even when x64 is enabled, so that GPU and CPU runs agree in precision)."""
+    even when x64 is enabled, so that GPU and CPU runs agree in precision).
+    ``impl="warp"`` gives MJX's Warp implementation (needs ``warp-lang``; its
+    arrays are float32 already and are left as MJX made them)."""
     from mujoco import mjx
     import jax
-    mx = mjx.put_model(m)
+    mx = mjx.put_model(m, impl=impl)
+    if impl != "jax":
+        return mx
     return jax.tree_util.tree_map(
         lambda x: x.astype(dtype) if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating) else x, mx)
 
