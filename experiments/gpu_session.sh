@@ -74,7 +74,7 @@ case "${1:-jax}" in
     whl=/tmp/warp_lang-1.18.0-py3-none-manylinux_2_28_x86_64.whl
     cat .wp0/part .wp1/part .wp2/part > $whl && echo "$(cut -d' ' -f1 .wp0/sha256)  $whl" | sha256sum -c || exit 1
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site $whl || exit 1
-    sim 480 sim_warp --impl warp --sizes 4096 16384 65536 --variants base valid --c-max-robots 0
+    sim 480 sim_warp --impl warp --sizes 4096 16384 65536 --c-max-robots 0
     ;;
   mjx)
     sim 520 sim_gpu --sizes 1024 4096 16384 --fleet 10000
