@@ -211,3 +211,26 @@ def test_bad_input_named_errors():
         F.FaultRates(vision=-0.1)
     with pytest.raises(ValueError, match=r"faults\.vis_onset"):
         fleet.simulate(jax.random.key(0), [ok], F.no_faults(2), CFG)
+
+
+def test_sim_config_impl_checked(monkeypatch):
+    with pytest.raises(ValueError, match=r"SimConfig\.impl: one of \('jax', 'warp'\), got 'cuda'"):
+        env.SimConfig(impl="cuda")
+    monkeypatch.setattr(env.importlib.util, "find_spec", lambda name: None)
+    with pytest.raises(ValueError, match=r"SimConfig\.impl='warp' needs the warp-lang package"):
+        env.SimConfig(impl="warp")
+
+
+@pytest.mark.mjx
+@pytest.mark.timeout(1200)
+def test_warp_backend_agrees_with_jax():
+    """MJX's Warp implementation (optional: needs warp-lang) runs the same fleet: poses within 1 mm of the
+    JAX implementation after 60 observation steps, and (noisy, thresholded) symbols nearly all equal."""
+    pytest.importorskip("warp")
+    rng = np.random.default_rng(0)
+    pa = P.plans_to_arrays(P.random_plans(rng, 4, 1, 1), CFG.max_plan_actions)
+    fl = F.sample_faults(rng, pa.in_plan, pa.object_xy, F.FaultRates())
+    keys = jax.random.split(jax.random.key(0), 4)
+    recs = [env.rollout(env.SimConfig(n_steps=60, impl=impl), pa, fl, keys) for impl in ("jax", "warp")]
+    assert np.abs(np.asarray(recs[0].pose) - np.asarray(recs[1].pose)).max() < 1e-3
+    assert (np.asarray(recs[0].symbols) == np.asarray(recs[1].symbols)).mean() > 0.95
