@@ -124,7 +124,7 @@ def reset(object_xy, key, data0=None) -> EnvState:
 
     ``data0``: the ``mjx.Data`` to start from (the Warp backend's fleet-sized
     template); by default a fresh JAX-implementation ``Data``."""
-    m, mx, ix = _model()
+    m, mx, ix = _model("jax")
     d = _cast(mjx.make_data(mx)) if data0 is None else data0
     qpos = d.qpos
     for s in range(3):
@@ -265,7 +265,7 @@ def rollout(cfg: SimConfig, plans: PlanArrays, faults: Faults, keys):
     (MJX's internals mix dtypes under x64).
     """
     with jax.enable_x64(False):
-        _model(cfg.impl)
+        _model("jax"), _model(cfg.impl)   # built outside the trace (lru_cache keys on the argument as passed)
         plans = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32 if np.asarray(x).dtype.kind == "f"
                                                             else (bool if np.asarray(x).dtype == bool else np.int32)), plans)
         faults = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32 if np.asarray(x).dtype.kind == "f"
