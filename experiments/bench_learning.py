@@ -67,6 +67,7 @@ def bench_batch_sizes(sizes, iters, dtype, repeats, T=64, K=8, M=8, engines=("au
     init = default_params(spec)
     rows = []
     for B in sizes:
+        first_fit = None   # the first engine's result at this size: the others are compared with it
         batch = reference_workload(jax.random.key(0), min(B, unique), T=T, K=K, M=M)
         batch = type(batch)(*(np.asarray(x) for x in batch))
         if B > unique:
@@ -78,7 +79,7 @@ def bench_batch_sizes(sizes, iters, dtype, repeats, T=64, K=8, M=8, engines=("au
                 prep = prepare_em(init, batch, spec, tol=0.0, max_iter=iters, dtype=dtype, engine=engine,
                                   validate=B <= unique)
                 t0 = time.perf_counter()
-                jax.block_until_ready(run_prepared(prep).params)
+                fit = jax.block_until_ready(run_prepared(prep))
                 first = time.perf_counter() - t0
                 s = _best(lambda: jax.block_until_ready(run_prepared(prep).params), repeats)
             except Exception as e:  # noqa: BLE001 -- e.g. out of memory: record it and go on
@@ -88,10 +89,24 @@ def bench_batch_sizes(sizes, iters, dtype, repeats, T=64, K=8, M=8, engines=("au
                 continue
             finally:
                 prep = None
-            rows.append({"B": B, "T": T, "K": K, "M": M, "engine": chosen, "engine_reason": why,
-                         "iters": iters, "first_call_s": first, "seconds": s, "seconds_per_iter": s / iters})
+            ll = [float(x) for x in np.asarray(fit.log_likelihood)] + [float(fit.final_log_likelihood)]
+            row = {"B": B, "T": T, "K": K, "M": M, "engine": chosen, "engine_reason": why,
+                   "iters": iters, "first_call_s": first, "seconds": s, "seconds_per_iter": s / iters,
+                   "log_likelihood": ll}
+            if first_fit is None:
+                first_fit = (chosen, fit)
+            else:   # agreement with the first engine: same data, same start, same iterations
+                diffs = jax.tree_util.tree_map(lambda a, b: float(np.max(np.abs(np.asarray(a) - np.asarray(b)))),
+                                               fit.params, first_fit[1].params)
+                row["vs_engine"] = first_fit[0]
+                row["max_abs_param_diff"] = max(jax.tree_util.tree_leaves(diffs))
+                row["final_ll_rel_diff"] = abs(ll[-1] - float(first_fit[1].final_log_likelihood)) / abs(ll[-1])
+            rows.append(row)
             print(f"  B={B:8d} T={T} K={K} M={M} engine={chosen:7s}: {s / iters * 1e3:9.2f} ms/iter "
-                  f"({iters} iterations + final log-likelihood in {s:.3f} s; first call {first:.1f} s)")
+                  f"({iters} iterations + final log-likelihood in {s:.3f} s; first call {first:.1f} s); "
+                  f"log-likelihood {ll[0]:.6g} -> {ll[-1]:.6g}"
+                  + (f"; vs {row['vs_engine']}: max |param diff| {row['max_abs_param_diff']:.2e}, "
+                     f"final ll rel. diff {row['final_ll_rel_diff']:.2e}" if "vs_engine" in row else ""))
     return rows
 
 

@@ -7,6 +7,7 @@
 #   bash experiments/gpu_session.sh all        # core-like inference + EM, then the MJX levers (carry .bench_site and .whl)
 #   bash experiments/gpu_session.sh mjx        # the MJX fleet (carry .whl: mujoco, mujoco-mjx, trimesh, glfw, pyopengl, websockets)
 #   bash experiments/gpu_session.sh mjxsweep   # MJX speed levers (model variants), carry .whl
+#   bash experiments/gpu_session.sh emcheck    # EM's Pallas E-step against the XLA E-step on the GPU, 1e5 plans
 #   bash experiments/gpu_session.sh mjxscale   # base and valid at 16384 and 65536 robots, carry .whl
 #   bash experiments/gpu_session.sh warp       # MJX's Warp backend (impl="warp"), carry .whl and the warp-lang wheel
 #                                              # split in .wp0/.wp1/.wp2 (150 MB: over one call's carry, so the parts
@@ -66,6 +67,9 @@ case "${1:-jax}" in
   mjxsweep)   # speed levers (BENCHMARKS.md, issue 3): model variants at 16384 robots, then 65536
     sim 400 sim_sweep --sizes 16384 --variants base iter2 iter3 ls4 cg capsule_fingers cylinder_foot lean valid
     sim 200 sim_sweep_large --sizes 65536 --variants base valid --c-max-robots 0
+    ;;
+  emcheck)   # the Pallas E-step against the XLA E-step on the GPU (same data, start, iterations)
+    em 90 1e5 auto,xla 2 1 em_gpu_check
     ;;
   mjxscale)   # larger batches with the lever combination that kept the physics
     sim 400 sim_scale --sizes 16384 65536 --variants base valid --c-max-robots 16384
