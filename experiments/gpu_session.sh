@@ -9,9 +9,9 @@
 #   bash experiments/gpu_session.sh mjxsweep   # MJX speed levers (model variants), carry .whl
 #   bash experiments/gpu_session.sh emcheck    # EM's Pallas E-step against the XLA E-step on the GPU, 1e5 plans
 #   bash experiments/gpu_session.sh mjxscale   # base and valid at 16384 and 65536 robots, carry .whl
-#   bash experiments/gpu_session.sh warp       # MJX's Warp backend (impl="warp"), carry .whl and the warp-lang wheel
-#                                              # split in .wp0/.wp1/.wp2 (150 MB: over one call's carry, so the parts
-#                                              # travel in consecutive calls on one warm machine; see BENCHMARKS.md)
+#   bash experiments/gpu_session.sh warp       # MJX's Warp backend (impl="warp"): warp-lang trimmed and split in
+#                                              # .wpa/.wpb (80 MB, over one call's carry: .wpa travels with .whl in
+#                                              # the call before, on the same warm machine; see BENCHMARKS.md)
 # Results land in $OUT (JSON + logs). See BENCHMARKS.md for the figures.
 set -u
 export PYTHONUNBUFFERED=1 JAX_PLATFORMS=cuda XLA_PYTHON_CLIENT_PREALLOCATE=false
@@ -75,9 +75,10 @@ case "${1:-jax}" in
     sim 400 sim_scale --sizes 16384 65536 --variants base valid --c-max-robots 16384
     ;;
   warp)
-    whl=/tmp/warp_lang-1.18.0-py3-none-manylinux_2_28_x86_64.whl
-    cat .wp0/part .wp1/part .wp2/part > $whl && echo "$(cut -d' ' -f1 .wp0/sha256)  $whl" | sha256sum -c || exit 1
-    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site $whl || exit 1
+    # warp-lang 1.18.0 without its CPU compiler (warp-clang.so), examples and tests, as tar.xz split in
+    # .wpa (carried with .whl by the call before) and .wpb: 80 MB, over one call's carry
+    cat .wpa/part .wpb/part > /tmp/warp.tar.xz && echo "$(cat .wpb/sha256)  /tmp/warp.tar.xz" | sha256sum -c || exit 1
+    mkdir -p /tmp/site && tar xJf /tmp/warp.tar.xz -C /tmp/site || exit 1
     sim 480 sim_warp --impl warp --sizes 4096 16384 65536 --c-max-robots 0
     ;;
   mjx)
