@@ -79,7 +79,7 @@ case "${1:-jax}" in
     # .wpa (carried with .whl by the call before) and .wpb: 80 MB, over one call's carry
     cat .wpa/part .wpb/part > /tmp/warp.tar.xz && echo "$(cat .wpb/sha256)  /tmp/warp.tar.xz" | sha256sum -c || exit 1
     mkdir -p /tmp/site && tar xJf /tmp/warp.tar.xz -C /tmp/site || exit 1
-    sim 480 sim_warp --impl warp --sizes 4096 16384 65536 --c-max-robots 0
+    sim 480 sim_warp --impl warp --sizes 16384 65536 --c-max-robots 0
     ;;
   mjx)
     sim 520 sim_gpu --sizes 1024 4096 16384 --fleet 10000
