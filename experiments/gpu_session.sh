@@ -68,6 +68,14 @@ case "${1:-jax}" in
     sim 400 sim_sweep --sizes 16384 --variants base iter2 iter3 ls4 cg capsule_fingers cylinder_foot lean valid
     sim 200 sim_sweep_large --sizes 65536 --variants base valid --c-max-robots 0
     ;;
+  recip)   # the filter kernels before/after one change, same machine: the old hhmm_jax/fast.py travels in .wpa
+    rm -rf /tmp/old && mkdir /tmp/old && cp -r hhmm_jax experiments /tmp/old/ && cp .wpa/old_fast.py /tmp/old/hhmm_jax/fast.py
+    for tree in /tmp/old .; do
+      (cd $tree && PYTHONPATH=. timeout 150 python3 experiments/bench_inference.py --sizes 1e6 \
+        --variants pallas,pallas_end,pallas_end_bb32 --repeat 5 --out "$OUT/inference_$(basename $tree).json" 2>&1 \
+        | grep -E "^ +1000000 ")
+    done
+    ;;
   emcheck)   # the Pallas E-step against the XLA E-step on the GPU (same data, start, iterations)
     em 90 1e5 auto,xla 2 1 em_gpu_check
     ;;

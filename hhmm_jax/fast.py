@@ -169,7 +169,8 @@ def _step_math(a, ll, started, sa_t, sa_prev, rel, act_given, bnd_given, ys, prm
     cn = (j00 + j01) + (j10 + j11)
     ok = act & (cn > 0) & (cn < jnp.inf)
     safe = jnp.where(ok, cn, 1.0)
-    a_new = tuple(jnp.where(ok, j / safe, p) for j, p in ((j00, p00), (j01, p01), (j10, p10), (j11, p11)))
+    inv = 1.0 / safe      # one division a lane step, four products (the kernels are arithmetic-bound)
+    a_new = tuple(jnp.where(ok, j * inv, p) for j, p in ((j00, p00), (j01, p01), (j10, p10), (j11, p11)))
     log_c = jnp.where(ok, jnp.log(safe), jnp.where(act, -jnp.inf, 0.0))
     return a_new, ll + log_c, started | bnd, step_ok
 
