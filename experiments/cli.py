@@ -91,6 +91,9 @@ def _add_simulate(sub):
     p.add_argument("--max-objects", type=int, choices=[1, 2, 3], default=2,
                    help="objects per random plan: 1 to this many (default 2)")
     p.add_argument("--chunk-size", type=_positive_int, default=32, help="robots per compiled chunk (default 32)")
+    p.add_argument("--impl", choices=["jax", "warp"], default="jax",
+                   help="MJX implementation: jax (default, runs everywhere) or warp (NVIDIA GPUs; needs warp-lang, "
+                        "pip install -e '.[warp]')")
     p.add_argument("--chunk-dir", type=Path, default=None,
                    help="keep finished chunks here so an interrupted run resumes (default: none)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing trace file")
@@ -111,9 +114,15 @@ def _cmd_simulate(a) -> int:
     else:
         from experiments.pipeline import sim_config
         from mjx_env.fleet import simulate_fleet
-        tr = simulate_fleet(key, sim_config(a.max_objects), n_robots=a.robots, spec=spec, chunk_size=min(a.chunk_size, a.robots),
+        try:
+            cfg = sim_config(a.max_objects, a.impl)
+        except ValueError as e:   # e.g. --impl warp without warp-lang
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        tr = simulate_fleet(key, cfg, n_robots=a.robots, spec=spec, chunk_size=min(a.chunk_size, a.robots),
                             out_dir=a.chunk_dir, max_objects=a.max_objects)
-    save_traces(a.out, tr, spec, provenance={"source": a.source, "seed": a.seed, "robots": a.robots})
+    save_traces(a.out, tr, spec, provenance={"source": a.source, "seed": a.seed, "robots": a.robots,
+                                                   **({"impl": a.impl} if a.source == "mjx" else {})})
     print(f"wrote {a.out}: {a.robots} plans")
     return 0
 

@@ -107,11 +107,11 @@ def simulate_traces(config: RunConfig, which: str, n: int, spec: Spec, chunk_dir
                           out_dir=chunk_dir, max_objects=config.max_objects)
 
 
-def sim_config(max_objects: int):
+def sim_config(max_objects: int, impl: str = "jax"):
     """The simulator's configuration for plans of up to ``max_objects`` objects: 200 observation
     steps an object (a healthy one-object plan takes 109-173, see :class:`mjx_env.env.SimConfig`)."""
     from mjx_env.env import SimConfig
-    return SimConfig(n_steps=200 * int(max_objects))
+    return SimConfig(n_steps=200 * int(max_objects), impl=impl)
 
 
 def model_truth_params(spec: Spec) -> HHMMParams:

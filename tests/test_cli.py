@@ -106,6 +106,7 @@ def test_bad_files_give_clear_errors(tiny_run, tmp_path, damage, capsys):
 
 @pytest.mark.parametrize("argv", [["run", "--scale", "huge"], ["run", "--theta", "1.5"],
                                   ["simulate", "--robots", "0", "--out", "x.npz"], ["bench", "nothing"],
+                                  ["simulate", "--impl", "cuda", "--out", "x.npz"],
                                   ["isolate", "--traces", "t.npz", "--mode", "fast"]])
 def test_bad_options_are_rejected(argv):
     with pytest.raises(SystemExit) as e:
@@ -120,3 +121,11 @@ def test_every_subcommand_has_help(capsys):
         assert e.value.code == 0
         out = capsys.readouterr().out
         assert "--" in out and "usage" in out
+
+
+def test_simulate_warp_without_warp_lang_is_a_clear_error(tmp_path, capsys, monkeypatch):
+    import importlib.util
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name: None)
+    assert _run(["simulate", "--impl", "warp", "--robots", "2", "--out", tmp_path / "t.npz"]) == 2
+    assert "needs the warp-lang package" in capsys.readouterr().err
+    assert not (tmp_path / "t.npz").exists()
