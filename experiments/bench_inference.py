@@ -218,6 +218,10 @@ VARIANTS = {
     "pallas_end_w2": ("fast", dict(method="pallas", num_warps=2, outputs=("p_up_action_end",))),
     "pallas_end_bb32_w8": ("fast", dict(method="pallas", block_plans=32, num_warps=8, outputs=("p_up_action_end",))),
     "scan_end": ("fast", dict(method="scan", outputs=("p_up_action_end",))),
+    # step t+1's inputs loaded while step t computes (filter_fast(prefetch=True))
+    "pallas_pf": ("fast", dict(method="pallas", prefetch=True)),
+    "pallas_end_pf": ("fast", dict(method="pallas", prefetch=True, outputs=("p_up_action_end",))),
+    "pallas_end_bb32_pf": ("fast", dict(method="pallas", block_plans=32, prefetch=True, outputs=("p_up_action_end",))),
     # Viterbi (hhmm_jax.fast_viterbi): all ViterbiResult fields; checked against viterbi_exact's log_prob
     "viterbi_exact": ("viterbi", dict(method="exact")),
     "viterbi_scan": ("viterbi", dict(method="scan")),

@@ -7,6 +7,7 @@
 #   bash experiments/gpu_session.sh all        # core-like inference + EM, then the MJX levers (carry .bench_site and .whl)
 #   bash experiments/gpu_session.sh mjx        # the MJX fleet (carry .whl: mujoco, mujoco-mjx, trimesh, glfw, pyopengl, websockets)
 #   bash experiments/gpu_session.sh mjxsweep   # MJX speed levers (model variants), carry .whl
+#   bash experiments/gpu_session.sh prefetch   # the filter kernel with prefetch=True against without, B = 1e6 (~1.5 min)
 #   bash experiments/gpu_session.sh emcheck    # EM's Pallas E-step against the XLA E-step on the GPU, 1e5 plans
 #   bash experiments/gpu_session.sh mjxscale   # base and valid at 16384 and 65536 robots, carry .whl
 #   bash experiments/gpu_session.sh warpstage  # then, on the same warm machine (within its 30 s idle time):
@@ -76,6 +77,11 @@ case "${1:-jax}" in
         --variants pallas,pallas_end,pallas_end_bb32 --repeat 5 --out "$OUT/inference_$([ $tree = . ] && echo new || echo old).json" 2>&1 \
         | grep -E "^ +1000000 ")
     done
+    ;;
+  prefetch)   # issue 6's per-action target: the hand-pipelined kernel against the current one, one machine
+    PYTHONPATH=. timeout 200 python3 experiments/bench_inference.py --sizes 1e6 --repeat 5 \
+      --variants pallas,pallas_pf,pallas_end,pallas_end_pf,pallas_end_bb32,pallas_end_bb32_pf \
+      --out "$OUT/inference_prefetch.json" 2>&1 | tee "$OUT/inference_prefetch.log" | grep -E "^ +1000000 |device"
     ;;
   emcheck)   # the Pallas E-step against the XLA E-step on the GPU (same data, start, iterations)
     em 90 1e5 auto,xla 2 1 em_gpu_check

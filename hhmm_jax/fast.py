@@ -270,7 +270,8 @@ def kernel_lanes(prm_ref, rel_ref, P, C, V):
     return lane[P - 1] > 0.5, prm, _emission_rows(lane, C, V), rel_ref[...], a0
 
 
-def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K, C, V, P, flags, out_dtype):
+def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K, C, V, P, flags, out_dtype,
+                   prefetch=False):
     want_up, want_low, want_end, want_ll = flags
     mm, prm, E, rel, a0 = kernel_lanes(prm_ref, rel_ref, P, C, V)
     BB, M = rel.shape
@@ -290,10 +291,18 @@ def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K
         keep = (amask_ref[...] > 0)[:, :, None]                    # [BB, K, 1]
         plgpu.store(end_ref, jnp.zeros((BB, K, M), out_dtype), mask=jnp.broadcast_to(~keep, (BB, K, M)))
 
+    def load(t):   # step t's action index [BB, 1] (scalar ref indexing: no value slicing) and symbols
+        return sa_ref[:, t][:, None], symbols_at(sym_ref, t, C)
+
     def body(t, carry):
-        a, ll, started, sa_prev = carry
-        sa_t = sa_ref[:, t][:, None]                           # [BB, 1] (scalar ref indexing: no value slicing)
-        ys = symbols_at(sym_ref, t, C)
+        a, ll, started, sa_prev = carry[:4]
+        t_next = jnp.minimum(t + 1, T - 1)
+        if prefetch:   # step t's inputs were loaded by step t - 1; load step t + 1's before computing
+            sa_t, ys = carry[4], list(carry[5])
+            sa_next, ys_next = load(t_next)
+        else:
+            sa_t, ys = load(t)
+            sa_next = sa_ref[:, t_next][:, None] if want_end else None
         a, ll, started, step_ok = _step_math(a, ll, started, sa_t, sa_prev, rel, None, None, ys, prm, E, C, V)
         valid = step_ok & mm
         p_up = jnp.where(valid, a[2] + a[3], 0.0)
@@ -303,15 +312,18 @@ def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K
             low_ref[:, t, :] = jnp.where(valid, a[1] + a[3], 0.0).astype(out_dtype)
         if want_end:
             # the last step of an action: scatter p_up to its slot [b, sa_t[b], m] (one masked store)
-            sa_next = sa_ref[:, jnp.minimum(t + 1, T - 1)][:, None]
             last = (sa_t >= 0) & ((sa_next != sa_t) | (t == T - 1))
             slot = jnp.broadcast_to(jnp.maximum(sa_t, 0), (BB, M))
             plgpu.store(end_ref.at[plan_i, slot, model_i], p_up.astype(out_dtype),
                         mask=jnp.broadcast_to(last, (BB, M)))
-        return a, ll, started, jnp.broadcast_to(sa_t, (BB, M))
+        new = (a, ll, started, jnp.broadcast_to(sa_t, (BB, M)))
+        return new + (sa_next, tuple(ys_next)) if prefetch else new
 
     init = (a0, zeros, jnp.zeros((BB, M), jnp.bool_), jnp.full((BB, M), -1, jnp.int32))
-    a, ll, started, _ = jax.lax.fori_loop(0, T, body, init)
+    if prefetch:
+        sa0, ys0 = load(0)
+        init = init + (sa0, tuple(ys0))
+    a, ll, started = jax.lax.fori_loop(0, T, body, init)[:3]
     if want_ll:
         ll_ref[...] = jnp.where(mm, ll, 0.0)
 
@@ -395,7 +407,8 @@ def symbols_at(sym_ref, t, C):
     return [sym_ref[:, t, :, c].astype(jnp.int32) for c in range(C)]
 
 
-def _pallas_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, num_warps, interpret=False):
+def _pallas_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, num_warps, interpret=False,
+                 prefetch=False):
     from jax.experimental import pallas as pl
     B, T, K, M, C = batch.shape
     sym, sa, rel, lane, V = kernel_inputs(params, batch)
@@ -420,7 +433,8 @@ def _pallas_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, num_
     if flags[3]:
         out_shape.append(jax.ShapeDtypeStruct((B, M), jnp.float32))
         out_specs.append(pl.BlockSpec((BB, M), lambda i: (i, 0)))
-    kernel = functools.partial(_pallas_kernel, T=T, K=K, C=C, V=V, P=P, flags=flags, out_dtype=out_dtype)
+    kernel = functools.partial(_pallas_kernel, T=T, K=K, C=C, V=V, P=P, flags=flags, out_dtype=out_dtype,
+                               prefetch=prefetch)
     kw = {}
     if not interpret:
         kw["compiler_params"] = _triton_params(num_warps)
@@ -453,11 +467,11 @@ def _triton_params(num_warps):
 # ---- the public entry point -------------------------------------------------------------------------------
 
 @functools.partial(jax.jit, static_argnames=("method", "outputs", "out_dtype", "unroll", "masks",
-                                             "block_plans", "num_warps", "interpret", "chunk_plans"))
+                                             "block_plans", "num_warps", "interpret", "chunk_plans", "prefetch"))
 def _fast(params, batch, method, outputs, out_dtype, unroll, masks, block_plans, num_warps, interpret,
-          chunk_plans):
+          chunk_plans, prefetch):
     if method == "pallas":
-        res = _pallas_impl(params, batch, outputs, out_dtype, block_plans, num_warps, interpret)
+        res = _pallas_impl(params, batch, outputs, out_dtype, block_plans, num_warps, interpret, prefetch)
     else:
         res = _scan_chunked(params, batch, outputs, out_dtype, unroll, masks, chunk_plans)
     return FilterResult(res.get("p_up") if "p_up" in outputs else None, res.get("p_low"),
@@ -487,7 +501,7 @@ def choose_method(params: HHMMParams, batch: PlanBatch, method: str = "auto", dt
 def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] = ALL_OUTPUTS,
                 out_dtype=jnp.float32, method: str = "auto", dtype=jnp.float32, unroll: int = 1,
                 masks: str = "derive", block_plans: int = 16, num_warps: int = 4,
-                interpret: bool = False, chunk_plans: int | None = -1) -> FilterResult:
+                interpret: bool = False, chunk_plans: int | None = -1, prefetch: bool = False) -> FilterResult:
     """Filtered beliefs, as :func:`~hhmm_jax.inference.filter_exact`, computed faster.
 
     Args:
@@ -509,6 +523,9 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
         plans (a divisor of ``B``) one after the other, so that a chunk's carry
         stays in cache; ``None``/``0``: one chunk; ``-1`` (default): 1024 on a
         CPU, one chunk elsewhere.
+      prefetch: the Pallas kernel loads step ``t + 1``'s symbols and action index
+        while step ``t`` computes (software pipelining by hand). Same results;
+        not yet timed on a GPU, hence off by default (BENCHMARKS.md).
     """
     unknown = set(outputs) - set(ALL_OUTPUTS)
     outputs = tuple(o for o in ALL_OUTPUTS if o in set(outputs))
@@ -528,7 +545,7 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
                 "log_likelihood": "log_likelihood" in outputs, "model_log_likelihood": "log_likelihood" in outputs}
         return FilterResult(*(v if keep[k] else None for k, v in full._asdict().items()))
     return _fast(params, batch, chosen, outputs, jnp.dtype(out_dtype), int(unroll), masks,
-                 int(block_plans), int(num_warps), bool(interpret), default_chunk_plans(chunk_plans))
+                 int(block_plans), int(num_warps), bool(interpret), default_chunk_plans(chunk_plans), bool(prefetch))
 
 
 __all__ = ["filter_fast", "choose_method", "pallas_applicable", "ALL_OUTPUTS"]

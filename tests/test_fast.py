@@ -109,10 +109,24 @@ def test_pallas_kernel_lowers_to_triton(monkeypatch):
     stand_in_h100(monkeypatch)
     params, batch = _case(8)
     params = type(params)(*(np.asarray(x, np.float32) for x in params))
-    for outputs, od in ((("p_up",), jnp.bfloat16), (ALL_OUTPUTS, jnp.float32)):
-        low = _fast.trace(params, batch, "pallas", outputs, jnp.dtype(od), 1, "derive", 16, 4, False, 0)
+    for outputs, od, prefetch in ((("p_up",), jnp.bfloat16, False), (ALL_OUTPUTS, jnp.float32, False),
+                                  (("p_up_action_end",), jnp.float32, True)):
+        low = _fast.trace(params, batch, "pallas", outputs, jnp.dtype(od), 1, "derive", 16, 4, False, 0, prefetch)
         text = low.lower(lowering_platforms=("cuda",)).as_text()
         assert "triton" in text.lower()
+
+
+@pytest.mark.parametrize("block_plans", [4, 16])
+def test_pallas_prefetch_gives_the_same_results(block_plans):
+    # loading step t+1's inputs during step t (prefetch=True) changes when loads happen, not the arithmetic
+    for seed in (2, 3):
+        params, batch = _case(seed, n=7, zeros=seed == 3)
+        kw = dict(method="pallas", interpret=True, block_plans=block_plans)
+        got = filter_fast(params, batch, prefetch=True, **kw)
+        ref = filter_fast(params, batch, **kw)
+        for name in ALL_OUTPUTS:
+            np.testing.assert_array_equal(np.asarray(getattr(got, name)), np.asarray(getattr(ref, name)), err_msg=name)
+        _assert_close(got, filter_exact(params, batch))
 
 
 def test_pallas_pads_a_partial_last_block():
