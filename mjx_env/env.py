@@ -52,8 +52,9 @@ class SimConfig:
         ``"warp"`` (MuJoCo Warp through MJX; needs the ``warp-lang`` package,
         ``pip install mujoco-mjx[warp]``; a speed lever on NVIDIA GPUs, see BENCHMARKS.md).
       warp_contacts_per_robot, warp_constraints_per_robot: the Warp backend's
-        preallocated contact and constraint capacity (``naconmax`` is this times
-        the fleet size). The defaults are twice what the JAX implementation
+        preallocated capacity: ``naconmax`` is the contacts a robot times the
+        robots of one rollout (a fleet chunk), ``njmax`` the constraint rows a
+        robot. The defaults are about twice what the JAX implementation
         allocates for this model (14 contacts, 59 constraint rows).
     """
 
@@ -75,7 +76,8 @@ class SimConfig:
         if self.impl == "warp" and importlib.util.find_spec("warp") is None:
             raise ValueError("SimConfig.impl='warp' needs the warp-lang package: pip install 'mujoco-mjx[warp]' "
                              "(warp-lang==1.18.0 for mujoco-mjx 3.17.0), or use impl='jax'")
-        for f in ("n_steps", "substeps", "max_plan_actions", "max_exec_actions"):
+        for f in ("n_steps", "substeps", "max_plan_actions", "max_exec_actions", "warp_contacts_per_robot",
+                  "warp_constraints_per_robot"):
             if int(getattr(self, f)) < 1:
                 raise ValueError(f"SimConfig.{f}: must be >= 1, got {getattr(self, f)}")
         if len(self.retries) != 4 or any(int(r) < 0 for r in self.retries):
