@@ -157,13 +157,19 @@ def _bench_sizes(a, cfg, m, ix, variant):
     return rows
 
 
+def last_action(batch):
+    """``(k, status)``, each ``[B]``: the index of each robot's last executed action and its status."""
+    import numpy as np
+    am = np.asarray(batch.action_mask)
+    k = np.maximum(am.sum(1) - 1, 0)
+    return k, np.take_along_axis(np.asarray(batch.action_status), k[:, None], axis=1)[:, 0]
+
+
 def plans_finished(batch):
     """``[B]`` bool: the robot's last executed action ended (success or failure), not still running."""
     import numpy as np
     from hhmm_jax.spec import STATUS_CODES
-    st, am = np.asarray(batch.action_status), np.asarray(batch.action_mask)
-    last = np.take_along_axis(st, np.maximum(am.sum(1) - 1, 0)[:, None], axis=1)[:, 0]
-    return am.any(1) & (last != STATUS_CODES["running"])
+    return np.asarray(batch.action_mask).any(1) & (last_action(batch)[1] != STATUS_CODES["running"])
 
 
 def fleet(a, rows):

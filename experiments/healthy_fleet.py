@@ -30,7 +30,7 @@ def main(argv=None):
     import jax
     import numpy as np
 
-    from experiments.bench_sim import _use_variant, plans_finished
+    from experiments.bench_sim import _use_variant, last_action, plans_finished
     from hhmm_jax.spec import STATUS_CODES
     from mjx_env import env, world
     from mjx_env.faults import FaultRates
@@ -39,11 +39,9 @@ def main(argv=None):
     _use_variant(world, env, world.load_model, a.variant)
     tr = simulate_fleet(jax.random.key(a.seed), env.SimConfig(n_steps=a.steps), n_robots=a.robots,
                         rates=FaultRates(0.0, 0.0, 0.0, 0.0), chunk_size=a.robots, progress=False)
-    st, am = np.asarray(tr.batch.action_status), np.asarray(tr.batch.action_mask)
-    last_k = np.maximum(am.sum(1) - 1, 0)[:, None]
-    last = np.take_along_axis(st, last_k, axis=1)[:, 0]
+    last_k, last = last_action(tr.batch)
     done = plans_finished(tr.batch)
-    ends = np.take_along_axis(np.asarray(tr.batch.action_end), last_k, axis=1)[:, 0]
+    ends = np.take_along_axis(np.asarray(tr.batch.action_end), last_k[:, None], axis=1)[:, 0]
     counts = {name: int(np.sum(done & (last == code)) if name != "running" else np.sum(~done))
               for name, code in STATUS_CODES.items()}
     print(f"variant {a.variant}, seed {a.seed}, {a.robots} healthy robots, {a.steps} steps: "
