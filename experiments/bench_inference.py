@@ -14,7 +14,9 @@ Variants (``--variants``):
 - ``scan``, ``scan_u4``, ...: :func:`hhmm_jax.fast.filter_fast` with the lax.scan
   engine (``_uN``: ``unroll=N``), p_up only.
 - ``pallas``, ``pallas_bf16``, ``pallas_end``: the Pallas GPU kernel, p_up
-  per step in float32 / bfloat16, or only p_up at each action's end.
+  per step in float32 / bfloat16, or only p_up at each action's end; further
+  options as suffixes (``pallas_end_bb32_pf_u2``: 32 plans a program, prefetch,
+  2 steps a loop iteration; see :func:`pallas_variant`).
 - ``dynamax``: ``dynamax.hidden_markov_model.hmm_filter`` vmapped over the
   ``B*M`` flattened 4-state chains, on prebuilt ``[T-1, 4, 4]`` transition
   matrices and ``[T, 4]`` log-likelihoods (building them is not timed).
@@ -206,27 +208,46 @@ VARIANTS = {
     "scan_nochunk": ("fast", dict(method="scan", chunk_plans=None)),
     "scan_u4": ("fast", dict(method="scan", unroll=4)),
     "scan_u8": ("fast", dict(method="scan", unroll=8)),
-    "pallas": ("fast", dict(method="pallas")),
-    "pallas_bb32": ("fast", dict(method="pallas", block_plans=32)),
-    "pallas_bb8": ("fast", dict(method="pallas", block_plans=8)),
-    "pallas_bb16_w2": ("fast", dict(method="pallas", block_plans=16, num_warps=2)),
-    "pallas_bb32_w8": ("fast", dict(method="pallas", block_plans=32, num_warps=8)),
-    "pallas_bf16": ("fast", dict(method="pallas", out_dtype=jnp.bfloat16)),
-    "pallas_end": ("fast", dict(method="pallas", outputs=("p_up_action_end",))),
-    "pallas_end_bb32": ("fast", dict(method="pallas", block_plans=32, outputs=("p_up_action_end",))),
-    "pallas_end_bb64": ("fast", dict(method="pallas", block_plans=64, outputs=("p_up_action_end",))),
-    "pallas_end_w2": ("fast", dict(method="pallas", num_warps=2, outputs=("p_up_action_end",))),
-    "pallas_end_bb32_w8": ("fast", dict(method="pallas", block_plans=32, num_warps=8, outputs=("p_up_action_end",))),
     "scan_end": ("fast", dict(method="scan", outputs=("p_up_action_end",))),
-    # step t+1's inputs loaded while step t computes (filter_fast(prefetch=True))
-    "pallas_pf": ("fast", dict(method="pallas", prefetch=True)),
-    "pallas_end_pf": ("fast", dict(method="pallas", prefetch=True, outputs=("p_up_action_end",))),
-    "pallas_end_bb32_pf": ("fast", dict(method="pallas", block_plans=32, prefetch=True, outputs=("p_up_action_end",))),
     # Viterbi (hhmm_jax.fast_viterbi): all ViterbiResult fields; checked against viterbi_exact's log_prob
     "viterbi_exact": ("viterbi", dict(method="exact")),
     "viterbi_scan": ("viterbi", dict(method="scan")),
     "viterbi_pallas": ("viterbi", dict(method="pallas")),
 }
+
+
+PALLAS_EXAMPLES = ("pallas", "pallas_bf16", "pallas_end", "pallas_end_bb32", "pallas_end_bb32_pf_u2",
+                   "pallas_bb32_w8")
+
+
+def pallas_variant(name: str):
+    """``("fast", kwargs)`` of a Pallas filter variant named ``pallas`` + ``_``-separated options, else
+    ``None``: ``end`` (p_up at each action's end only), ``bf16`` (bfloat16 output), ``bbN`` (N plans a
+    program), ``wN`` (N warps a program), ``pf`` (prefetch), ``uN`` (N steps a loop iteration)."""
+    parts = name.split("_")
+    if parts[0] != "pallas":
+        return None
+    kw = dict(method="pallas")
+    for opt in parts[1:]:
+        num = opt[2:] if opt.startswith("bb") else opt[1:]
+        if opt == "end":
+            kw["outputs"] = ("p_up_action_end",)
+        elif opt == "bf16":
+            kw["out_dtype"] = jnp.bfloat16
+        elif opt == "pf":
+            kw["prefetch"] = True
+        elif opt[:2] == "bb" and num.isdigit():
+            kw["block_plans"] = int(num)
+        elif opt[0] in "wu" and num.isdigit():
+            kw["num_warps" if opt[0] == "w" else "unroll"] = int(num)
+        else:
+            return None
+    return "fast", kw
+
+
+def variant(name: str):
+    """``(kind, kwargs)`` of a variant name (:data:`VARIANTS` or :func:`pallas_variant`), else ``None``."""
+    return VARIANTS.get(name) or pallas_variant(name)
 
 
 def run_viterbi(B, batch_np, variants, repeat, params, max_exact, record):
@@ -235,7 +256,7 @@ def run_viterbi(B, batch_np, variants, repeat, params, max_exact, record):
     dev = jax.devices()[0]
     ref = None
     for name in variants:
-        kw = VARIANTS[name][1]
+        kw = variant(name)[1]
         if name == "viterbi_exact" and B > max_exact:
             continue
         full = jax.device_put(batch_np, dev)
@@ -268,7 +289,7 @@ def run_size(B, variants, repeat, params, max_exact, max_dynamax, max_numpy, log
         rows.append(row)
         log(row)
 
-    vit = [v for v in variants if v in VARIANTS and VARIANTS[v][0] == "viterbi"]
+    vit = [v for v in variants if variant(v) and variant(v)[0] == "viterbi"]
     order = [v for v in variants if v not in ("exact", "dynamax", "numpy") and v not in vit]
     # the exact path first (it is the reference the others are checked against)
     if "exact" in variants and B <= max_exact:
@@ -291,7 +312,7 @@ def run_size(B, variants, repeat, params, max_exact, max_dynamax, max_numpy, log
             ref_up = ("numpy", jnp.asarray(ref, jnp.float32))
         record("numpy", 0.0, med, [med], None, nbytes(batch_np), ref.nbytes, err, "float64, one run, vs exact")
     for name in order:
-        kind, kw = VARIANTS[name]
+        kind, kw = variant(name)
         kw = dict(kw)
         outputs = kw.pop("outputs", ("p_up",))
         b_dev = jax.device_put(sb, dev)
@@ -351,7 +372,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="1e3,1e4", help="comma-separated plan counts, e.g. 1e3,1e4,1e5,1e6")
     ap.add_argument("--variants", default="exact,numpy,scan,dynamax",
-                    help=f"comma-separated: exact, numpy, dynamax, {', '.join(VARIANTS)}")
+                    help=f"comma-separated: exact, numpy, dynamax, {', '.join(VARIANTS)}, and Pallas filters "
+                         f"named pallas[_end][_bf16][_bbN][_wN][_pf][_uN] (e.g. {', '.join(PALLAS_EXAMPLES)})")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--max-exact", type=float, default=1e5, help="largest B for the exact path")
     ap.add_argument("--max-dynamax", type=float, default=1e5, help="largest B for dynamax")
@@ -361,7 +383,7 @@ def main(argv=None):
     sizes = [int(float(s)) for s in args.sizes.split(",") if s]
     variants = [v for v in args.variants.split(",") if v]
     for v in variants:
-        if v not in VARIANTS and v not in ("exact", "dynamax", "numpy"):
+        if variant(v) is None and v not in ("exact", "dynamax", "numpy"):
             ap.error(f"unknown variant {v!r}")
     params = default_params(reference_spec())
     params = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), params)

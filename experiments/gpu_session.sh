@@ -8,6 +8,7 @@
 #   bash experiments/gpu_session.sh mjx        # the MJX fleet (carry .whl: mujoco, mujoco-mjx, trimesh, glfw, pyopengl, websockets)
 #   bash experiments/gpu_session.sh mjxsweep   # MJX speed levers (model variants), carry .whl
 #   bash experiments/gpu_session.sh prefetch   # the filter kernel with prefetch=True against without, B = 1e6 (~1.5 min)
+#   bash experiments/gpu_session.sh kernelab   # the filter kernel of .wpa/old_fast.py against this tree's, B = 1e6 (carry .wpa)
 #   bash experiments/gpu_session.sh emcheck    # EM's Pallas E-step against the XLA E-step on the GPU, 1e5 plans
 #   bash experiments/gpu_session.sh mjxscale   # base and valid at 16384 and 65536 robots, carry .whl
 #   bash experiments/gpu_session.sh warpstage  # then, on the same warm machine (within its 30 s idle time):
@@ -43,6 +44,15 @@ sim() {   # TIMEOUT NAME ARGS...: bench_sim.py with the carried MuJoCo wheels
     --json "$OUT/$name.json" 2>&1 | tee "$OUT/$name.log" | grep -v "import warp\|solver iterations limit\|To disable the print" | tail -20
 }
 
+before_after() {   # OLD_VARIANTS NEW_VARIANTS: bench_inference at B = 1e6 with .wpa/old_fast.py, then with this tree
+  rm -rf /tmp/old && mkdir /tmp/old && cp -r hhmm_jax experiments /tmp/old/ && cp .wpa/old_fast.py /tmp/old/hhmm_jax/fast.py
+  for tree in /tmp/old .; do
+    local name=$([ $tree = . ] && echo new || echo old) vs=$([ $tree = . ] && echo "$2" || echo "$1")
+    (cd $tree && PYTHONPATH=. timeout 240 python3 experiments/bench_inference.py --sizes 1e6 --variants "$vs" --repeat 5 \
+      --out "$OUT/inference_$name.json" 2>&1 | tee "$OUT/inference_$name.log" | grep -E "^ +1000000 " | sed "s/^/$name /")
+  done
+}
+
 ALL_FILTERS=exact,scan,pallas,pallas_bf16,pallas_end,pallas_end_bb32,pallas_end_bb64,pallas_end_w2,dynamax
 VITERBI=viterbi_exact,viterbi_scan,viterbi_pallas
 case "${1:-jax}" in
@@ -76,12 +86,12 @@ case "${1:-jax}" in
     ;;
   recip)   # the filter kernels before/after one change, same machine: the old hhmm_jax/fast.py travels in .wpa,
            # made with `git show a6ae9fb^:hhmm_jax/fast.py > .wpa/old_fast.py` (the one-division change)
-    rm -rf /tmp/old && mkdir /tmp/old && cp -r hhmm_jax experiments /tmp/old/ && cp .wpa/old_fast.py /tmp/old/hhmm_jax/fast.py
-    for tree in /tmp/old .; do
-      (cd $tree && PYTHONPATH=. timeout 150 python3 experiments/bench_inference.py --sizes 1e6 \
-        --variants pallas,pallas_end,pallas_end_bb32 --repeat 5 --out "$OUT/inference_$([ $tree = . ] && echo new || echo old).json" 2>&1 \
-        | grep -E "^ +1000000 ")
-    done
+    before_after pallas,pallas_end,pallas_end_bb32 pallas,pallas_end,pallas_end_bb32
+    ;;
+  kernelab)   # issue 6: the kernel of b6e0f1e (`git show b6e0f1e:hhmm_jax/fast.py > .wpa/old_fast.py`) against
+              # this tree's (no logarithm unless asked for, no look-ahead load for per-action output, unroll)
+    before_after pallas,pallas_end,pallas_end_bb32,pallas_end_bb32_pf \
+      pallas,pallas_u2,pallas_bb32_pf_u2,pallas_end,pallas_end_bb32,pallas_end_bb32_pf,pallas_end_u2,pallas_end_u4,pallas_end_bb32_u2,pallas_end_bb32_pf_u2,pallas_end_bb64,pallas_end_bb64_w8,pallas_end_bb32_w2,pallas_end_w2
     ;;
   prefetch)   # issue 6's per-action target: the hand-pipelined kernel against the current one, one machine
     PYTHONPATH=. timeout 200 python3 experiments/bench_inference.py --sizes 1e6 --repeat 5 \

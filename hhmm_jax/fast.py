@@ -155,12 +155,13 @@ def _emission_lanes(ys, E, C, V):
     return lik0, lik1
 
 
-def _step_math(a, ll, started, sa_t, sa_prev, rel, act_given, bnd_given, ys, prm, E, C, V):
+def _step_math(a, ll, started, sa_t, sa_prev, rel, act_given, bnd_given, ys, prm, E, C, V, want_ll=True):
     """One filter step on lane arrays of any common shape.
 
     ``a``: 4 arrays (``a00, a01, a10, a11``); ``sa_t``/``sa_prev`` broadcast to the
     lane shape; ``ys``: ``C`` int arrays of symbols. Returns the new carry and
-    the validity of the step.
+    the validity of the step. ``want_ll=False``: ``ll`` is returned unchanged (no
+    logarithm a lane step where the caller does not ask for likelihoods).
     """
     (p00, p01, p10, p11), act, bnd, _, step_ok = _predict_lanes(a, started, sa_t, sa_prev, rel, act_given,
                                                                  bnd_given, prm)
@@ -171,8 +172,9 @@ def _step_math(a, ll, started, sa_t, sa_prev, rel, act_given, bnd_given, ys, prm
     safe = jnp.where(ok, cn, 1.0)
     inv = 1.0 / safe      # one division a lane step, four products (the kernels are arithmetic-bound)
     a_new = tuple(jnp.where(ok, j * inv, p) for j, p in ((j00, p00), (j01, p01), (j10, p10), (j11, p11)))
-    log_c = jnp.where(ok, jnp.log(safe), jnp.where(act, -jnp.inf, 0.0))
-    return a_new, ll + log_c, started | bnd, step_ok
+    if want_ll:
+        ll = ll + jnp.where(ok, jnp.log(safe), jnp.where(act, -jnp.inf, 0.0))
+    return a_new, ll, started | bnd, step_ok
 
 
 # ---- engine 1: lax.scan over time on [B, M] lanes -------------------------------------------------------
@@ -220,6 +222,7 @@ def _scan_impl(params, batch: PlanBatch, outputs, out_dtype, unroll, masks):
     sym_tm = jnp.moveaxis(batch.symbols, 1, 0)                 # [T, B, M, C] (int8)
     sa_tm = jnp.moveaxis(batch.step_action.astype(jnp.int32), 1, 0)   # [T, B]
     want_up, want_low = "p_up" in outputs or "p_up_action_end" in outputs, "p_low" in outputs
+    want_ll = "log_likelihood" in outputs
     xs = {"sym": sym_tm, "sa": sa_tm}
     if masks == "given":
         xs["act"] = jnp.moveaxis(batch.active, 1, 0)
@@ -230,7 +233,7 @@ def _scan_impl(params, batch: PlanBatch, outputs, out_dtype, unroll, masks):
         sa_t = x["sa"][:, None]
         ys = [x["sym"][..., c].astype(jnp.int32) for c in range(C)]
         a, ll, started, step_ok = _step_math(a, ll, started, sa_t, sa_prev, rel, x.get("act"), x.get("bnd"),
-                                             ys, prm, E, C, V)
+                                             ys, prm, E, C, V, want_ll)
         valid = step_ok & mm
         out = {}
         if want_up:
@@ -271,7 +274,7 @@ def kernel_lanes(prm_ref, rel_ref, P, C, V):
 
 
 def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K, C, V, P, flags, out_dtype,
-                   prefetch=False):
+                   prefetch=False, unroll=1):
     want_up, want_low, want_end, want_ll = flags
     mm, prm, E, rel, a0 = kernel_lanes(prm_ref, rel_ref, P, C, V)
     BB, M = rel.shape
@@ -291,39 +294,50 @@ def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K
         keep = (amask_ref[...] > 0)[:, :, None]                    # [BB, K, 1]
         plgpu.store(end_ref, jnp.zeros((BB, K, M), out_dtype), mask=jnp.broadcast_to(~keep, (BB, K, M)))
 
+        def store_end(p_up, action, last):
+            """p_up [BB, M] into its action's slot [b, action[b], m] where ``last`` (one masked store)."""
+            slot = jnp.maximum(action, 0)
+            plgpu.store(end_ref.at[plan_i, slot, model_i], p_up.astype(out_dtype), mask=last)
+
     def load(t):   # step t's action index [BB, 1] (scalar ref indexing: no value slicing) and symbols
         return sa_ref[:, t][:, None], symbols_at(sym_ref, t, C)
 
     def body(t, carry):
-        a, ll, started, sa_prev = carry[:4]
-        t_next = jnp.minimum(t + 1, T - 1)
+        a, ll, started, sa_prev, p_up_prev = carry[:5]
         if prefetch:   # step t's inputs were loaded by step t - 1; load step t + 1's before computing
-            sa_t, ys = carry[4], list(carry[5])
-            sa_next, ys_next = load(t_next)
+            sa_t, ys = carry[5], list(carry[6])
+            sa_next, ys_next = load(jnp.minimum(t + 1, T - 1))
         else:
             sa_t, ys = load(t)
-            sa_next = sa_ref[:, t_next][:, None] if want_end else None
-        a, ll, started, step_ok = _step_math(a, ll, started, sa_t, sa_prev, rel, None, None, ys, prm, E, C, V)
+        if want_end:
+            # step t - 1 was the last of its action where step t's action differs: store its p_up now
+            # (no look-ahead load of step t + 1's action; the plan's last step is stored after the loop)
+            store_end(p_up_prev, sa_prev, (sa_prev >= 0) & (sa_t != sa_prev))
+        a, ll, started, step_ok = _step_math(a, ll, started, sa_t, sa_prev, rel, None, None, ys, prm, E, C, V,
+                                             want_ll)
         valid = step_ok & mm
         p_up = jnp.where(valid, a[2] + a[3], 0.0)
         if want_up:
             up_ref[:, t, :] = p_up.astype(out_dtype)
         if want_low:
             low_ref[:, t, :] = jnp.where(valid, a[1] + a[3], 0.0).astype(out_dtype)
-        if want_end:
-            # the last step of an action: scatter p_up to its slot [b, sa_t[b], m] (one masked store)
-            last = (sa_t >= 0) & ((sa_next != sa_t) | (t == T - 1))
-            slot = jnp.broadcast_to(jnp.maximum(sa_t, 0), (BB, M))
-            plgpu.store(end_ref.at[plan_i, slot, model_i], p_up.astype(out_dtype),
-                        mask=jnp.broadcast_to(last, (BB, M)))
-        new = (a, ll, started, jnp.broadcast_to(sa_t, (BB, M)))
+        new = (a, ll, started, jnp.broadcast_to(sa_t, (BB, M)), p_up)
         return new + (sa_next, tuple(ys_next)) if prefetch else new
 
-    init = (a0, zeros, jnp.zeros((BB, M), jnp.bool_), jnp.full((BB, M), -1, jnp.int32))
+    def steps(i, carry):   # ``unroll`` consecutive steps a loop iteration
+        for j in range(unroll):
+            carry = body(i * unroll + j, carry)
+        return carry
+
+    init = (a0, zeros, jnp.zeros((BB, M), jnp.bool_), jnp.full((BB, M), -1, jnp.int32), zeros)
     if prefetch:
         sa0, ys0 = load(0)
         init = init + (sa0, tuple(ys0))
-    a, ll, started = jax.lax.fori_loop(0, T, body, init)[:3]
+    carry = jax.lax.fori_loop(0, T // unroll, steps, init)
+    carry = jax.lax.fori_loop(T // unroll * unroll, T, body, carry) if T % unroll else carry
+    a, ll, started, sa_last, p_up_last = carry[:5]
+    if want_end:
+        store_end(p_up_last, sa_last, sa_last >= 0)   # the last step (T - 1) ends any action still running
     if want_ll:
         ll_ref[...] = jnp.where(mm, ll, 0.0)
 
@@ -408,7 +422,7 @@ def symbols_at(sym_ref, t, C):
 
 
 def _pallas_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, num_warps, interpret=False,
-                 prefetch=False):
+                 prefetch=False, unroll=1):
     from jax.experimental import pallas as pl
     B, T, K, M, C = batch.shape
     sym, sa, rel, lane, V = kernel_inputs(params, batch)
@@ -434,7 +448,7 @@ def _pallas_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, num_
         out_shape.append(jax.ShapeDtypeStruct((B, M), jnp.float32))
         out_specs.append(pl.BlockSpec((BB, M), lambda i: (i, 0)))
     kernel = functools.partial(_pallas_kernel, T=T, K=K, C=C, V=V, P=P, flags=flags, out_dtype=out_dtype,
-                               prefetch=prefetch)
+                               prefetch=prefetch, unroll=unroll)
     kw = {}
     if not interpret:
         kw["compiler_params"] = _triton_params(num_warps)
@@ -471,7 +485,7 @@ def _triton_params(num_warps):
 def _fast(params, batch, method, outputs, out_dtype, unroll, masks, block_plans, num_warps, interpret,
           chunk_plans, prefetch):
     if method == "pallas":
-        res = _pallas_impl(params, batch, outputs, out_dtype, block_plans, num_warps, interpret, prefetch)
+        res = _pallas_impl(params, batch, outputs, out_dtype, block_plans, num_warps, interpret, prefetch, unroll)
     else:
         res = _scan_chunked(params, batch, outputs, out_dtype, unroll, masks, chunk_plans)
     return FilterResult(res.get("p_up") if "p_up" in outputs else None, res.get("p_low"),
@@ -513,7 +527,8 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
       method: ``"auto"`` (Pallas on a GPU where it applies, else the scan),
         ``"pallas"``, ``"scan"`` or ``"exact"`` (the reference path).
       dtype: ``float32`` (fast engines) or ``float64`` (falls back to :func:`filter_exact`).
-      unroll: ``lax.scan`` unrolling of the scan engine.
+      unroll: time steps a loop iteration: ``lax.scan`` unrolling of the scan engine,
+        consecutive steps in one iteration of the Pallas kernel's time loop.
       masks: ``"derive"`` (from ``step_action`` and ``related``; see the module
         docstring for the invariants) or ``"given"`` (read ``active``/``boundary``;
         scan engine only).
@@ -533,6 +548,8 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
         raise ValueError(f"outputs: unknown fields {sorted(unknown)}; choose from {ALL_OUTPUTS}")
     if masks not in ("derive", "given"):
         raise ValueError(f"masks: {masks!r}; use 'derive' or 'given'")
+    if int(unroll) < 1:
+        raise ValueError(f"unroll: {unroll}; use a whole number of time steps >= 1")
     check_compatible(params, batch)
     if interpret and method == "pallas":
         chosen = "pallas"

@@ -109,24 +109,44 @@ def test_pallas_kernel_lowers_to_triton(monkeypatch):
     stand_in_h100(monkeypatch)
     params, batch = _case(8)
     params = type(params)(*(np.asarray(x, np.float32) for x in params))
-    for outputs, od, prefetch in ((("p_up",), jnp.bfloat16, False), (ALL_OUTPUTS, jnp.float32, False),
-                                  (("p_up_action_end",), jnp.float32, True)):
-        low = _fast.trace(params, batch, "pallas", outputs, jnp.dtype(od), 1, "derive", 16, 4, False, 0, prefetch)
+    for outputs, od, prefetch, unroll in ((("p_up",), jnp.bfloat16, False, 1), (ALL_OUTPUTS, jnp.float32, False, 3),
+                                          (("p_up_action_end",), jnp.float32, True, 2)):
+        low = _fast.trace(params, batch, "pallas", outputs, jnp.dtype(od), unroll, "derive", 16, 4, False, 0,
+                          prefetch)
         text = low.lower(lowering_platforms=("cuda",)).as_text()
         assert "triton" in text.lower()
 
 
+@pytest.mark.parametrize("loop", [dict(prefetch=True), dict(unroll=2), dict(unroll=3), dict(unroll=3, prefetch=True)])
 @pytest.mark.parametrize("block_plans", [4, 16])
-def test_pallas_prefetch_gives_the_same_results(block_plans):
-    # loading step t+1's inputs during step t (prefetch=True) changes when loads happen, not the arithmetic
+def test_pallas_loop_shape_gives_the_same_results(block_plans, loop):
+    # prefetching step t+1's inputs during step t, or several steps a loop iteration (3 does not divide
+    # T = 32: a remainder loop), changes when work happens, not the arithmetic
     for seed in (2, 3):
         params, batch = _case(seed, n=7, zeros=seed == 3)
         kw = dict(method="pallas", interpret=True, block_plans=block_plans)
-        got = filter_fast(params, batch, prefetch=True, **kw)
         ref = filter_fast(params, batch, **kw)
-        for name in ALL_OUTPUTS:
-            np.testing.assert_array_equal(np.asarray(getattr(got, name)), np.asarray(getattr(ref, name)), err_msg=name)
-        _assert_close(got, filter_exact(params, batch))
+        for outputs in (ALL_OUTPUTS, ("p_up_action_end",)):
+            got = filter_fast(params, batch, outputs=outputs, **loop, **kw)
+            for name in outputs:
+                np.testing.assert_array_equal(np.asarray(getattr(got, name)), np.asarray(getattr(ref, name)),
+                                              err_msg=name)
+        _assert_close(got, filter_exact(params, batch), ("p_up_action_end",))
+
+
+def test_pallas_action_ending_on_the_last_step():
+    # the per-action output of an action ending at step T - 1 is stored after the kernel's time loop
+    rng = np.random.default_rng(12)
+    params = random_params(rng, SPEC, concentration=0.7)
+    plans = [random_plan(rng, SPEC, max_objects=2, max_actions=6, max_len=4) for _ in range(4)]
+    T = max(p.n_steps for p in plans)
+    batch = build_batch(plans, SPEC, shape=(4, T, 8, 8))
+    assert (np.asarray(batch.step_action)[:, -1] >= 0).any()
+    ref = filter_exact(params, batch)
+    for unroll in (1, 2):
+        got = filter_fast(params, batch, method="pallas", interpret=True, block_plans=4, unroll=unroll,
+                          outputs=("p_up_action_end",))
+        _assert_close(got, ref, ("p_up_action_end",))
 
 
 def test_pallas_pads_a_partial_last_block():
@@ -137,3 +157,21 @@ def test_pallas_pads_a_partial_last_block():
     got = filter_fast(params, part, method="pallas", interpret=True, block_plans=4)
     _assert_close(got, filter_exact(params, part))
     assert got.p_up.shape[0] == 6
+
+
+def test_unroll_must_be_positive():
+    params, batch = _case(1, n=2)
+    with pytest.raises(ValueError, match="unroll"):
+        filter_fast(params, batch, method="scan", unroll=0)
+
+
+def test_benchmark_variant_names():
+    # experiments/bench_inference.py reads Pallas filter options from the variant's name
+    from experiments.bench_inference import pallas_variant, variant
+    assert pallas_variant("pallas_end_bb32_pf_u2") == ("fast", dict(
+        method="pallas", outputs=("p_up_action_end",), block_plans=32, prefetch=True, unroll=2))
+    assert pallas_variant("pallas_bb16_w2")[1] == dict(method="pallas", block_plans=16, num_warps=2)
+    assert pallas_variant("pallas_bf16")[1]["out_dtype"] == jnp.bfloat16
+    for bad in ("pallas_u", "pallas_fast", "pallas_bbx", "scan_pf"):
+        assert pallas_variant(bad) is None, bad
+    assert variant("viterbi_pallas")[0] == "viterbi" and variant("nonsense") is None
