@@ -138,15 +138,19 @@ def _predict_lanes(a, started, sa_t, sa_prev, rel, act_given, bnd_given, prm):
 
 
 def _emission_lanes(ys, E, C, V):
-    """``(lik0, lik1)``: P(y_t | z) on lanes, from ``C`` int symbol arrays (``-1``: unobserved, factor 1)."""
+    """``(lik0, lik1)``: P(y_t | z) on lanes, from ``C`` int symbol arrays (``-1``: unobserved, factor 1).
+
+    Symbols are in ``[-1, V)`` (:func:`~hhmm_jax.inference.check_compatible` rejects larger ones), so
+    the last symbol needs no comparison: ``V - 1`` selects a lane step and factor, not ``V``.
+    """
     lik0 = lik1 = None
     for c in range(C):
         y = ys[c]
-        e0 = e1 = None
-        for v in range(V):
+        e0, e1 = E[c][0][V - 1], E[c][1][V - 1]
+        for v in range(V - 2, -1, -1):
             hit = y == v
-            e0 = jnp.where(hit, E[c][0][v], 0.0 if e0 is None else e0)
-            e1 = jnp.where(hit, E[c][1][v], 0.0 if e1 is None else e1)
+            e0 = jnp.where(hit, E[c][0][v], e0)
+            e1 = jnp.where(hit, E[c][1][v], e1)
         miss = y < 0
         e0 = jnp.where(miss, 1.0, e0)
         e1 = jnp.where(miss, 1.0, e1)
