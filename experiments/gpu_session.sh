@@ -92,6 +92,12 @@ case "${1:-jax}" in
               # this tree's (no logarithm unless asked for, no look-ahead load for per-action output, unroll)
     before_after pallas,pallas_end,pallas_end_bb32,pallas_end_bb32_pf \
       pallas,pallas_u2,pallas_bb32_pf_u2,pallas_end,pallas_end_bb32,pallas_end_bb32_pf,pallas_end_u2,pallas_end_u4,pallas_end_bb32_u2,pallas_end_bb32_pf_u2,pallas_end_bb64,pallas_end_bb64_w8,pallas_end_bb32_w2,pallas_end_w2
+    for tree in /tmp/old .; do   # the PTX of both per-action kernels, to count a loop iteration's instructions
+      local_dump=$OUT/ptx_$([ $tree = . ] && echo new || echo old)
+      (cd $tree && XLA_FLAGS="--xla_dump_to=$local_dump" PYTHONPATH=. timeout 60 python3 experiments/bench_inference.py \
+        --sizes 4096 --variants pallas_end --repeat 1 > /dev/null 2>&1)
+      find "$local_dump" -type f ! -name "*.ptx" -delete
+    done
     ;;
   prefetch)   # issue 6's per-action target: the hand-pipelined kernel against the current one, one machine
     PYTHONPATH=. timeout 200 python3 experiments/bench_inference.py --sizes 1e6 --repeat 5 \
