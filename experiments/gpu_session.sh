@@ -90,8 +90,8 @@ case "${1:-jax}" in
     ;;
   kernelab)   # issue 6: the kernel of b6e0f1e (`git show b6e0f1e:hhmm_jax/fast.py > .wpa/old_fast.py`) against
               # this tree's (no logarithm unless asked for, no look-ahead load for per-action output, unroll)
-    before_after pallas,pallas_end,pallas_end_bb32,pallas_end_bb32_pf \
-      pallas,pallas_u2,pallas_bb32_pf_u2,pallas_end,pallas_end_bb32,pallas_end_bb32_pf,pallas_end_u2,pallas_end_u4,pallas_end_bb32_u2,pallas_end_bb32_pf_u2,pallas_end_bb64,pallas_end_bb64_w8,pallas_end_bb32_w2,pallas_end_w2
+    before_after pallas,pallas_end,pallas_end_bb32_pf \
+      pallas,pallas_u2,pallas_end,pallas_end_u2,pallas_end_bb32,pallas_end_bb32_u2,pallas_end_bb32_pf,pallas_end_bb32_pf_u2,pallas_end_bb64,pallas_end_bb32_w2
     for tree in /tmp/old .; do   # the PTX of both per-action kernels, to count a loop iteration's instructions
       local_dump=$OUT/ptx_$([ $tree = . ] && echo new || echo old)
       (cd $tree && XLA_FLAGS="--xla_dump_to=$local_dump" PYTHONPATH=. timeout 60 python3 experiments/bench_inference.py \
