@@ -9,6 +9,7 @@
 #   bash experiments/gpu_session.sh mjxsweep   # MJX speed levers (model variants), carry .whl
 #   bash experiments/gpu_session.sh prefetch   # the filter kernel with prefetch=True against without, B = 1e6 (~1.5 min)
 #   bash experiments/gpu_session.sh kernelab   # the filter kernel of .wpa/old_fast.py against this tree's, B = 1e6 (carry .wpa)
+#   bash experiments/gpu_session.sh ptx        # the PTX of both per-action kernels (carry .wpa)
 #   bash experiments/gpu_session.sh emcheck    # EM's Pallas E-step against the XLA E-step on the GPU, 1e5 plans
 #   bash experiments/gpu_session.sh mjxscale   # base and valid at 16384 and 65536 robots, carry .whl
 #   bash experiments/gpu_session.sh warpstage  # then, on the same warm machine (within its 30 s idle time):
@@ -91,7 +92,10 @@ case "${1:-jax}" in
   kernelab)   # issue 6: the kernel of b6e0f1e (`git show b6e0f1e:hhmm_jax/fast.py > .wpa/old_fast.py`) against
               # this tree's (no logarithm unless asked for, no look-ahead load for per-action output, unroll)
     before_after pallas,pallas_end,pallas_end_bb32_pf \
-      pallas,pallas_u2,pallas_end,pallas_end_u2,pallas_end_bb32,pallas_end_bb32_u2,pallas_end_bb32_pf,pallas_end_bb32_pf_u2,pallas_end_bb64,pallas_end_bb32_w2
+      pallas,pallas_end,pallas_end_u2,pallas_end_bb32_pf,pallas_end_bb32_pf_u2,pallas_end_bb32_u2
+    ;;
+  ptx)   # the PTX of the old (.wpa/old_fast.py) and this tree's per-action kernels, to count a loop iteration's instructions
+    rm -rf /tmp/old && mkdir /tmp/old && cp -r hhmm_jax experiments /tmp/old/ && cp .wpa/old_fast.py /tmp/old/hhmm_jax/fast.py
     for tree in /tmp/old .; do   # the PTX of both per-action kernels, to count a loop iteration's instructions
       local_dump=$OUT/ptx_$([ $tree = . ] && echo new || echo old)
       (cd $tree && XLA_FLAGS="--xla_dump_to=$local_dump" PYTHONPATH=. timeout 60 python3 experiments/bench_inference.py \
