@@ -544,7 +544,8 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
         CPU, one chunk elsewhere.
       prefetch: the Pallas kernel loads step ``t + 1``'s symbols and action index
         while step ``t`` computes (software pipelining by hand). Same results;
-        not yet timed on a GPU, hence off by default (BENCHMARKS.md).
+        on an H100 +9% for per-action output with ``block_plans=32``, +1% with
+        16, -5% for per-step output, hence off by default (BENCHMARKS.md).
     """
     unknown = set(outputs) - set(ALL_OUTPUTS)
     outputs = tuple(o for o in ALL_OUTPUTS if o in set(outputs))
