@@ -223,7 +223,8 @@ PALLAS_EXAMPLES = ("pallas", "pallas_bf16", "pallas_end", "pallas_end_bb32", "pa
 def pallas_variant(name: str):
     """``("fast", kwargs)`` of a Pallas filter variant named ``pallas`` + ``_``-separated options, else
     ``None``: ``end`` (p_up at each action's end only), ``bf16`` (bfloat16 output), ``bbN`` (N plans a
-    program), ``wN`` (N warps a program), ``pf`` (prefetch), ``uN`` (N steps a loop iteration)."""
+    program), ``wN`` (N warps a program), ``pf`` (prefetch), ``uN`` (N steps a loop iteration), ``rcp``
+    (``fast_reciprocal``)."""
     parts = name.split("_")
     if parts[0] != "pallas":
         return None
@@ -236,6 +237,8 @@ def pallas_variant(name: str):
             kw["out_dtype"] = jnp.bfloat16
         elif opt == "pf":
             kw["prefetch"] = True
+        elif opt == "rcp":
+            kw["fast_reciprocal"] = True
         elif opt[:2] == "bb" and num.isdigit():
             kw["block_plans"] = int(num)
         elif opt[0] in "wu" and num.isdigit():
@@ -373,7 +376,7 @@ def main(argv=None):
     ap.add_argument("--sizes", default="1e3,1e4", help="comma-separated plan counts, e.g. 1e3,1e4,1e5,1e6")
     ap.add_argument("--variants", default="exact,numpy,scan,dynamax",
                     help=f"comma-separated: exact, numpy, dynamax, {', '.join(VARIANTS)}, and Pallas filters "
-                         f"named pallas[_end][_bf16][_bbN][_wN][_pf][_uN] (e.g. {', '.join(PALLAS_EXAMPLES)})")
+                         f"named pallas[_end][_bf16][_bbN][_wN][_pf][_uN][_rcp] (e.g. {', '.join(PALLAS_EXAMPLES)})")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--max-exact", type=float, default=1e5, help="largest B for the exact path")
     ap.add_argument("--max-dynamax", type=float, default=1e5, help="largest B for dynamax")

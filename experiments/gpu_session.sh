@@ -90,9 +90,12 @@ case "${1:-jax}" in
     before_after pallas,pallas_end,pallas_end_bb32 pallas,pallas_end,pallas_end_bb32
     ;;
   kernelab)   # issue 6: the kernel of b6e0f1e (`git show b6e0f1e:hhmm_jax/fast.py > .wpa/old_fast.py`) against
-              # this tree's (no logarithm unless asked for, no look-ahead load for per-action output, unroll)
+              # this tree's (no look-ahead load for per-action output, unroll, fast_reciprocal), then the
+              # fastest new variants against the exact path at 1e5 (max|err|)
     before_after pallas,pallas_end,pallas_end_bb32_pf \
-      pallas,pallas_end,pallas_end_u2,pallas_end_bb32_pf,pallas_end_bb32_pf_u2,pallas_end_bb32_u2
+      pallas,pallas_u2,pallas_u2_rcp,pallas_end,pallas_end_u2,pallas_end_rcp,pallas_end_u2_rcp,pallas_end_u4_rcp,pallas_end_bb32_u2_rcp
+    (PYTHONPATH=. timeout 120 python3 experiments/bench_inference.py --sizes 1e5 --repeat 3 --max-exact 1e5 \
+      --variants exact,pallas_u2_rcp,pallas_end_u2_rcp --out "$OUT/inference_rcp_check.json" 2>&1 | grep -E "^ +100000 ")
     ;;
   ptx)   # the PTX of the old (.wpa/old_fast.py) and this tree's per-action kernels, to count a loop iteration's instructions
     rm -rf /tmp/old && mkdir /tmp/old && cp -r hhmm_jax experiments /tmp/old/ && cp .wpa/old_fast.py /tmp/old/hhmm_jax/fast.py

@@ -159,22 +159,44 @@ def _emission_lanes(ys, E, C, V):
     return lik0, lik1
 
 
-def _step_math(a, ll, started, sa_t, sa_prev, rel, act_given, bnd_given, ys, prm, E, C, V, want_ll=True):
+SMALLEST_NORMAL = float(np.finfo(np.float32).tiny)
+"""Normalisers below float32's smallest normal number (2^-126) count as zero (an impossible
+observation: the prediction is kept), as on backends that flush denormals to zero (XLA's CPU
+backend); their reciprocal would overflow float32 or be flushed itself."""
+
+
+def exact_reciprocal(x):
+    """``1 / x`` (a division; Triton lowers it to ``div.full.f32``, 2 ulp, with range fix-ups)."""
+    return 1.0 / x
+
+
+def mufu_reciprocal(x):
+    """``1 / x`` by the GPU's special-function unit (PTX ``rcp.approx.ftz.f32``, 1 ulp; one
+    instruction). For normal ``x`` in a Pallas Triton kernel only (denormal ``x`` flushes to 0)."""
+    from jax.experimental.pallas import triton as plgpu
+    (r,) = plgpu.elementwise_inline_asm("rcp.approx.ftz.f32 $0, $1;", args=[x], constraints="=r,r", pack=1,
+                                        result_shape_dtypes=[jax.ShapeDtypeStruct(x.shape, x.dtype)])
+    return r
+
+
+def _step_math(a, ll, started, sa_t, sa_prev, rel, act_given, bnd_given, ys, prm, E, C, V, want_ll=True,
+               reciprocal=exact_reciprocal):
     """One filter step on lane arrays of any common shape.
 
     ``a``: 4 arrays (``a00, a01, a10, a11``); ``sa_t``/``sa_prev`` broadcast to the
     lane shape; ``ys``: ``C`` int arrays of symbols. Returns the new carry and
     the validity of the step. ``want_ll=False``: ``ll`` is returned unchanged (no
     logarithm a lane step where the caller does not ask for likelihoods).
+    ``reciprocal``: :func:`exact_reciprocal` or :func:`mufu_reciprocal`.
     """
     (p00, p01, p10, p11), act, bnd, _, step_ok = _predict_lanes(a, started, sa_t, sa_prev, rel, act_given,
                                                                  bnd_given, prm)
     lik0, lik1 = _emission_lanes(ys, E, C, V)
     j00, j01, j10, j11 = p00 * lik0, p01 * lik1, p10 * lik0, p11 * lik1
     cn = (j00 + j01) + (j10 + j11)
-    ok = act & (cn > 0) & (cn < jnp.inf)
+    ok = act & (cn >= SMALLEST_NORMAL) & (cn < jnp.inf)
     safe = jnp.where(ok, cn, 1.0)
-    inv = 1.0 / safe      # one division a lane step, four products (the kernels are arithmetic-bound)
+    inv = reciprocal(safe)      # one reciprocal a lane step, four products (the kernels are arithmetic-bound)
     a_new = tuple(jnp.where(ok, j * inv, p) for j, p in ((j00, p00), (j01, p01), (j10, p10), (j11, p11)))
     if want_ll:
         ll = ll + jnp.where(ok, jnp.log(safe), jnp.where(act, -jnp.inf, 0.0))
@@ -278,8 +300,9 @@ def kernel_lanes(prm_ref, rel_ref, P, C, V):
 
 
 def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K, C, V, P, flags, out_dtype,
-                   prefetch=False, unroll=1):
+                   prefetch=False, unroll=1, fast_reciprocal=False):
     want_up, want_low, want_end, want_ll = flags
+    reciprocal = mufu_reciprocal if fast_reciprocal else exact_reciprocal
     mm, prm, E, rel, a0 = kernel_lanes(prm_ref, rel_ref, P, C, V)
     BB, M = rel.shape
     zeros = jnp.zeros((BB, M), jnp.float32)
@@ -318,7 +341,7 @@ def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K
             # (no look-ahead load of step t + 1's action; the plan's last step is stored after the loop)
             store_end(p_up_prev, sa_prev, (sa_prev >= 0) & (sa_t != sa_prev))
         a, ll, started, step_ok = _step_math(a, ll, started, sa_t, sa_prev, rel, None, None, ys, prm, E, C, V,
-                                             want_ll)
+                                             want_ll, reciprocal)
         valid = step_ok & mm
         p_up = jnp.where(valid, a[2] + a[3], 0.0)
         if want_up:
@@ -426,7 +449,7 @@ def symbols_at(sym_ref, t, C):
 
 
 def _pallas_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, num_warps, interpret=False,
-                 prefetch=False, unroll=1):
+                 prefetch=False, unroll=1, fast_reciprocal=False):
     from jax.experimental import pallas as pl
     B, T, K, M, C = batch.shape
     sym, sa, rel, lane, V = kernel_inputs(params, batch)
@@ -452,7 +475,7 @@ def _pallas_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, num_
         out_shape.append(jax.ShapeDtypeStruct((B, M), jnp.float32))
         out_specs.append(pl.BlockSpec((BB, M), lambda i: (i, 0)))
     kernel = functools.partial(_pallas_kernel, T=T, K=K, C=C, V=V, P=P, flags=flags, out_dtype=out_dtype,
-                               prefetch=prefetch, unroll=unroll)
+                               prefetch=prefetch, unroll=unroll, fast_reciprocal=fast_reciprocal and not interpret)
     kw = {}
     if not interpret:
         kw["compiler_params"] = _triton_params(num_warps)
@@ -485,11 +508,13 @@ def _triton_params(num_warps):
 # ---- the public entry point -------------------------------------------------------------------------------
 
 @functools.partial(jax.jit, static_argnames=("method", "outputs", "out_dtype", "unroll", "masks",
-                                             "block_plans", "num_warps", "interpret", "chunk_plans", "prefetch"))
+                                             "block_plans", "num_warps", "interpret", "chunk_plans", "prefetch",
+                                             "fast_reciprocal"))
 def _fast(params, batch, method, outputs, out_dtype, unroll, masks, block_plans, num_warps, interpret,
-          chunk_plans, prefetch):
+          chunk_plans, prefetch, fast_reciprocal=False):
     if method == "pallas":
-        res = _pallas_impl(params, batch, outputs, out_dtype, block_plans, num_warps, interpret, prefetch, unroll)
+        res = _pallas_impl(params, batch, outputs, out_dtype, block_plans, num_warps, interpret, prefetch, unroll,
+                           fast_reciprocal)
     else:
         res = _scan_chunked(params, batch, outputs, out_dtype, unroll, masks, chunk_plans)
     return FilterResult(res.get("p_up") if "p_up" in outputs else None, res.get("p_low"),
@@ -519,7 +544,8 @@ def choose_method(params: HHMMParams, batch: PlanBatch, method: str = "auto", dt
 def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] = ALL_OUTPUTS,
                 out_dtype=jnp.float32, method: str = "auto", dtype=jnp.float32, unroll: int = 1,
                 masks: str = "derive", block_plans: int = 16, num_warps: int = 4,
-                interpret: bool = False, chunk_plans: int | None = -1, prefetch: bool = False) -> FilterResult:
+                interpret: bool = False, chunk_plans: int | None = -1, prefetch: bool = False,
+                fast_reciprocal: bool = False) -> FilterResult:
     """Filtered beliefs, as :func:`~hhmm_jax.inference.filter_exact`, computed faster.
 
     Args:
@@ -546,6 +572,10 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
         while step ``t`` computes (software pipelining by hand). Same results;
         on an H100 +9% for per-action output with ``block_plans=32``, +1% with
         16, -5% for per-step output, hence off by default (BENCHMARKS.md).
+      fast_reciprocal: the Pallas kernel normalises with the GPU's 1-ulp
+        reciprocal instruction instead of a 2-ulp division (8 fewer
+        instructions a lane step; not yet timed on a GPU, hence off by
+        default). Interpret mode keeps the division.
     """
     unknown = set(outputs) - set(ALL_OUTPUTS)
     outputs = tuple(o for o in ALL_OUTPUTS if o in set(outputs))
@@ -567,7 +597,8 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
                 "log_likelihood": "log_likelihood" in outputs, "model_log_likelihood": "log_likelihood" in outputs}
         return FilterResult(*(v if keep[k] else None for k, v in full._asdict().items()))
     return _fast(params, batch, chosen, outputs, jnp.dtype(out_dtype), int(unroll), masks,
-                 int(block_plans), int(num_warps), bool(interpret), default_chunk_plans(chunk_plans), bool(prefetch))
+                 int(block_plans), int(num_warps), bool(interpret), default_chunk_plans(chunk_plans), bool(prefetch),
+                 bool(fast_reciprocal))
 
 
 __all__ = ["filter_fast", "choose_method", "pallas_applicable", "ALL_OUTPUTS"]

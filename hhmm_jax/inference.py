@@ -157,7 +157,8 @@ def _filter_step(state: FilterState, mp: ModelParams, symbols_t, active_t, bound
     lik = emission_likelihood(mp.emission, symbols_t)
     joint = pred * lik[..., None, :]
     c = joint.sum((-2, -1))
-    ok = active_t & (c > 0) & jnp.isfinite(c)
+    # normalisers below the dtype's smallest normal number count as zero (as where denormals flush)
+    ok = active_t & (c >= jnp.finfo(c.dtype).tiny) & jnp.isfinite(c)
     alpha = jnp.where(ok[..., None, None], joint / jnp.where(ok, c, 1)[..., None, None], pred)
     log_c = jnp.where(ok, jnp.log(jnp.where(ok, c, 1)), jnp.where(active_t, -jnp.inf, 0.0))
     new = FilterState(alpha, state.started | boundary_t, state.log_likelihood + log_c)

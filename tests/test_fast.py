@@ -109,10 +109,11 @@ def test_pallas_kernel_lowers_to_triton(monkeypatch):
     stand_in_h100(monkeypatch)
     params, batch = _case(8)
     params = type(params)(*(np.asarray(x, np.float32) for x in params))
-    for outputs, od, prefetch, unroll in ((("p_up",), jnp.bfloat16, False, 1), (ALL_OUTPUTS, jnp.float32, False, 3),
-                                          (("p_up_action_end",), jnp.float32, True, 2)):
+    for outputs, od, prefetch, unroll, rcp in ((("p_up",), jnp.bfloat16, False, 1, False),
+                                               (ALL_OUTPUTS, jnp.float32, False, 3, True),
+                                               (("p_up_action_end",), jnp.float32, True, 2, True)):
         low = _fast.trace(params, batch, "pallas", outputs, jnp.dtype(od), unroll, "derive", 16, 4, False, 0,
-                          prefetch)
+                          prefetch, rcp)
         text = low.lower(lowering_platforms=("cuda",)).as_text()
         assert "triton" in text.lower()
 
@@ -170,8 +171,22 @@ def test_benchmark_variant_names():
     from experiments.bench_inference import pallas_variant, variant
     assert pallas_variant("pallas_end_bb32_pf_u2") == ("fast", dict(
         method="pallas", outputs=("p_up_action_end",), block_plans=32, prefetch=True, unroll=2))
+    assert pallas_variant("pallas_end_u2_rcp")[1] == dict(method="pallas", outputs=("p_up_action_end",), unroll=2,
+                                                         fast_reciprocal=True)
     assert pallas_variant("pallas_bb16_w2")[1] == dict(method="pallas", block_plans=16, num_warps=2)
     assert pallas_variant("pallas_bf16")[1]["out_dtype"] == jnp.bfloat16
     for bad in ("pallas_u", "pallas_fast", "pallas_bbx", "scan_pf"):
         assert pallas_variant(bad) is None, bad
     assert variant("viterbi_pallas")[0] == "viterbi" and variant("nonsense") is None
+
+
+def test_kernel_sass_counts_the_longest_loop():
+    # experiments/kernel_sass.py's loop finder on a hand-made SASS listing: the time loop is the longest
+    # backward branch (0x20..0x50: 4 instructions), not the short inner one or the forward branch
+    from experiments.kernel_sass import loop_instructions
+    sass = "\n".join(f"        /*{a:04x}*/                   {op} ;" for a, op in [
+        (0x00, "MOV R1, R2"), (0x10, "BRA 0x60"), (0x20, "FMUL R3, R1, R2"), (0x30, "@P0 BRA 0x30"),
+        (0x40, "FADD R3, R3, R1"), (0x50, "@P1 BRA 0x20"), (0x60, "EXIT")])
+    assert loop_instructions(sass) == 4
+    with pytest.raises(RuntimeError, match="no loop"):
+        loop_instructions("        /*0000*/                   EXIT ;")
