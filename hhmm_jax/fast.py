@@ -161,8 +161,9 @@ def _emission_lanes(ys, E, C, V):
 
 SMALLEST_NORMAL = float(np.finfo(np.float32).tiny)
 """Normalisers below float32's smallest normal number (2^-126) count as zero (an impossible
-observation: the prediction is kept), as on backends that flush denormals to zero (XLA's CPU
-backend); their reciprocal would overflow float32 or be flushed itself."""
+observation: the prediction is kept), in every filter and E-step path (the references use their
+dtype's smallest normal), as on backends that flush denormals to zero (XLA's CPU backend); the
+reciprocal of such a normaliser would overflow float32 or be flushed itself."""
 
 
 def exact_reciprocal(x):

@@ -86,7 +86,7 @@ def forward(P, lik, act, bnd, st, ev, dtype):
         pred = _predict(alpha, P, act_t, bnd_t, st_t)
         joint = pred * e
         c = _s2(_s2(joint, 0), 0)
-        ok = act_t & (c > 0) & jnp.isfinite(c)
+        ok = act_t & (c >= jnp.finfo(c.dtype).tiny) & jnp.isfinite(c)   # as hhmm_jax.inference
         cs = jnp.where(ok, c, 1.0)
         new = jnp.where(ok, joint / cs, pred)
         ll = ll + jnp.where(ok, jnp.log(cs), jnp.where(act_t, -jnp.inf, 0.0))
