@@ -231,7 +231,9 @@ def pallas_variant(name: str):
     kw = dict(method="pallas")
     for opt in parts[1:]:
         num = opt[2:] if opt.startswith("bb") else opt[1:]
-        if opt == "end":
+        if not opt:
+            return None
+        elif opt == "end":
             kw["outputs"] = ("p_up_action_end",)
         elif opt == "bf16":
             kw["out_dtype"] = jnp.bfloat16

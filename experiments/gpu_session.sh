@@ -45,8 +45,12 @@ sim() {   # TIMEOUT NAME ARGS...: bench_sim.py with the carried MuJoCo wheels
     --json "$OUT/$name.json" 2>&1 | tee "$OUT/$name.log" | grep -v "import warp\|solver iterations limit\|To disable the print" | tail -20
 }
 
-before_after() {   # OLD_VARIANTS NEW_VARIANTS: bench_inference at B = 1e6 with .wpa/old_fast.py, then with this tree
+old_tree() {   # /tmp/old: this tree's hhmm_jax and experiments with .wpa/old_fast.py as hhmm_jax/fast.py
   rm -rf /tmp/old && mkdir /tmp/old && cp -r hhmm_jax experiments /tmp/old/ && cp .wpa/old_fast.py /tmp/old/hhmm_jax/fast.py
+}
+
+before_after() {   # OLD_VARIANTS NEW_VARIANTS: bench_inference at B = 1e6 with .wpa/old_fast.py, then with this tree
+  old_tree
   for tree in /tmp/old .; do
     local name=$([ $tree = . ] && echo new || echo old) vs=$([ $tree = . ] && echo "$2" || echo "$1")
     (cd $tree && PYTHONPATH=. timeout 240 python3 experiments/bench_inference.py --sizes 1e6 --variants "$vs" --repeat 5 \
@@ -97,13 +101,14 @@ case "${1:-jax}" in
     (PYTHONPATH=. timeout 120 python3 experiments/bench_inference.py --sizes 1e5 --repeat 3 --max-exact 1e5 \
       --variants exact,pallas_u2_rcp,pallas_end_u2_rcp --out "$OUT/inference_rcp_check.json" 2>&1 | grep -E "^ +100000 ")
     ;;
-  ptx)   # the PTX of the old (.wpa/old_fast.py) and this tree's per-action kernels, to count a loop iteration's instructions
-    rm -rf /tmp/old && mkdir /tmp/old && cp -r hhmm_jax experiments /tmp/old/ && cp .wpa/old_fast.py /tmp/old/hhmm_jax/fast.py
-    for tree in /tmp/old .; do   # the PTX of both per-action kernels, to count a loop iteration's instructions
-      local_dump=$OUT/ptx_$([ $tree = . ] && echo new || echo old)
-      (cd $tree && XLA_FLAGS="--xla_dump_to=$local_dump" PYTHONPATH=. timeout 60 python3 experiments/bench_inference.py \
+  ptx)   # the PTX that XLA makes of the old (.wpa/old_fast.py) and this tree's per-action kernels (XLA's own
+         # Triton: a check on experiments/kernel_sass.py's counts, which use the triton wheel)
+    old_tree
+    for tree in /tmp/old .; do
+      dump=$OUT/ptx_$([ $tree = . ] && echo new || echo old)
+      (cd $tree && XLA_FLAGS="--xla_dump_to=$dump" PYTHONPATH=. timeout 60 python3 experiments/bench_inference.py \
         --sizes 4096 --variants pallas_end --repeat 1 > /dev/null 2>&1)
-      find "$local_dump" -type f ! -name "*.ptx" -delete
+      find "$dump" -type f ! -name "*.ptx" -delete
     done
     ;;
   prefetch)   # issue 6's per-action target: the hand-pipelined kernel against the current one, one machine

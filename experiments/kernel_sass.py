@@ -8,7 +8,7 @@ that IR with the ``triton`` package to PTX and a cubin for ``sm_90a``,
 disassembles it (``cuobjdump -sass``) and counts the SASS instructions of
 the time loop (the longest backward branch), divided by the lane steps one
 thread does per iteration (``unroll`` x lanes a thread). Also reported:
-registers a thread (``ptxas -v``).
+registers a thread (``cuobjdump -res-usage``).
 
 On the H100 the measured plans/s of the kernels timed so far times their
 instructions a lane step was about constant (8.4-9.4e9, BENCHMARKS.md), so a
@@ -53,9 +53,8 @@ def kernel_ttir(kw: dict) -> str:
     from hhmm_jax.params import default_params
     from hhmm_jax.sampling import reference_spec
 
-    reg.gpu_info_lib.get_gpu_info = lambda: GpuInfo(gpu_version=None, arch_name="9.0", compute_capability=90)
     texts = []
-    lower = reg.lowering.lower_jaxpr_to_triton_module
+    lower, gpu_info = reg.lowering.lower_jaxpr_to_triton_module, reg.gpu_info_lib.get_gpu_info
 
     def capture(*a, **k):
         res = lower(*a, **k)
@@ -63,6 +62,7 @@ def kernel_ttir(kw: dict) -> str:
         return res
 
     reg.lowering.lower_jaxpr_to_triton_module = capture
+    reg.gpu_info_lib.get_gpu_info = lambda: GpuInfo(gpu_version=None, arch_name="9.0", compute_capability=90)
     try:
         params = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), default_params(reference_spec()))
         batch = make_workload(64, T=T, K=K, M=M)[1]
@@ -73,7 +73,7 @@ def kernel_ttir(kw: dict) -> str:
             args.append(bool(kw.get("fast_reciprocal", False)))
         _fast.trace(*args).lower(lowering_platforms=("cuda",))
     finally:
-        reg.lowering.lower_jaxpr_to_triton_module = lower
+        reg.lowering.lower_jaxpr_to_triton_module, reg.gpu_info_lib.get_gpu_info = lower, gpu_info
     if not texts:
         raise RuntimeError("no Pallas kernel was lowered")
     return texts[-1]
@@ -108,19 +108,16 @@ def count(name: str, triton_site: str, workdir: str) -> dict:
     script = ("import sys, triton\nfrom triton.backends.compiler import GPUTarget\n"
               "k = triton.compile(sys.argv[1], target=GPUTarget('cuda', 90, 32), "
               "options={'num_warps': int(sys.argv[2]), 'num_stages': 1})\n"
-              "open(sys.argv[1][:-5] + '.cubin', 'wb').write(k.asm['cubin'])\n"
-              "open(sys.argv[1][:-5] + '.ptx', 'w').write(k.asm['ptx'])\n")
+              "open(sys.argv[1][:-5] + '.cubin', 'wb').write(k.asm['cubin'])\n")
     env = dict(os.environ, PYTHONPATH=triton_site, TRITON_DEFAULT_FP_FUSION="1")
     subprocess.run([sys.executable, "-c", script, ttir, str(warps)], check=True, env=env,
                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     bin_dir = os.path.join(triton_site, "triton", "backends", "nvidia", "bin")
-    stem = ttir[:-5]
-    sass = subprocess.run([os.path.join(bin_dir, "cuobjdump"), "-sass", stem + ".cubin"], check=True,
-                          capture_output=True, text=True).stdout
-    ptxas = [p for p in ("ptxas-blackwell", "ptxas") if os.path.exists(os.path.join(bin_dir, p))][0]
-    info = subprocess.run([os.path.join(bin_dir, ptxas), "-v", "--gpu-name", "sm_90a", stem + ".ptx", "-o",
-                           stem + ".check.cubin"], capture_output=True, text=True)
-    regs = re.search(r"Used (\d+) registers", info.stdout + info.stderr)
+    cubin = ttir[:-5] + ".cubin"
+    dump = lambda flag: subprocess.run([os.path.join(bin_dir, "cuobjdump"), flag, cubin], check=True,
+                                       capture_output=True, text=True).stdout
+    sass = dump("-sass")
+    regs = re.search(r"REG:(\d+)", dump("-res-usage"))
     n = loop_instructions(sass)
     lanes_per_thread = int(kw.get("block_plans", 16)) * M / (32 * warps)
     per_step = n / int(kw.get("unroll", 1)) / lanes_per_thread

@@ -59,6 +59,15 @@ def emission_likelihood(emission: jax.Array, symbols_t: jax.Array) -> jax.Array:
     return jnp.prod(per_channel, axis=-2)
 
 
+def absorbs_evidence(active: jax.Array, c: jax.Array) -> jax.Array:
+    """Whether a step's evidence is absorbed (bool, ``c``'s shape): the model is active and the
+    normaliser ``c`` is finite and at least the dtype's smallest normal number. Smaller normalisers
+    count as zero (an impossible observation: the prediction is kept), as on backends that flush
+    denormals (XLA's CPU backend); in float32 their reciprocal would overflow or be flushed itself.
+    Shared by every filter and E-step path, references and kernels."""
+    return active & (c >= jnp.finfo(c.dtype).tiny) & (c < jnp.inf)
+
+
 def start_state(mp: ModelParams) -> jax.Array:
     """``P(u, z)`` at the first step of a model's first active action: ``[B, M, 2, 2]``."""
     return mp.pi_up[..., :, None] * mp.pi_low

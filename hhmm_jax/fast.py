@@ -49,6 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hhmm_jax.batch import PlanBatch
+from hhmm_jax.chain import absorbs_evidence
 from hhmm_jax.inference import FilterResult, check_compatible, filter_exact
 from hhmm_jax.params import HHMMParams
 
@@ -159,13 +160,6 @@ def _emission_lanes(ys, E, C, V):
     return lik0, lik1
 
 
-SMALLEST_NORMAL = float(np.finfo(np.float32).tiny)
-"""Normalisers below float32's smallest normal number (2^-126) count as zero (an impossible
-observation: the prediction is kept), in every filter and E-step path (the references use their
-dtype's smallest normal), as on backends that flush denormals to zero (XLA's CPU backend); the
-reciprocal of such a normaliser would overflow float32 or be flushed itself."""
-
-
 def exact_reciprocal(x):
     """``1 / x`` (a division; Triton lowers it to ``div.full.f32``, 2 ulp, with range fix-ups)."""
     return 1.0 / x
@@ -195,7 +189,7 @@ def _step_math(a, ll, started, sa_t, sa_prev, rel, act_given, bnd_given, ys, prm
     lik0, lik1 = _emission_lanes(ys, E, C, V)
     j00, j01, j10, j11 = p00 * lik0, p01 * lik1, p10 * lik0, p11 * lik1
     cn = (j00 + j01) + (j10 + j11)
-    ok = act & (cn >= SMALLEST_NORMAL) & (cn < jnp.inf)
+    ok = absorbs_evidence(act, cn)
     safe = jnp.where(ok, cn, 1.0)
     inv = reciprocal(safe)      # one reciprocal a lane step, four products (the kernels are arithmetic-bound)
     a_new = tuple(jnp.where(ok, j * inv, p) for j, p in ((j00, p00), (j01, p01), (j10, p10), (j11, p11)))

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hhmm_jax.batch import PlanBatch
-from hhmm_jax.chain import (ModelParams, emission_likelihood, gather_model_params, log_params,
+from hhmm_jax.chain import (ModelParams, absorbs_evidence, emission_likelihood, gather_model_params, log_params,
                             max_predict, predict, pull_back, start_state)
 from hhmm_jax.params import HHMMParams
 
@@ -157,8 +157,7 @@ def _filter_step(state: FilterState, mp: ModelParams, symbols_t, active_t, bound
     lik = emission_likelihood(mp.emission, symbols_t)
     joint = pred * lik[..., None, :]
     c = joint.sum((-2, -1))
-    # normalisers below the dtype's smallest normal number count as zero (as where denormals flush)
-    ok = active_t & (c >= jnp.finfo(c.dtype).tiny) & jnp.isfinite(c)
+    ok = absorbs_evidence(active_t, c)
     alpha = jnp.where(ok[..., None, None], joint / jnp.where(ok, c, 1)[..., None, None], pred)
     log_c = jnp.where(ok, jnp.log(jnp.where(ok, c, 1)), jnp.where(active_t, -jnp.inf, 0.0))
     new = FilterState(alpha, state.started | boundary_t, state.log_likelihood + log_c)

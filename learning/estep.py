@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from hhmm_jax.batch import PlanBatch
-from hhmm_jax.chain import gather_model_params
+from hhmm_jax.chain import absorbs_evidence, gather_model_params
 from hhmm_jax.params import HHMMParams
 from learning.stats import Counts, pool_by_group
 
@@ -86,7 +86,7 @@ def forward(P, lik, act, bnd, st, ev, dtype):
         pred = _predict(alpha, P, act_t, bnd_t, st_t)
         joint = pred * e
         c = _s2(_s2(joint, 0), 0)
-        ok = act_t & (c >= jnp.finfo(c.dtype).tiny) & jnp.isfinite(c)   # as hhmm_jax.inference
+        ok = absorbs_evidence(act_t, c)
         cs = jnp.where(ok, c, 1.0)
         new = jnp.where(ok, joint / cs, pred)
         ll = ll + jnp.where(ok, jnp.log(cs), jnp.where(act_t, -jnp.inf, 0.0))

@@ -36,8 +36,9 @@ import jax
 import jax.numpy as jnp
 
 from hhmm_jax.batch import PlanBatch
-from hhmm_jax.fast import (SMALLEST_NORMAL, _emission_lanes, _predict_lanes, _step_math, _triton_params, block_size,
-                           kernel_in_specs, kernel_inputs, kernel_lanes, pad_to_blocks, symbols_at)
+from hhmm_jax.chain import absorbs_evidence
+from hhmm_jax.fast import (_emission_lanes, _predict_lanes, _step_math, _triton_params, block_size, kernel_in_specs,
+                           kernel_inputs, kernel_lanes, pad_to_blocks, symbols_at)
 from hhmm_jax.params import HHMMParams
 from learning.stats import Counts, pool_by_group
 
@@ -63,7 +64,7 @@ def backward_step(beta, acc, ap, started, sa_t, sa_prev, ys, rel, prm, E, C, V, 
     lik0, lik1 = _emission_lanes(ys, E, C, V)
     e = (lik0, lik1, lik0, lik1)
     cn = (pred[0] * e[0] + pred[1] * e[1]) + (pred[2] * e[2] + pred[3] * e[3])
-    ok = act & (cn >= SMALLEST_NORMAL) & (cn < jnp.inf)    # as the forward pass (_step_math)
+    ok = absorbs_evidence(act, cn)    # as the forward pass (_step_math)
     safe = jnp.where(ok, cn, 1.0)
     w = tuple(jnp.where(ok, beta[j] * e[j] / safe, beta[j]) for j in range(4))
     gamma = tuple(pred[j] * w[j] for j in range(4))              # alpha_t beta_t

@@ -175,7 +175,7 @@ def test_benchmark_variant_names():
                                                          fast_reciprocal=True)
     assert pallas_variant("pallas_bb16_w2")[1] == dict(method="pallas", block_plans=16, num_warps=2)
     assert pallas_variant("pallas_bf16")[1]["out_dtype"] == jnp.bfloat16
-    for bad in ("pallas_u", "pallas_fast", "pallas_bbx", "scan_pf"):
+    for bad in ("pallas_u", "pallas_fast", "pallas_bbx", "scan_pf", "pallas__end"):
         assert pallas_variant(bad) is None, bad
     assert variant("viterbi_pallas")[0] == "viterbi" and variant("nonsense") is None
 
