@@ -213,18 +213,21 @@ VARIANTS = {
     "viterbi_exact": ("viterbi", dict(method="exact")),
     "viterbi_scan": ("viterbi", dict(method="scan")),
     "viterbi_pallas": ("viterbi", dict(method="pallas")),
+    "viterbi_pallas_u2": ("viterbi", dict(method="pallas", unroll=2)),
+    "viterbi_pallas_u4": ("viterbi", dict(method="pallas", unroll=4)),
 }
 
 
 PALLAS_EXAMPLES = ("pallas", "pallas_bf16", "pallas_end", "pallas_end_bb32", "pallas_end_bb32_pf_u2",
-                   "pallas_bb32_w8")
+                   "pallas_bb32_w8", "pallas_u1_div")
 
 
 def pallas_variant(name: str):
     """``("fast", kwargs)`` of a Pallas filter variant named ``pallas`` + ``_``-separated options, else
     ``None``: ``end`` (p_up at each action's end only), ``bf16`` (bfloat16 output), ``bbN`` (N plans a
     program), ``wN`` (N warps a program), ``pf`` (prefetch), ``uN`` (N steps a loop iteration), ``rcp``
-    (``fast_reciprocal``)."""
+    / ``div`` (``fast_reciprocal`` on / off). Options left out take :func:`filter_fast`'s defaults
+    (``pallas_u1_div`` is the kernel as it was before those defaults changed)."""
     parts = name.split("_")
     if parts[0] != "pallas":
         return None
@@ -239,8 +242,8 @@ def pallas_variant(name: str):
             kw["out_dtype"] = jnp.bfloat16
         elif opt == "pf":
             kw["prefetch"] = True
-        elif opt == "rcp":
-            kw["fast_reciprocal"] = True
+        elif opt in ("rcp", "div"):
+            kw["fast_reciprocal"] = opt == "rcp"
         elif opt[:2] == "bb" and num.isdigit():
             kw["block_plans"] = int(num)
         elif opt[0] in "wu" and num.isdigit():

@@ -9,6 +9,7 @@
 #   bash experiments/gpu_session.sh mjxsweep   # MJX speed levers (model variants), carry .whl
 #   bash experiments/gpu_session.sh prefetch   # the filter kernel with prefetch=True against without, B = 1e6 (~1.5 min)
 #   bash experiments/gpu_session.sh kernelab   # the filter kernel of .wpa/old_fast.py against this tree's, B = 1e6 (carry .wpa)
+#   bash experiments/gpu_session.sh defaults   # filter and Viterbi with this tree's defaults against the earlier ones (carry .bench_site)
 #   bash experiments/gpu_session.sh ptx        # the PTX of both per-action kernels (carry .wpa)
 #   bash experiments/gpu_session.sh emcheck    # EM's Pallas E-step against the XLA E-step on the GPU, 1e5 plans
 #   bash experiments/gpu_session.sh mjxscale   # base and valid at 16384 and 65536 robots, carry .whl
@@ -97,9 +98,13 @@ case "${1:-jax}" in
               # this tree's (no look-ahead load for per-action output, unroll, fast_reciprocal), then the
               # fastest new variants against the exact path at 1e5 (max|err|)
     before_after pallas,pallas_end,pallas_end_bb32_pf \
-      pallas,pallas_u2,pallas_u2_rcp,pallas_end,pallas_end_u2,pallas_end_rcp,pallas_end_u2_rcp,pallas_end_u4_rcp,pallas_end_bb32_u2_rcp
+      pallas,pallas_u2,pallas_u2_rcp,pallas_u4_rcp,pallas_end,pallas_end_u2,pallas_end_rcp,pallas_end_u2_rcp,pallas_end_u4_rcp,pallas_end_bb32_u2_rcp,pallas_end_u2_rcp_pf,pallas_end_bb32_u2_rcp_pf
     (PYTHONPATH=. timeout 120 python3 experiments/bench_inference.py --sizes 1e5 --repeat 3 --max-exact 1e5 \
       --variants exact,pallas_u2_rcp,pallas_end_u2_rcp --out "$OUT/inference_rcp_check.json" 2>&1 | grep -E "^ +100000 ")
+    ;;
+  defaults)   # issue 6 after the fifth session's defaults (unroll=4, fast_reciprocal): filter and Viterbi at 1e5
+              # and 1e6 against the previous defaults (_u1_div), exact and dynamax at 1e5 (carry .bench_site)
+    inference 400 1e5,1e6 "exact,pallas,pallas_u1_div,pallas_u8,pallas_end,pallas_end_u1_div,pallas_end_u8,pallas_end_bb32,dynamax,viterbi_exact,viterbi_pallas,viterbi_pallas_u2,viterbi_pallas_u4"
     ;;
   ptx)   # the PTX that XLA makes of the old (.wpa/old_fast.py) and this tree's per-action kernels (XLA's own
          # Triton: a check on experiments/kernel_sass.py's counts, which use the triton wheel)

@@ -67,16 +67,31 @@ def kernel_ttir(kw: dict) -> str:
         params = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), default_params(reference_spec()))
         batch = make_workload(64, T=T, K=K, M=M)[1]
         args = [params, batch, "pallas", tuple(kw.get("outputs", ("p_up",))),
-                jnp.dtype(kw.get("out_dtype", jnp.float32)), int(kw.get("unroll", 1)), "derive",
+                jnp.dtype(kw.get("out_dtype", jnp.float32)), kernel_unroll(kw), "derive",
                 int(kw.get("block_plans", 16)), int(kw.get("num_warps", 4)), False, 0, bool(kw.get("prefetch", False))]
         if "fast_reciprocal" in inspect.signature(_fast).parameters:   # absent from older trees (PYTHONPATH=old)
-            args.append(bool(kw.get("fast_reciprocal", False)))
+            args.append(bool(kw.get("fast_reciprocal", _filter_default("fast_reciprocal", False))))
         _fast.trace(*args).lower(lowering_platforms=("cuda",))
     finally:
         reg.lowering.lower_jaxpr_to_triton_module, reg.gpu_info_lib.get_gpu_info = lower, gpu_info
     if not texts:
         raise RuntimeError("no Pallas kernel was lowered")
     return texts[-1]
+
+
+def _filter_default(arg: str, absent):
+    """``filter_fast``'s default for ``arg`` in the tree on the path (``absent`` where it has no such
+    argument, as older trees)."""
+    from hhmm_jax.fast import filter_fast
+    p = inspect.signature(filter_fast).parameters.get(arg)
+    return absent if p is None else p.default
+
+
+def kernel_unroll(kw: dict) -> int:
+    """Steps a loop iteration of the kernel that ``filter_fast(**kw)`` runs (its default where not given)."""
+    from hhmm_jax import fast
+    u = kw.get("unroll", _filter_default("unroll", 1))
+    return int(getattr(fast, "PALLAS_UNROLL", 1) if u is None else u)
 
 
 def loop_instructions(sass: str) -> int:
@@ -99,7 +114,7 @@ def count(name: str, triton_site: str, workdir: str) -> dict:
     from experiments.bench_inference import pallas_variant
     kind_kw = pallas_variant(name)
     if kind_kw is None:
-        raise SystemExit(f"--variants: {name!r} is not a Pallas filter variant (pallas[_end][_bbN][_wN][_pf][_uN][_rcp])")
+        raise SystemExit(f"--variants: {name!r} is not a Pallas filter variant (pallas[_end][_bbN][_wN][_pf][_uN][_rcp|_div])")
     kw = kind_kw[1]
     ttir = os.path.join(workdir, f"{name}.ttir")
     with open(ttir, "w") as f:
@@ -120,9 +135,9 @@ def count(name: str, triton_site: str, workdir: str) -> dict:
     regs = re.search(r"REG:(\d+)", dump("-res-usage"))
     n = loop_instructions(sass)
     lanes_per_thread = int(kw.get("block_plans", 16)) * M / (32 * warps)
-    per_step = n / int(kw.get("unroll", 1)) / lanes_per_thread
+    per_step = n / kernel_unroll(kw) / lanes_per_thread
     return dict(variant=name, loop_instructions=n, lanes_per_thread=lanes_per_thread,
-                steps_per_iteration=int(kw.get("unroll", 1)), instructions_per_lane_step=per_step,
+                steps_per_iteration=kernel_unroll(kw), instructions_per_lane_step=per_step,
                 registers=int(regs.group(1)) if regs else None,
                 mufu=sorted(set(re.findall(r"MUFU\.[A-Z0-9]+", sass))))
 

@@ -31,7 +31,9 @@ throughput:
   cache, ``chunk_plans=``). ``method="pallas"``: a
   Pallas (Triton) GPU kernel, one program per block of plans, looping over
   time with the whole carry in registers, reading the symbols once and
-  writing each output once. ``method="auto"`` picks Pallas on a GPU where it
+  writing each output once (by default four steps a loop iteration,
+  ``unroll=``, and the normaliser's reciprocal by the GPU's 1-ulp
+  instruction, ``fast_reciprocal=``). ``method="auto"`` picks Pallas on a GPU where it
   applies, else the scan. Where neither applies (float64, ``K > 31`` without
   given masks, ...) it falls back to :func:`filter_exact`.
 
@@ -58,6 +60,12 @@ ALL_OUTPUTS = ("p_up", "p_low", "p_up_action_end", "log_likelihood")
 (``log_likelihood`` also gives ``model_log_likelihood``)."""
 
 MAX_K_BITS = 31
+
+PALLAS_UNROLL = 4
+"""Time steps a loop iteration of the Pallas filter kernel by default (``unroll=None``). On an H100
+at B = 1e6 with the fast reciprocal, 4 ran 1.17x (per-step output) and 1.18x (per-action) the
+speed of 1 with the division, 2 ran 1.12x and 1.16x, 8 another 3% over 4 at three times the
+compile time (BENCHMARKS.md, fifth session)."""
 
 
 # ---- per-lane parameters ---------------------------------------------------------------------------
@@ -294,6 +302,22 @@ def kernel_lanes(prm_ref, rel_ref, P, C, V):
     return lane[P - 1] > 0.5, prm, _emission_rows(lane, C, V), rel_ref[...], a0
 
 
+def fori_unrolled(n: int, body, init, unroll: int = 1):
+    """``lax.fori_loop(0, n, body, init)`` with ``unroll`` consecutive ``body(i, carry)`` calls a loop
+    iteration (fewer loop-control instructions in a kernel), then a loop over the ``n % unroll`` last
+    steps. ``n`` and ``unroll`` are static."""
+    if unroll == 1:
+        return jax.lax.fori_loop(0, n, body, init)
+
+    def steps(i, carry):
+        for j in range(unroll):
+            carry = body(i * unroll + j, carry)
+        return carry
+
+    carry = jax.lax.fori_loop(0, n // unroll, steps, init)
+    return jax.lax.fori_loop(n // unroll * unroll, n, body, carry) if n % unroll else carry
+
+
 def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K, C, V, P, flags, out_dtype,
                    prefetch=False, unroll=1, fast_reciprocal=False):
     want_up, want_low, want_end, want_ll = flags
@@ -346,17 +370,11 @@ def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K
         new = (a, ll, started, jnp.broadcast_to(sa_t, (BB, M)), p_up)
         return new + (sa_next, tuple(ys_next)) if prefetch else new
 
-    def steps(i, carry):   # ``unroll`` consecutive steps a loop iteration
-        for j in range(unroll):
-            carry = body(i * unroll + j, carry)
-        return carry
-
     init = (a0, zeros, jnp.zeros((BB, M), jnp.bool_), jnp.full((BB, M), -1, jnp.int32), zeros)
     if prefetch:
         sa0, ys0 = load(0)
         init = init + (sa0, tuple(ys0))
-    carry = jax.lax.fori_loop(0, T // unroll, steps, init)
-    carry = jax.lax.fori_loop(T // unroll * unroll, T, body, carry) if T % unroll else carry
+    carry = fori_unrolled(T, body, init, unroll)
     a, ll, started, sa_last, p_up_last = carry[:5]
     if want_end:
         store_end(p_up_last, sa_last, sa_last >= 0)   # the last step (T - 1) ends any action still running
@@ -537,10 +555,10 @@ def choose_method(params: HHMMParams, batch: PlanBatch, method: str = "auto", dt
 
 
 def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] = ALL_OUTPUTS,
-                out_dtype=jnp.float32, method: str = "auto", dtype=jnp.float32, unroll: int = 1,
+                out_dtype=jnp.float32, method: str = "auto", dtype=jnp.float32, unroll: int | None = None,
                 masks: str = "derive", block_plans: int = 16, num_warps: int = 4,
                 interpret: bool = False, chunk_plans: int | None = -1, prefetch: bool = False,
-                fast_reciprocal: bool = False) -> FilterResult:
+                fast_reciprocal: bool = True) -> FilterResult:
     """Filtered beliefs, as :func:`~hhmm_jax.inference.filter_exact`, computed faster.
 
     Args:
@@ -553,7 +571,8 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
         ``"pallas"``, ``"scan"`` or ``"exact"`` (the reference path).
       dtype: ``float32`` (fast engines) or ``float64`` (falls back to :func:`filter_exact`).
       unroll: time steps a loop iteration: ``lax.scan`` unrolling of the scan engine,
-        consecutive steps in one iteration of the Pallas kernel's time loop.
+        consecutive steps in one iteration of the Pallas kernel's time loop. ``None``
+        (default): 1 for the scan, :data:`PALLAS_UNROLL` for the kernel.
       masks: ``"derive"`` (from ``step_action`` and ``related``; see the module
         docstring for the invariants) or ``"given"`` (read ``active``/``boundary``;
         scan engine only).
@@ -568,9 +587,10 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
         on an H100 +9% for per-action output with ``block_plans=32``, +1% with
         16, -5% for per-step output, hence off by default (BENCHMARKS.md).
       fast_reciprocal: the Pallas kernel normalises with the GPU's 1-ulp
-        reciprocal instruction instead of a 2-ulp division (8 fewer
-        instructions a lane step; not yet timed on a GPU, hence off by
-        default). Interpret mode keeps the division.
+        reciprocal instruction (``rcp.approx.ftz``) instead of a 2-ulp division
+        (8 fewer instructions a lane step; on an H100 +6-7%, and the same
+        p_up to the bit as the division over 1e6 plans). ``False``: the
+        division. Interpret mode always divides.
     """
     unknown = set(outputs) - set(ALL_OUTPUTS)
     outputs = tuple(o for o in ALL_OUTPUTS if o in set(outputs))
@@ -578,8 +598,8 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
         raise ValueError(f"outputs: unknown fields {sorted(unknown)}; choose from {ALL_OUTPUTS}")
     if masks not in ("derive", "given"):
         raise ValueError(f"masks: {masks!r}; use 'derive' or 'given'")
-    if int(unroll) < 1:
-        raise ValueError(f"unroll: {unroll}; use a whole number of time steps >= 1")
+    if unroll is not None and int(unroll) < 1:
+        raise ValueError(f"unroll: {unroll}; use a whole number of time steps >= 1 (or None: the engine's default)")
     check_compatible(params, batch)
     if interpret and method == "pallas":
         chosen = "pallas"
@@ -591,9 +611,11 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
                 "p_up_action_end": "p_up_action_end" in outputs,
                 "log_likelihood": "log_likelihood" in outputs, "model_log_likelihood": "log_likelihood" in outputs}
         return FilterResult(*(v if keep[k] else None for k, v in full._asdict().items()))
+    if unroll is None:
+        unroll = PALLAS_UNROLL if chosen == "pallas" else 1
     return _fast(params, batch, chosen, outputs, jnp.dtype(out_dtype), int(unroll), masks,
                  int(block_plans), int(num_warps), bool(interpret), default_chunk_plans(chunk_plans), bool(prefetch),
                  bool(fast_reciprocal))
 
 
-__all__ = ["filter_fast", "choose_method", "pallas_applicable", "ALL_OUTPUTS"]
+__all__ = ["filter_fast", "choose_method", "pallas_applicable", "ALL_OUTPUTS", "PALLAS_UNROLL", "fori_unrolled"]

@@ -32,8 +32,8 @@ import jax.numpy as jnp
 
 from hhmm_jax.batch import PlanBatch
 from hhmm_jax.fast import (MAX_K_BITS, _emission_lanes, _emission_rows, _triton_params, _unpack, block_size,
-                           default_chunk_plans, kernel_in_specs, kernel_inputs, over_plan_chunks, pad_to_blocks,
-                           pallas_applicable, step_masks, symbols_at)
+                           default_chunk_plans, fori_unrolled, kernel_in_specs, kernel_inputs, over_plan_chunks,
+                           pad_to_blocks, pallas_applicable, step_masks, symbols_at)
 from hhmm_jax.inference import ViterbiResult, check_compatible, resolve_dtype, viterbi_exact, viterbi_result
 from hhmm_jax.params import HHMMParams
 
@@ -114,7 +114,7 @@ def _final(d, offset, started):
 
 # ---- engine 1: lax.scan ---------------------------------------------------------------------------------
 
-def _scan_impl(params, batch: PlanBatch):
+def _scan_impl(params, batch: PlanBatch, unroll=1):
     """``(states [B, T, M] int8, best [B, M] float32)``."""
     B, T, K, M, C = batch.shape
     _, _, rel, lane, V = kernel_inputs(params, batch)
@@ -131,19 +131,19 @@ def _scan_impl(params, batch: PlanBatch):
 
     d0 = tuple(jnp.broadcast_to(x, (B, M)) for x in _start_delta(lprm))
     init = (d0, jnp.zeros((B, M), jnp.float32), jnp.zeros((B, M), bool), jnp.full((B, 1), -1, jnp.int32))
-    (d, off, started, _), bps = jax.lax.scan(fwd, init, xs)                  # bps [T, B, M] int8
+    (d, off, started, _), bps = jax.lax.scan(fwd, init, xs, unroll=unroll)    # bps [T, B, M] int8
     last, best = _final(d, off, started)
 
     def bwd(s, bp_t):
         return _back(bp_t, s), s.astype(jnp.int8)
 
-    _, states = jax.lax.scan(bwd, last, bps, reverse=True)                  # [T, B, M]
+    _, states = jax.lax.scan(bwd, last, bps, reverse=True, unroll=unroll)     # [T, B, M]
     return jnp.moveaxis(states, 0, 1), best
 
 
 # ---- engine 2: a Pallas (Triton) kernel -------------------------------------------------------------------
 
-def _forward_part(sym_ref, sa_ref, rel_ref, prm_ref, bp_ref, T, C, V, P):
+def _forward_part(sym_ref, sa_ref, rel_ref, prm_ref, bp_ref, T, C, V, P, unroll):
     """The forward max-product loop of one block: writes ``bp_ref[:, t, :]``; returns ``(last, best)``."""
     lane = [prm_ref[j] for j in range(P)]                        # each [BB, M]
     lprm = _unpack([jnp.log(x) for x in lane[:N_TRANS]])
@@ -161,38 +161,38 @@ def _forward_part(sym_ref, sa_ref, rel_ref, prm_ref, bp_ref, T, C, V, P):
 
     init = (_start_delta(lprm), jnp.zeros((BB, M), jnp.float32), jnp.zeros((BB, M), jnp.bool_),
             jnp.full((BB, M), -1, jnp.int32))
-    d, off, started, _ = jax.lax.fori_loop(0, T, fwd, init)
+    d, off, started, _ = fori_unrolled(T, fwd, init, unroll)
     return _final(d, off, started)
 
 
-def _backward_part(bp_ref, path_ref, last, T):
+def _backward_part(bp_ref, path_ref, last, T, unroll):
     """Backtrack one block for t = T-1..0 from the states ``last`` at T-1, writing ``path_ref[:, t, :]``."""
     def bwd(i, s):
         t = T - 1 - i
         path_ref[:, t, :] = s.astype(jnp.int8)
         return _back(bp_ref[:, t, :], s)
 
-    jax.lax.fori_loop(0, T, bwd, last)
+    fori_unrolled(T, bwd, last, unroll)
 
 
-def _fused_kernel(sym_ref, sa_ref, rel_ref, prm_ref, bp_ref, path_ref, best_ref, *, T, C, V, P):
+def _fused_kernel(sym_ref, sa_ref, rel_ref, prm_ref, bp_ref, path_ref, best_ref, *, T, C, V, P, unroll):
     # the backward loop reads this program's own bytes of bp_ref, in the tile they were written in
-    last, best = _forward_part(sym_ref, sa_ref, rel_ref, prm_ref, bp_ref, T, C, V, P)
+    last, best = _forward_part(sym_ref, sa_ref, rel_ref, prm_ref, bp_ref, T, C, V, P, unroll)
     best_ref[...] = best
-    _backward_part(bp_ref, path_ref, last, T)
+    _backward_part(bp_ref, path_ref, last, T, unroll)
 
 
-def _forward_kernel(sym_ref, sa_ref, rel_ref, prm_ref, bp_ref, last_ref, best_ref, *, T, C, V, P):
-    last, best = _forward_part(sym_ref, sa_ref, rel_ref, prm_ref, bp_ref, T, C, V, P)
+def _forward_kernel(sym_ref, sa_ref, rel_ref, prm_ref, bp_ref, last_ref, best_ref, *, T, C, V, P, unroll):
+    last, best = _forward_part(sym_ref, sa_ref, rel_ref, prm_ref, bp_ref, T, C, V, P, unroll)
     best_ref[...] = best
     last_ref[...] = last.astype(jnp.int8)
 
 
-def _backward_kernel(bp_ref, last_ref, path_ref, *, T):
-    _backward_part(bp_ref, path_ref, last_ref[...].astype(jnp.int32), T)
+def _backward_kernel(bp_ref, last_ref, path_ref, *, T, unroll):
+    _backward_part(bp_ref, path_ref, last_ref[...].astype(jnp.int32), T, unroll)
 
 
-def _pallas_impl(params, batch: PlanBatch, block_plans, num_warps, interpret=False, fused=True):
+def _pallas_impl(params, batch: PlanBatch, block_plans, num_warps, interpret=False, fused=True, unroll=1):
     """``(backpointers [B, T, M] int8, states [B, T, M] int8, best [B, M] float32)``: one kernel per
     block of plans (``fused``), or a forward and a backward kernel.
 
@@ -211,7 +211,7 @@ def _pallas_impl(params, batch: PlanBatch, block_plans, num_warps, interpret=Fal
     best_shape = jax.ShapeDtypeStruct((Bp, M), jnp.float32)
     call = functools.partial(pl.pallas_call, grid=(pl.cdiv(Bp, BB),), interpret=interpret,
                              **({} if interpret else {"compiler_params": _triton_params(num_warps)}))
-    static = dict(T=T, C=C, V=V, P=P)
+    static = dict(T=T, C=C, V=V, P=P, unroll=unroll)
     if fused:
         outs = call(functools.partial(_fused_kernel, **static), in_specs=in_specs, out_specs=[btm, btm, bm],
                     out_shape=[int8_btm, int8_btm, best_shape])(sym, sa, rel, lane)
@@ -220,7 +220,7 @@ def _pallas_impl(params, batch: PlanBatch, block_plans, num_warps, interpret=Fal
                               out_specs=[btm, bm, bm],
                               out_shape=[int8_btm, jax.ShapeDtypeStruct((Bp, M), jnp.int8), best_shape]
                               )(sym, sa, rel, lane)
-        states = call(functools.partial(_backward_kernel, T=T), in_specs=[btm, bm], out_specs=btm,
+        states = call(functools.partial(_backward_kernel, T=T, unroll=unroll), in_specs=[btm, bm], out_specs=btm,
                       out_shape=int8_btm)(bp, last)
         outs = (bp, states, best)
     return tuple(x[:B] for x in outs)
@@ -229,12 +229,12 @@ def _pallas_impl(params, batch: PlanBatch, block_plans, num_warps, interpret=Fal
 # ---- labels, the entry point ------------------------------------------------------------------------------
 
 @functools.partial(jax.jit, static_argnames=("method", "block_plans", "num_warps", "interpret", "fused",
-                                             "chunk_plans"))
-def _fast_viterbi(params, batch, method, block_plans, num_warps, interpret, fused, chunk_plans=0):
+                                             "chunk_plans", "unroll"))
+def _fast_viterbi(params, batch, method, block_plans, num_warps, interpret, fused, chunk_plans=0, unroll=1):
     if method == "pallas":
-        _, states, best = _pallas_impl(params, batch, block_plans, num_warps, interpret, fused)
+        _, states, best = _pallas_impl(params, batch, block_plans, num_warps, interpret, fused, unroll)
     else:
-        states, best = over_plan_chunks(lambda b: _scan_impl(params, b), batch, chunk_plans)
+        states, best = over_plan_chunks(lambda b: _scan_impl(params, b, unroll), batch, chunk_plans)
     return viterbi_result(batch, states, best)
 
 
@@ -260,7 +260,7 @@ def choose_method(params: HHMMParams, batch: PlanBatch, method: str = "auto",
 
 def viterbi_fast(params: HHMMParams, batch: PlanBatch, *, method: str = "auto", dtype=jnp.float32,
                  block_plans: int = 16, num_warps: int = 4, interpret: bool = False,
-                 fused: bool = True, chunk_plans: int | None = -1) -> ViterbiResult:
+                 fused: bool = True, chunk_plans: int | None = -1, unroll: int = 1) -> ViterbiResult:
     """Jointly most probable ``(u, z)`` paths, as :func:`~hhmm_jax.inference.viterbi_exact`, faster.
 
     Args:
@@ -275,12 +275,16 @@ def viterbi_fast(params: HHMMParams, batch: PlanBatch, *, method: str = "auto", 
         pass through global memory between launches).
       chunk_plans: the scan engine runs over chunks of about this many plans (as
         :func:`~hhmm_jax.fast.filter_fast`; ``-1``: 1024 on a CPU, one chunk elsewhere).
+      unroll: time steps a loop iteration (both loops of the Pallas kernel; the scans of
+        the scan engine). Same results.
     Returns:
       :class:`ViterbiResult`: ``u``, ``z`` ``[B, T, M]`` int8, ``u_action`` ``[B, K, M]`` int8,
       ``log_prob`` ``[B]`` float32. Labels equal the reference's except where paths tie
       within float32 rounding.
     """
     dtype = resolve_dtype(dtype)
+    if int(unroll) < 1:
+        raise ValueError(f"unroll: {unroll}; use a whole number of time steps >= 1")
     check_compatible(params, batch)
     if interpret and method == "pallas" and dtype == jnp.float32 and batch.shape[2] <= MAX_K_BITS:
         chosen = "pallas"
@@ -289,7 +293,7 @@ def viterbi_fast(params: HHMMParams, batch: PlanBatch, *, method: str = "auto", 
     if chosen == "exact":
         return viterbi_exact(params, batch, dtype=dtype)
     return _fast_viterbi(params, batch, chosen, int(block_plans), int(num_warps), bool(interpret), bool(fused),
-                         default_chunk_plans(chunk_plans))
+                         default_chunk_plans(chunk_plans), int(unroll))
 
 
 __all__ = ["viterbi_fast", "choose_method"]

@@ -118,11 +118,12 @@ def test_pallas_kernel_lowers_to_triton(monkeypatch):
         assert "triton" in text.lower()
 
 
-@pytest.mark.parametrize("loop", [dict(prefetch=True), dict(unroll=2), dict(unroll=3), dict(unroll=3, prefetch=True)])
+@pytest.mark.parametrize("loop", [dict(prefetch=True), dict(unroll=1), dict(unroll=3), dict(unroll=3, prefetch=True)])
 @pytest.mark.parametrize("block_plans", [4, 16])
 def test_pallas_loop_shape_gives_the_same_results(block_plans, loop):
-    # prefetching step t+1's inputs during step t, or several steps a loop iteration (3 does not divide
-    # T = 32: a remainder loop), changes when work happens, not the arithmetic
+    # prefetching step t+1's inputs during step t, or one or several steps a loop iteration against the
+    # default (PALLAS_UNROLL; 3 does not divide T = 32: a remainder loop), changes when work happens,
+    # not the arithmetic
     for seed in (2, 3):
         params, batch = _case(seed, n=7, zeros=seed == 3)
         kw = dict(method="pallas", interpret=True, block_plans=block_plans)
@@ -160,6 +161,18 @@ def test_pallas_pads_a_partial_last_block():
     assert got.p_up.shape[0] == 6
 
 
+def test_default_unroll_depends_on_the_engine(monkeypatch):
+    # unroll=None: the kernel's PALLAS_UNROLL steps an iteration, the scan's 1; an explicit value is kept
+    from hhmm_jax import fast
+    seen = []
+    monkeypatch.setattr(fast, "_fast", lambda *a: seen.append((a[2], a[5])))
+    params, batch = _case(1, n=2)
+    for kw in (dict(method="pallas", interpret=True), dict(method="scan"), dict(method="pallas", interpret=True,
+                                                                                 unroll=2)):
+        fast.filter_fast(params, batch, **kw)
+    assert seen == [("pallas", fast.PALLAS_UNROLL), ("scan", 1), ("pallas", 2)]
+
+
 def test_unroll_must_be_positive():
     params, batch = _case(1, n=2)
     with pytest.raises(ValueError, match="unroll"):
@@ -174,6 +187,7 @@ def test_benchmark_variant_names():
     assert pallas_variant("pallas_end_u2_rcp")[1] == dict(method="pallas", outputs=("p_up_action_end",), unroll=2,
                                                          fast_reciprocal=True)
     assert pallas_variant("pallas_bb16_w2")[1] == dict(method="pallas", block_plans=16, num_warps=2)
+    assert pallas_variant("pallas_u1_div")[1] == dict(method="pallas", unroll=1, fast_reciprocal=False)
     assert pallas_variant("pallas_bf16")[1]["out_dtype"] == jnp.bfloat16
     for bad in ("pallas_u", "pallas_fast", "pallas_bbx", "scan_pf", "pallas__end"):
         assert pallas_variant(bad) is None, bad

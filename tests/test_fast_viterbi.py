@@ -5,6 +5,8 @@ returned labels with the independent NumPy scorer of tests/reference_exact.py an
 reference's best log-probability.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -82,6 +84,25 @@ def test_pallas_kernel_interpret(block_plans, fused):
         for b in (batch, take_plans(batch, np.arange(6))):
             got = viterbi_fast(params, b, method="pallas", interpret=True, block_plans=block_plans, fused=fused)
             _assert_viterbi(got, viterbi_exact(params, b), params, plans, b)
+
+
+@pytest.mark.parametrize("unroll", [2, 3])
+def test_unroll_gives_the_same_paths(unroll):
+    # several steps a loop iteration (3 does not divide T: a remainder loop) in both loops of the kernel
+    # (fused and split): bit-identical to one step an iteration. The scans: the same labels, log_prob
+    # within float32 rounding (XLA fuses an unrolled scan body differently)
+    for seed, zeros in ((4, False), (5, True)):
+        params, plans, batch = _case(seed, n=6, zeros=zeros)
+        for kw in (dict(method="scan"), dict(method="pallas", interpret=True, block_plans=4),
+                   dict(method="pallas", interpret=True, block_plans=4, fused=False)):
+            ref, got = viterbi_fast(params, batch, **kw), viterbi_fast(params, batch, unroll=unroll, **kw)
+            for k in LABELS:
+                np.testing.assert_array_equal(np.asarray(getattr(got, k)), np.asarray(getattr(ref, k)), err_msg=k)
+            same = np.testing.assert_array_equal if kw["method"] == "pallas" else functools.partial(
+                np.testing.assert_allclose, rtol=1e-6)
+            same(np.asarray(got.log_prob), np.asarray(ref.log_prob))
+    with pytest.raises(ValueError, match="unroll"):
+        viterbi_fast(params, batch, method="scan", unroll=0)
 
 
 def test_structural_zeros_both_engines():
@@ -163,8 +184,8 @@ def test_pallas_kernel_lowers_to_triton(monkeypatch):
     stand_in_h100(monkeypatch)
     params, _, batch = _case(8)
     params = type(params)(*(np.asarray(x, np.float32) for x in params))
-    for fused in (True, False):
-        low = _fast_viterbi.trace(params, take_plans(batch, np.arange(6)), "pallas", 4, 4, False, fused)
+    for fused, unroll in ((True, 1), (False, 1), (True, 3)):
+        low = _fast_viterbi.trace(params, take_plans(batch, np.arange(6)), "pallas", 4, 4, False, fused, 0, unroll)
         assert "triton" in low.lower(lowering_platforms=("cuda",)).as_text().lower()
 
 
