@@ -17,8 +17,8 @@ Each host builds the global batch from its own plans with
 :func:`shard_batch` ``(..., local=True)``: it passes only its local slice of
 plans (``B / process_count`` of them, in process order) and
 ``jax.make_array_from_process_local_data`` assembles the global sharded
-arrays. Results are global arrays; each host reads its own plans through
-``x.addressable_shards``.
+arrays. Results are global arrays; each host reads its own plans with
+:func:`process_rows` (from ``x.addressable_shards``).
 
 ``B`` must be a multiple of the device count; :func:`pad_batch` pads with
 empty plans (all masks False, which every function treats as padding).
@@ -72,6 +72,15 @@ def shard_batch(batch: PlanBatch, mesh: Mesh | None = None, local: bool = False)
     """
     mesh = batch_mesh() if mesh is None else mesh
     sh = NamedSharding(mesh, P(AXIS))
+    B = np.shape(batch.symbols)[0]
+    if local:
+        mine = sum(d.process_index == jax.process_index() for d in mesh.devices.flat)
+        if mine == 0 or B % mine:
+            raise ValueError(f"batch: {B} local plans do not split over this process's {mine} devices of the "
+                             f"mesh; pad each process's plans with pad_batch(batch, {max(mine, 1)})")
+    elif B % mesh.size:
+        raise ValueError(f"batch: B={B} plans do not split over {mesh.size} devices; "
+                         f"pad with pad_batch(batch, {mesh.size})")
 
     def put(x):
         if x is None:
@@ -81,6 +90,19 @@ def shard_batch(batch: PlanBatch, mesh: Mesh | None = None, local: bool = False)
         return jax.device_put(x, sh)
 
     return PlanBatch(*(put(x) for x in batch))
+
+
+def process_rows(x: jax.Array) -> np.ndarray:
+    """This process's plans of a result sharded over the plan axis, in plan order (``[B_local, ...]``).
+
+    On one host these are all ``B`` plans; with several, the rows this host passed to
+    :func:`shard_batch` ``(..., local=True)``. Replicated copies of a shard are read once.
+    """
+    rows = {}
+    for s in x.addressable_shards:
+        start = (s.index[0].start or 0) if s.index else 0
+        rows.setdefault(start, np.asarray(s.data))
+    return np.concatenate([rows[k] for k in sorted(rows)], axis=0)
 
 
 def replicate(tree, mesh: Mesh | None = None):
@@ -117,6 +139,9 @@ def _cached(name, mesh, kwargs):
     if name == "filter_fast":
         from hhmm_jax.fast import filter_fast
         fn = lambda p, b: filter_fast(p, b, **kw)
+    elif name == "viterbi_fast":
+        from hhmm_jax.fast_viterbi import viterbi_fast
+        fn = lambda p, b: viterbi_fast(p, b, **kw)
     else:
         base = {"filter_exact": filter_exact, "smooth_exact": smooth_exact, "viterbi_exact": viterbi_exact}[name]
         fn = lambda p, b: base(p, b, **kw)
@@ -145,9 +170,14 @@ def smooth_sharded(params: HHMMParams, batch: PlanBatch, mesh: Mesh | None = Non
 
 
 def viterbi_sharded(params: HHMMParams, batch: PlanBatch, mesh: Mesh | None = None, **kwargs):
+    """:func:`hhmm_jax.fast_viterbi.viterbi_fast` per shard (``kwargs`` go to it)."""
+    return _call("viterbi_fast", params, batch, mesh, **kwargs)
+
+
+def viterbi_exact_sharded(params: HHMMParams, batch: PlanBatch, mesh: Mesh | None = None, **kwargs):
     """:func:`hhmm_jax.inference.viterbi_exact` per shard."""
     return _call("viterbi_exact", params, batch, mesh, **kwargs)
 
 
-__all__ = ["AXIS", "batch_mesh", "pad_batch", "shard_batch", "replicate", "sharded", "filter_sharded",
-           "filter_exact_sharded", "smooth_sharded", "viterbi_sharded"]
+__all__ = ["AXIS", "batch_mesh", "pad_batch", "shard_batch", "process_rows", "replicate", "sharded",
+           "filter_sharded", "filter_exact_sharded", "smooth_sharded", "viterbi_sharded", "viterbi_exact_sharded"]

@@ -2,12 +2,14 @@
 
 import jax
 import numpy as np
+import pytest
 
 from hhmm_jax.batch import build_batch
 from hhmm_jax.fast import filter_fast
+from hhmm_jax.fast_viterbi import viterbi_fast
 from hhmm_jax.inference import filter_exact, smooth_exact, viterbi_exact
-from hhmm_jax.sharding import (AXIS, batch_mesh, filter_exact_sharded, filter_sharded, pad_batch, shard_batch,
-                               smooth_sharded, viterbi_sharded)
+from hhmm_jax.sharding import (AXIS, batch_mesh, filter_exact_sharded, filter_sharded, pad_batch, process_rows,
+                               shard_batch, smooth_sharded, viterbi_exact_sharded, viterbi_sharded)
 from hhmm_jax.spec import paper_spec
 from tests.helpers import random_params, random_plan
 
@@ -41,7 +43,8 @@ def test_sharded_equals_single_device():
     cases = [(filter_sharded(params, sb, mesh, method="scan"), filter_fast(params, batch, method="scan")),
              (filter_exact_sharded(params, sb, mesh), filter_exact(params, batch)),
              (smooth_sharded(params, sb, mesh), smooth_exact(params, batch)),
-             (viterbi_sharded(params, sb, mesh), viterbi_exact(params, batch))]
+             (viterbi_exact_sharded(params, sb, mesh), viterbi_exact(params, batch)),
+             (viterbi_sharded(params, sb, mesh, method="scan"), viterbi_fast(params, batch, method="scan"))]
     for i, (got, ref) in enumerate(cases):
         for leaf in jax.tree_util.tree_leaves(got):
             assert leaf.sharding.spec[0] == AXIS          # results stay sharded over the plans
@@ -49,6 +52,15 @@ def test_sharded_equals_single_device():
         # filters and Viterbi are bit-identical; the smoother's fused divisions can differ by
         # one float32 ulp between shard shapes (XLA:CPU vectorises differently for B=2 and B=13)
         _equal(got, ref, B, exact=i != 2)
+    np.testing.assert_array_equal(process_rows(cases[0][0].p_up), np.asarray(cases[0][0].p_up))   # one host: all rows
+
+
+def test_shard_batch_names_the_padding_it_needs():
+    params, batch = _case(13)
+    with pytest.raises(ValueError, match=r"pad_batch\(batch, 8\)"):
+        shard_batch(batch, batch_mesh())
+    with pytest.raises(ValueError, match=r"local plans .* pad_batch\(batch, 8\)"):
+        shard_batch(batch, batch_mesh(), local=True)
 
 
 def test_padding_plans_are_inert():
