@@ -52,14 +52,14 @@ def main(argv=None):
     full = pad_batch(full, mesh.size)
     params = default_params(spec)
     fast_batch = slim(full)
-    one = jax.device_put(fast_batch, jax.local_devices()[0])
-    sharded = shard_batch(fast_batch, mesh)
+    one, full_one = (jax.device_put(b, jax.local_devices()[0]) for b in (fast_batch, full))
+    sharded, full_sharded = shard_batch(fast_batch, mesh), shard_batch(full, mesh)
     rows = []
-    for name, direct, split in (
+    for name, direct, split in (    # the timed calls include the entry points' checks of batch against params
             ("filter p_up", lambda: filter_fast(params, one, outputs=("p_up",)).p_up,
              lambda: filter_sharded(params, sharded, mesh, outputs=("p_up",)).p_up),
-            ("viterbi log_prob", lambda: viterbi_fast(params, jax.device_put(full, jax.local_devices()[0])).log_prob,
-             lambda: viterbi_sharded(params, shard_batch(full, mesh)).log_prob)):
+            ("viterbi log_prob", lambda: viterbi_fast(params, full_one).log_prob,
+             lambda: viterbi_sharded(params, full_sharded, mesh).log_prob)):
         a, b = np.asarray(direct(), np.float64), np.asarray(split(), np.float64)
         fin = np.isfinite(a)
         row = dict(check=name, B=int(full.symbols.shape[0]), devices=mesh.size,

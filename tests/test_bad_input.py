@@ -198,3 +198,30 @@ def test_params_file_bad_row_and_version(tmp_path):
         load_params(tmp_path / "v.json")
     with pytest.raises(FileFormatError, match="different specification"):
         load_params(path, paper_spec(shared_external=False))
+
+
+@pytest.mark.parametrize("on_device", [False, True])
+def test_batch_against_params_checked_where_the_batch_lives(on_device):
+    # inference entry points check a built batch against the parameters before running: a symbol or a
+    # model group the parameters do not have is named, for NumPy batches and device-resident ones
+    # (reduced on the device: no copy of the symbols comes back to the host)
+    import jax
+
+    from hhmm_jax.fast import filter_fast
+    from hhmm_jax.inference import filter_exact
+    params = default_params(SPEC)
+    batch = build_batch([plan()], SPEC)
+    V = np.shape(params.emission)[-1]
+    G = np.shape(params.emission)[0]
+    sym = np.array(batch.symbols)
+    sym[0, 0, 0, 0] = V
+    group = np.array(batch.model_group)
+    group[0, 0] = G
+    put = jax.device_put if on_device else (lambda x: x)
+    for bad, msg in ((batch._replace(symbols=put(sym)), rf"batch\.symbols: symbol {V} but params\.emission has only "
+                                                        rf"{V} symbols"),
+                     (batch._replace(model_group=put(group)), rf"batch\.model_group: group index {G} but params "
+                                                              rf"have {G} groups")):
+        for run in (filter_exact, filter_fast):
+            with pytest.raises(ValueError, match=msg):
+                run(params, bad)
