@@ -136,25 +136,28 @@ def check_compatible(params: HHMMParams, batch: PlanBatch) -> None:
     lo, hi = _extent(batch.model_group, batch.model_mask)
     if hi is not None and (hi >= G or lo < 0):
         raise ValueError(f"batch.model_group: group index {hi if hi >= G else lo} but params have {G} groups")
-    _, top = _extent(batch.symbols)
+    top = _largest(batch.symbols)
     if top is not None and top >= V:
         raise ValueError(f"batch.symbols: symbol {top} but params.emission has only {V} symbols")
 
 
-def _extent(x, mask=None) -> tuple[int | None, int | None]:
-    """``(min, max)`` of integer array ``x`` where ``mask`` (``(None, None)`` if empty), reduced where
-    ``x`` lives: a device array on its device (one scalar comes back, not the array), else in NumPy."""
+# Batch-wide reductions run where the array lives: a device array on its device (one scalar comes back,
+# not the array), anything else in NumPy.
+
+def _largest(x) -> int | None:
+    """The largest value of integer array ``x`` (``None`` if empty)."""
     xp = jnp if isinstance(x, jax.Array) else np
-    x = xp.asarray(x)
-    if mask is not None:
-        mask = xp.asarray(mask)
-        if x.size == 0 or not bool(xp.any(mask)):
-            return None, None
-        info = np.iinfo(x.dtype)
-        return int(xp.min(xp.where(mask, x, info.max))), int(xp.max(xp.where(mask, x, info.min)))
-    if x.size == 0:
+    return int(xp.max(x)) if np.size(x) else None
+
+
+def _extent(x, mask) -> tuple[int | None, int | None]:
+    """``(min, max)`` of integer array ``x`` where ``mask`` (``(None, None)`` where nothing is)."""
+    xp = jnp if isinstance(x, jax.Array) else np
+    x, mask = xp.asarray(x), xp.asarray(mask)
+    if x.size == 0 or not bool(xp.any(mask)):
         return None, None
-    return int(xp.min(x)), int(xp.max(x))
+    info = np.iinfo(x.dtype)
+    return int(xp.min(xp.where(mask, x, info.max))), int(xp.max(xp.where(mask, x, info.min)))
 
 
 # ---- the scans -----------------------------------------------------------------------------
