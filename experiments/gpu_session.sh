@@ -10,6 +10,7 @@
 #   bash experiments/gpu_session.sh prefetch   # the filter kernel with prefetch=True against without, B = 1e6 (~1.5 min)
 #   bash experiments/gpu_session.sh kernelab   # the filter kernel of .wpa/old_fast.py against this tree's, B = 1e6 (carry .wpa)
 #   bash experiments/gpu_session.sh defaults   # filter and Viterbi with this tree's defaults against the earlier ones (carry .bench_site)
+#   bash experiments/gpu_session.sh estep      # the Pallas E-step by loop option, 1e6 plans
 #   bash experiments/gpu_session.sh sharded    # the sharded entry points against the unsharded ones, 1e6 plans
 #   bash experiments/gpu_session.sh ptx        # the PTX of both per-action kernels (carry .wpa)
 #   bash experiments/gpu_session.sh emcheck    # EM's Pallas E-step against the XLA E-step on the GPU, 1e5 plans
@@ -106,6 +107,10 @@ case "${1:-jax}" in
   defaults)   # issue 6 after the fifth session's defaults (unroll=4, fast_reciprocal): filter and Viterbi at 1e5
               # and 1e6 against the previous defaults (_u1_div), exact and dynamax at 1e5 (carry .bench_site)
     inference 400 1e5,1e6 "exact,pallas,pallas_u1_div,pallas_u8,pallas_end,pallas_end_u1_div,pallas_end_u8,pallas_end_bb32,dynamax,viterbi_exact,viterbi_pallas,viterbi_pallas_u2,viterbi_pallas_u4"
+    ;;
+  estep)   # the Pallas E-step by loop option (steps a loop iteration, reciprocal instruction), B = 1e6
+    PYTHONPATH=. timeout 300 python3 experiments/bench_estep.py --plans 1e6 --repeat 3 \
+      --variants u1_div,u1_rcp,u2_div,u2_rcp,u4_rcp --out "$OUT/estep.json" 2>&1 | tee "$OUT/estep.log" | grep -v Warning
     ;;
   sharded)   # filter_sharded / viterbi_sharded over the local GPUs (the Pallas kernels inside shard_map) against
              # filter_fast / viterbi_fast on one device, B = 1e6

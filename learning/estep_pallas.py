@@ -37,8 +37,9 @@ import jax.numpy as jnp
 
 from hhmm_jax.batch import PlanBatch
 from hhmm_jax.chain import absorbs_evidence
-from hhmm_jax.fast import (_emission_lanes, _predict_lanes, _step_math, _triton_params, block_size, kernel_in_specs,
-                           kernel_inputs, kernel_lanes, pad_to_blocks, symbols_at)
+from hhmm_jax.fast import (_emission_lanes, _predict_lanes, _step_math, _triton_params, block_size, exact_reciprocal,
+                           fori_unrolled, kernel_in_specs, kernel_inputs, kernel_lanes, mufu_reciprocal, pad_to_blocks,
+                           symbols_at)
 from hhmm_jax.params import HHMMParams
 from learning.stats import Counts, pool_by_group
 
@@ -51,13 +52,15 @@ def n_stats(C: int, V: int) -> int:
     return 18 + 2 * C * V
 
 
-def backward_step(beta, acc, ap, started, sa_t, sa_prev, ys, rel, prm, E, C, V, good):
+def backward_step(beta, acc, ap, started, sa_t, sa_prev, ys, rel, prm, E, C, V, good, reciprocal=None):
     """One step ``t`` of the scaled backward recursion with the expected counts, on lanes.
 
     ``beta``: 4 arrays ``beta_t``; ``acc``: the ``S`` per-lane statistics (module
     docstring); ``ap``: 4 arrays ``alpha_{t-1}`` (the start state at ``t = 0``);
     ``started``: the lane had its first boundary before ``t``; ``good``: the
-    lane's evidence is possible (its counts are kept). Returns ``(beta_{t-1}, acc)``.
+    lane's evidence is possible (its counts are kept). ``reciprocal``: ``None`` divides by the
+    normaliser 4 times; else one ``reciprocal(normaliser)`` (:mod:`hhmm_jax.fast`) and 4 products.
+    Returns ``(beta_{t-1}, acc)``.
     """
     pi_up, A_up, pi_low, A_low = prm
     pred, act, bnd, start, _ = _predict_lanes(ap, started, sa_t, sa_prev, rel, None, None, prm)
@@ -66,7 +69,11 @@ def backward_step(beta, acc, ap, started, sa_t, sa_prev, ys, rel, prm, E, C, V, 
     cn = (pred[0] * e[0] + pred[1] * e[1]) + (pred[2] * e[2] + pred[3] * e[3])
     ok = absorbs_evidence(act, cn)    # as the forward pass (_step_math)
     safe = jnp.where(ok, cn, 1.0)
-    w = tuple(jnp.where(ok, beta[j] * e[j] / safe, beta[j]) for j in range(4))
+    if reciprocal is None:
+        w = tuple(jnp.where(ok, beta[j] * e[j] / safe, beta[j]) for j in range(4))
+    else:
+        inv = reciprocal(safe)
+        w = tuple(jnp.where(ok, beta[j] * e[j] * inv, beta[j]) for j in range(4))
     gamma = tuple(pred[j] * w[j] for j in range(4))              # alpha_t beta_t
     m = ok & good
     per_u = tuple(pi_low[v][0] * w[2 * v] + pi_low[v][1] * w[2 * v + 1] for v in range(2))
@@ -92,16 +99,21 @@ def backward_step(beta, acc, ap, started, sa_t, sa_prev, ys, rel, prm, E, C, V, 
     return beta, acc
 
 
-def _kernel(sym_ref, sa_ref, rel_ref, prm_ref, alpha_ref, cnt_ref, ll_ref, *, T, C, V, P):
+def _kernel(sym_ref, sa_ref, rel_ref, prm_ref, alpha_ref, cnt_ref, ll_ref, *, T, C, V, P, unroll=1,
+            fast_reciprocal=False, interpret=False):
     mm, prm, E, rel, a0 = kernel_lanes(prm_ref, rel_ref, P, C, V)
     BB, M = rel.shape
+    # fast_reciprocal: the normaliser's reciprocal by the GPU's instruction (a division in interpret
+    # mode), one a backward step instead of four divisions
+    reciprocal = mufu_reciprocal if fast_reciprocal and not interpret else exact_reciprocal
 
     # 1. forward: normalised alpha_t to the scratch; the step of each lane's first boundary
     def forward(t, carry):
         a, ll, started, sa_prev, first = carry
         sa_t = sa_ref[:, t][:, None]
         ys = symbols_at(sym_ref, t, C)
-        a, ll, now, _ = _step_math(a, ll, started, sa_t, sa_prev, rel, None, None, ys, prm, E, C, V)
+        a, ll, now, _ = _step_math(a, ll, started, sa_t, sa_prev, rel, None, None, ys, prm, E, C, V,
+                                   reciprocal=reciprocal)
         for j in range(4):
             alpha_ref[j, :, t, :] = a[j]
         first = jnp.where(now & jnp.logical_not(started), t, first)
@@ -110,7 +122,7 @@ def _kernel(sym_ref, sa_ref, rel_ref, prm_ref, alpha_ref, cnt_ref, ll_ref, *, T,
     zeros = jnp.zeros((BB, M), jnp.float32)
     init = (a0, zeros, jnp.zeros((BB, M), jnp.bool_), jnp.full((BB, M), -1, jnp.int32),
             jnp.full((BB, M), T, jnp.int32))
-    _, ll, _, _, first = jax.lax.fori_loop(0, T, forward, init)
+    _, ll, _, _, first = fori_unrolled(T, forward, init, unroll)
     good = mm & (ll > -jnp.inf)
 
     # 2. backward: scaled beta and the expected counts
@@ -122,17 +134,17 @@ def _kernel(sym_ref, sa_ref, rel_ref, prm_ref, alpha_ref, cnt_ref, ll_ref, *, T,
         sa_prev = jnp.where(t > 0, sa_ref[:, tp][:, None], -1)
         ap = tuple(jnp.where(t > 0, alpha_ref[j, :, tp, :], a0[j]) for j in range(4))   # alpha_{t-1}
         return backward_step(beta, acc, ap, t > first, sa_t, sa_prev, symbols_at(sym_ref, t, C), rel, prm, E,
-                             C, V, good)
+                             C, V, good, reciprocal if fast_reciprocal else None)
 
     ones = jnp.ones((BB, M), jnp.float32)
     S = n_stats(C, V)
-    _, acc = jax.lax.fori_loop(0, T, backward, ((ones,) * 4, (zeros,) * S))
+    _, acc = fori_unrolled(T, backward, ((ones,) * 4, (zeros,) * S), unroll)
     for s in range(S):
         cnt_ref[s, :, :] = acc[s]
     ll_ref[...] = jnp.where(mm, ll, 0.0)
 
 
-def _launch(sym, sa, rel, lane, *, T, M, C, V, block_plans, num_warps, interpret):
+def _launch(sym, sa, rel, lane, *, T, M, C, V, block_plans, num_warps, interpret, unroll=1, fast_reciprocal=False):
     """One ``pallas_call`` over ``B`` plans: ``(counts [S, B, M], ll [B, M])``."""
     from jax.experimental import pallas as pl
     B0 = sa.shape[0]
@@ -148,7 +160,8 @@ def _launch(sym, sa, rel, lane, *, T, M, C, V, block_plans, num_warps, interpret
                  pl.BlockSpec((S, BB, M), lambda i: (0, i, 0)),
                  pl.BlockSpec((BB, M), lambda i: (i, 0))]
     kw = {} if interpret else {"compiler_params": _triton_params(num_warps)}
-    kernel = functools.partial(_kernel, T=T, C=C, V=V, P=P)
+    kernel = functools.partial(_kernel, T=T, C=C, V=V, P=P, unroll=unroll, fast_reciprocal=fast_reciprocal,
+                               interpret=interpret)
     _, counts, ll = pl.pallas_call(kernel, out_shape=out_shape, grid=(pl.cdiv(B, BB),), in_specs=in_specs,
                                    out_specs=out_specs, interpret=interpret, **kw)(sym, sa, rel, lane)
     return counts[:, :B0], ll[:B0]
@@ -163,19 +176,24 @@ def _per_model(counts, C: int, V: int) -> Counts:
 
 
 def e_step_pallas(params: HHMMParams, batch: PlanBatch, n_groups: int, *, block_plans: int = 16,
-                  num_warps: int = 4, interpret: bool = False,
-                  chunk_plans: int = DEFAULT_CHUNK_PLANS) -> tuple[Counts, jax.Array]:
+                  num_warps: int = 4, interpret: bool = False, chunk_plans: int = DEFAULT_CHUNK_PLANS,
+                  unroll: int = 1, fast_reciprocal: bool = False) -> tuple[Counts, jax.Array]:
     """Expected :class:`Counts` ``[G, ...]`` (float32) and the log-likelihood ``[]`` (jit-able).
 
     Same results as :func:`learning.estep.e_step` with ``ev=None`` within
     float32 rounding. Needs the batch invariants of :mod:`hhmm_jax.fast`
     (``masks="derive"``) and ``K <= 31``; ``interpret=True`` runs the kernel
-    in Pallas' interpreter (tests on a CPU).
+    in Pallas' interpreter (tests on a CPU). ``unroll``: time steps a loop
+    iteration (both loops); ``fast_reciprocal``: normalise by the GPU's 1-ulp
+    reciprocal instruction, one a step in each loop instead of a division
+    forward and four backward (as :func:`hhmm_jax.fast.filter_fast`).
     """
+    if int(unroll) < 1:
+        raise ValueError(f"unroll: {unroll}; use a whole number of time steps >= 1")
     B, T, K, M, C = batch.shape
     sym, sa, rel, lane, V = kernel_inputs(params, batch)
     run = functools.partial(_launch, T=T, M=M, C=C, V=V, block_plans=block_plans, num_warps=num_warps,
-                            interpret=interpret)
+                            interpret=interpret, unroll=int(unroll), fast_reciprocal=bool(fast_reciprocal))
 
     def pooled(sym, sa, rel, lane, group, mask):
         counts, ll = run(sym, sa, rel, lane)

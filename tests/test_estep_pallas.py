@@ -37,7 +37,9 @@ def _assert_counts_close(got, ref, atol=2e-5):
 
 
 @pytest.mark.parametrize("seed,zeros,kw", [(0, False, dict(block_plans=4)), (1, True, dict(block_plans=16)),
-                                           (2, False, dict(block_plans=2, chunk_plans=3))])
+                                           (2, False, dict(block_plans=2, chunk_plans=3)),
+                                           (5, True, dict(block_plans=4, unroll=3, fast_reciprocal=True)),
+                                           (6, False, dict(block_plans=4, unroll=2, fast_reciprocal=True))])
 def test_kernel_matches_xla_e_step(seed, zeros, kw):
     # block 16 > B masks the last block; chunk_plans=3 pads 7 plans to 9 with empty ones
     params, batch = _case(seed, zeros=zeros)
@@ -47,7 +49,23 @@ def test_kernel_matches_xla_e_step(seed, zeros, kw):
     np.testing.assert_allclose(float(ll), float(ll_ref), rtol=1e-6)
 
 
-def test_impossible_models_give_no_counts_and_no_nan():
+def test_loop_shape_gives_the_same_counts():
+    # several steps a loop iteration (3 does not divide T: a remainder loop) changes when work happens,
+    # not the arithmetic; the one-reciprocal backward step is checked against float64 above
+    params, batch = _case(7, zeros=True)
+    p32 = _as(params, jnp.float32)
+    for fast in (False, True):
+        ref, ll_ref = e_step_pallas(p32, batch, G, interpret=True, block_plans=4, fast_reciprocal=fast)
+        got, ll = e_step_pallas(p32, batch, G, interpret=True, block_plans=4, fast_reciprocal=fast, unroll=3)
+        for name, a, b in zip(ref._fields, got, ref):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
+        assert float(ll) == float(ll_ref)
+    with pytest.raises(ValueError, match="unroll"):
+        e_step_pallas(p32, batch, G, interpret=True, unroll=0)
+
+
+@pytest.mark.parametrize("fast_reciprocal", [False, True])
+def test_impossible_models_give_no_counts_and_no_nan(fast_reciprocal):
     params, batch = _case(3)
     # symbol 0 of channel 0 impossible for group 0 in both states
     em = np.asarray(params.emission).copy()
@@ -60,7 +78,8 @@ def test_impossible_models_give_no_counts_and_no_nan():
     sym[..., 0] = np.where(hit, 0, sym[..., 0])
     batch = batch._replace(symbols=sym)
     ref, ll_ref = e_step(_as(params, jnp.float64), batch, None, G, jnp.float64)
-    got, ll = e_step_pallas(_as(params, jnp.float32), batch, G, interpret=True, block_plans=4)
+    got, ll = e_step_pallas(_as(params, jnp.float32), batch, G, interpret=True, block_plans=4,
+                            fast_reciprocal=fast_reciprocal)
     assert float(ll) == float(ll_ref) == -np.inf
     _assert_counts_close(got, ref)
 
@@ -107,8 +126,10 @@ def test_kernel_lowers_to_triton(monkeypatch):
     from hhmm_jax.sampling import reference_spec, reference_workload
     params, batch = _case(6)                                       # two channels, chunked
     ref_batch = reference_workload(jax.random.key(0), 8, T=32, K=8, M=8)     # one channel (the benchmark's)
-    for p, b, g in ((params, batch, G), (default_params(reference_spec()), ref_batch, len(reference_spec().groups))):
-        fn = jax.jit(lambda p, b, g=g: e_step_pallas(p, b, g, chunk_plans=4))
+    for (p, b, g), kw in (((params, batch, G), {}),
+                          ((default_params(reference_spec()), ref_batch, len(reference_spec().groups)), {}),
+                          ((params, batch, G), dict(unroll=3, fast_reciprocal=True))):   # inline rcp.approx
+        fn = jax.jit(lambda p, b, g=g, kw=kw: e_step_pallas(p, b, g, chunk_plans=4, **kw))
         text = fn.trace(_as(p, jnp.float32), b).lower(lowering_platforms=("cuda",)).as_text()
         assert "triton" in text.lower()
 
