@@ -186,7 +186,8 @@ def e_step_pallas(params: HHMMParams, batch: PlanBatch, n_groups: int, *, block_
     in Pallas' interpreter (tests on a CPU). ``unroll``: time steps a loop
     iteration (both loops); ``fast_reciprocal``: normalise by the GPU's 1-ulp
     reciprocal instruction, one a step in each loop instead of a division
-    forward and four backward (as :func:`hhmm_jax.fast.filter_fast`).
+    forward and four backward (as :func:`hhmm_jax.fast.filter_fast`). Neither
+    changed the speed by more than 1% on an H200 (BENCHMARKS.md), hence off.
     """
     if int(unroll) < 1:
         raise ValueError(f"unroll: {unroll}; use a whole number of time steps >= 1")
