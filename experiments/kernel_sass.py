@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import inspect
-import json
 import os
 import re
 import subprocess
@@ -162,10 +161,8 @@ def main(argv=None):
                   f"{r['steps_per_iteration']:>10} {r['instructions_per_lane_step']:>15.1f} {r['registers']!s:>5}  "
                   f"{' '.join(r['mufu'])}", flush=True)
     if args.out:
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(dict(schema=1, workload=dict(T=T, K=K, M=M), rows=rows), f, indent=1)
-        os.replace(tmp, args.out)
+        from hhmm_jax.fileio import atomic_write_json
+        atomic_write_json(args.out, dict(schema=1, workload=dict(T=T, K=K, M=M), rows=rows))
     return rows
 
 

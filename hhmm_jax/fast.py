@@ -182,6 +182,22 @@ def mufu_reciprocal(x):
     return r
 
 
+def kernel_reciprocal(fast_reciprocal: bool, interpret: bool):
+    """The reciprocal a Pallas kernel normalises with: :func:`mufu_reciprocal` where asked for on a GPU,
+    else :func:`exact_reciprocal` (interpret mode cannot run the PTX instruction)."""
+    return mufu_reciprocal if fast_reciprocal and not interpret else exact_reciprocal
+
+
+def check_unroll(unroll, allow_none: bool = False) -> None:
+    """``ValueError`` naming ``unroll`` unless it is a whole number of steps >= 1 (or ``None``, where
+    ``allow_none``: the engine's default)."""
+    if unroll is None and allow_none:
+        return
+    if unroll is None or int(unroll) < 1:
+        raise ValueError(f"unroll: {unroll}; use a whole number of time steps >= 1"
+                         + (" (or None: the engine's default)" if allow_none else ""))
+
+
 def _step_math(a, ll, started, sa_t, sa_prev, rel, act_given, bnd_given, ys, prm, E, C, V, want_ll=True,
                reciprocal=exact_reciprocal):
     """One filter step on lane arrays of any common shape.
@@ -319,9 +335,8 @@ def fori_unrolled(n: int, body, init, unroll: int = 1):
 
 
 def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K, C, V, P, flags, out_dtype,
-                   prefetch=False, unroll=1, fast_reciprocal=False):
+                   prefetch=False, unroll=1, reciprocal=exact_reciprocal):
     want_up, want_low, want_end, want_ll = flags
-    reciprocal = mufu_reciprocal if fast_reciprocal else exact_reciprocal
     mm, prm, E, rel, a0 = kernel_lanes(prm_ref, rel_ref, P, C, V)
     BB, M = rel.shape
     zeros = jnp.zeros((BB, M), jnp.float32)
@@ -488,7 +503,8 @@ def _pallas_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, num_
         out_shape.append(jax.ShapeDtypeStruct((B, M), jnp.float32))
         out_specs.append(pl.BlockSpec((BB, M), lambda i: (i, 0)))
     kernel = functools.partial(_pallas_kernel, T=T, K=K, C=C, V=V, P=P, flags=flags, out_dtype=out_dtype,
-                               prefetch=prefetch, unroll=unroll, fast_reciprocal=fast_reciprocal and not interpret)
+                               prefetch=prefetch, unroll=unroll,
+                               reciprocal=kernel_reciprocal(fast_reciprocal, interpret))
     kw = {}
     if not interpret:
         kw["compiler_params"] = _triton_params(num_warps)
@@ -598,8 +614,7 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
         raise ValueError(f"outputs: unknown fields {sorted(unknown)}; choose from {ALL_OUTPUTS}")
     if masks not in ("derive", "given"):
         raise ValueError(f"masks: {masks!r}; use 'derive' or 'given'")
-    if unroll is not None and int(unroll) < 1:
-        raise ValueError(f"unroll: {unroll}; use a whole number of time steps >= 1 (or None: the engine's default)")
+    check_unroll(unroll, allow_none=True)
     check_compatible(params, batch)
     if interpret and method == "pallas":
         chosen = "pallas"

@@ -32,8 +32,8 @@ import jax.numpy as jnp
 
 from hhmm_jax.batch import PlanBatch
 from hhmm_jax.fast import (MAX_K_BITS, _emission_lanes, _emission_rows, _triton_params, _unpack, block_size,
-                           default_chunk_plans, fori_unrolled, kernel_in_specs, kernel_inputs, over_plan_chunks,
-                           pad_to_blocks, pallas_applicable, step_masks, symbols_at)
+                           check_unroll, default_chunk_plans, fori_unrolled, kernel_in_specs, kernel_inputs,
+                           over_plan_chunks, pad_to_blocks, pallas_applicable, step_masks, symbols_at)
 from hhmm_jax.inference import ViterbiResult, check_compatible, resolve_dtype, viterbi_exact, viterbi_result
 from hhmm_jax.params import HHMMParams
 
@@ -283,8 +283,7 @@ def viterbi_fast(params: HHMMParams, batch: PlanBatch, *, method: str = "auto", 
       within float32 rounding.
     """
     dtype = resolve_dtype(dtype)
-    if int(unroll) < 1:
-        raise ValueError(f"unroll: {unroll}; use a whole number of time steps >= 1")
+    check_unroll(unroll)
     check_compatible(params, batch)
     if interpret and method == "pallas" and dtype == jnp.float32 and batch.shape[2] <= MAX_K_BITS:
         chosen = "pallas"

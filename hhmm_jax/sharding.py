@@ -78,9 +78,8 @@ def shard_batch(batch: PlanBatch, mesh: Mesh | None = None, local: bool = False)
         if mine == 0 or B % mine:
             raise ValueError(f"batch: {B} local plans do not split over this process's {mine} devices of the "
                              f"mesh; pad each process's plans with pad_batch(batch, {max(mine, 1)})")
-    elif B % mesh.size:
-        raise ValueError(f"batch: B={B} plans do not split over {mesh.size} devices; "
-                         f"pad with pad_batch(batch, {mesh.size})")
+    else:
+        _check_splits(B, mesh.size)
 
     def put(x):
         if x is None:
@@ -90,6 +89,12 @@ def shard_batch(batch: PlanBatch, mesh: Mesh | None = None, local: bool = False)
         return jax.device_put(x, sh)
 
     return PlanBatch(*(put(x) for x in batch))
+
+
+def _check_splits(B: int, n: int) -> None:
+    """``ValueError`` naming the padding unless ``B`` plans split evenly over ``n`` devices."""
+    if B % n:
+        raise ValueError(f"batch: B={B} plans do not split over {n} devices; pad with pad_batch(batch, {n})")
 
 
 def process_rows(x: jax.Array) -> np.ndarray:
@@ -122,10 +127,7 @@ def sharded(fn, mesh: Mesh | None = None):
 
     @jax.jit
     def run(params, batch):
-        n = mesh.size
-        B = batch.symbols.shape[0]
-        if B % n:
-            raise ValueError(f"batch: B={B} plans do not split over {n} devices; pad with pad_batch(batch, {n})")
+        _check_splits(batch.symbols.shape[0], mesh.size)
         in_specs = (jax.tree_util.tree_map(lambda _: P(), params),
                     jax.tree_util.tree_map(lambda _: P(AXIS), batch))
         return jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=P(AXIS), check_vma=False)(params, batch)

@@ -37,9 +37,9 @@ import jax.numpy as jnp
 
 from hhmm_jax.batch import PlanBatch
 from hhmm_jax.chain import absorbs_evidence
-from hhmm_jax.fast import (_emission_lanes, _predict_lanes, _step_math, _triton_params, block_size, exact_reciprocal,
-                           fori_unrolled, kernel_in_specs, kernel_inputs, kernel_lanes, mufu_reciprocal, pad_to_blocks,
-                           symbols_at)
+from hhmm_jax.fast import (_emission_lanes, _predict_lanes, _step_math, _triton_params, block_size, check_unroll,
+                           fori_unrolled, kernel_in_specs, kernel_inputs, kernel_lanes, kernel_reciprocal,
+                           pad_to_blocks, symbols_at)
 from hhmm_jax.params import HHMMParams
 from learning.stats import Counts, pool_by_group
 
@@ -105,7 +105,7 @@ def _kernel(sym_ref, sa_ref, rel_ref, prm_ref, alpha_ref, cnt_ref, ll_ref, *, T,
     BB, M = rel.shape
     # fast_reciprocal: the normaliser's reciprocal by the GPU's instruction (a division in interpret
     # mode), one a backward step instead of four divisions
-    reciprocal = mufu_reciprocal if fast_reciprocal and not interpret else exact_reciprocal
+    reciprocal = kernel_reciprocal(fast_reciprocal, interpret)
 
     # 1. forward: normalised alpha_t to the scratch; the step of each lane's first boundary
     def forward(t, carry):
@@ -189,8 +189,7 @@ def e_step_pallas(params: HHMMParams, batch: PlanBatch, n_groups: int, *, block_
     forward and four backward (as :func:`hhmm_jax.fast.filter_fast`). Neither
     changed the speed by more than 1% on an H200 (BENCHMARKS.md), hence off.
     """
-    if int(unroll) < 1:
-        raise ValueError(f"unroll: {unroll}; use a whole number of time steps >= 1")
+    check_unroll(unroll)
     B, T, K, M, C = batch.shape
     sym, sa, rel, lane, V = kernel_inputs(params, batch)
     run = functools.partial(_launch, T=T, M=M, C=C, V=V, block_plans=block_plans, num_warps=num_warps,
