@@ -50,7 +50,7 @@ class SimConfig:
       thresholds, noise: sensor symbolisation and noise (:mod:`mjx_env.sensors`).
       impl: MJX implementation, ``"jax"`` (the default, runs everywhere) or
         ``"warp"`` (MuJoCo Warp through MJX; needs the ``warp-lang`` package,
-        ``pip install mujoco-mjx[warp]``; a speed lever on NVIDIA GPUs, see BENCHMARKS.md).
+        ``pip install mujoco-mjx[warp]``; a speed lever on NVIDIA GPUs, see benchmarks/LOG.md).
       warp_contacts_per_robot, warp_constraints_per_robot: the Warp backend's
         preallocated capacity: ``naconmax`` is the contacts a robot times the
         robots of one rollout (a fleet chunk), ``njmax`` the constraint rows a

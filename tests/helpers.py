@@ -74,7 +74,7 @@ def without_low_similarity(params: HHMMParams) -> HHMMParams:
 def stand_in_h100(monkeypatch) -> None:
     """Make Pallas' Triton lowering believe it runs on an H100 (compute capability 9.0), so that a
     kernel can be lowered to Triton IR on a machine without a GPU; skips if the private API moved.
-    (PTX compilation and running still need the GPU: see experiments/bench_inference.py.)"""
+    (PTX compilation and running still need the GPU: see benchmarks/bench_inference.py.)"""
     import pytest
     try:
         from jax._src.gpu_info import GpuInfo

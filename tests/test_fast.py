@@ -104,7 +104,7 @@ def test_scan_chunks_of_plans():
 def test_pallas_kernel_lowers_to_triton(monkeypatch):
     # No GPU here: lower the kernel for CUDA with a stand-in H100 (compute capability 9.0), which
     # runs the Pallas -> Triton IR lowering (unsupported ops, non-power-of-two shapes fail here).
-    # PTX compilation and running need the GPU (experiments/bench_inference.py).
+    # PTX compilation and running need the GPU (benchmarks/bench_inference.py).
     from hhmm_jax.fast import _fast
     stand_in_h100(monkeypatch)
     params, batch = _case(8)
@@ -180,8 +180,8 @@ def test_unroll_must_be_positive():
 
 
 def test_benchmark_variant_names():
-    # experiments/bench_inference.py reads Pallas filter options from the variant's name
-    from experiments.bench_inference import pallas_variant, variant
+    # benchmarks/bench_inference.py reads Pallas filter options from the variant's name
+    from benchmarks.bench_inference import pallas_variant, variant
     assert pallas_variant("pallas_end_bb32_pf_u2") == ("fast", dict(
         method="pallas", outputs=("p_up_action_end",), block_plans=32, prefetch=True, unroll=2))
     assert pallas_variant("pallas_end_u2_rcp")[1] == dict(method="pallas", outputs=("p_up_action_end",), unroll=2,
@@ -195,9 +195,9 @@ def test_benchmark_variant_names():
 
 
 def test_kernel_sass_counts_the_longest_loop():
-    # experiments/kernel_sass.py's loop finder on a hand-made SASS listing: the time loop is the longest
+    # benchmarks/kernel_sass.py's loop finder on a hand-made SASS listing: the time loop is the longest
     # backward branch (0x20..0x50: 4 instructions), not the short inner one or the forward branch
-    from experiments.kernel_sass import loop_instructions
+    from benchmarks.kernel_sass import loop_instructions
     sass = "\n".join(f"        /*{a:04x}*/                   {op} ;" for a, op in [
         (0x00, "MOV R1, R2"), (0x10, "BRA 0x60"), (0x20, "FMUL R3, R1, R2"), (0x30, "@P0 BRA 0x30"),
         (0x40, "FADD R3, R3, R1"), (0x50, "@P1 BRA 0x20"), (0x60, "EXIT")])

@@ -114,7 +114,7 @@ def test_healthy_fleet_rarely_fails():
     # A physics regression guard: with no faults, picks and places must hold. Measured with the
     # pinned model: 0, 3 and 1 failures in 32-robot healthy fleets on three seeds; a solver with
     # 2 iterations (bench_sim variant iter2, which passes every other test here) failed 8 of 32
-    # (experiments/healthy_fleet.py --variant iter2 --seed 1), and 18 of 32 here.
+    # (benchmarks/healthy_fleet.py --variant iter2 --seed 1), and 18 of 32 here.
     # This seed: 25 succeeded, 2 failed, 5 still running at step 160.
     tr = fleet.simulate_fleet(jax.random.key(11), CFG, n_robots=4 * B, rates=F.FaultRates(0.0, 0.0, 0.0, 0.0),
                               chunk_size=B, progress=False)

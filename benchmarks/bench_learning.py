@@ -10,7 +10,7 @@
 
 Usage::
 
-    .venv/bin/python experiments/bench_learning.py [--N 10000] [--T 64] [--iters 10]
+    .venv/bin/python benchmarks/bench_learning.py [--N 10000] [--T 64] [--iters 10]
         [--dtype float32] [--repeats 3] [--out results.json]
 
 Times are the best of ``--repeats`` runs after one warm-up (compile) run.

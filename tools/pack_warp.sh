@@ -6,13 +6,13 @@
 # Then: gpu_session.sh warpstage (carry .whl .wpa), and at once gpu_session.sh warp (carry .wpb).
 set -eu
 cd "$(dirname "$0")/.."
+mkdir -p .wpa .wpb   # both ignored by .gitignore
 tmp=$(mktemp -d)
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
   --platform manylinux_2_28_x86_64 -d "$tmp" warp-lang==1.18.0
 python3 -m pip install -q --no-deps --target "$tmp/site" "$tmp"/warp_lang-1.18.0-*.whl
 rm -rf "$tmp/site/warp/examples" "$tmp/site/warp/tests" "$tmp/site/warp/bin/warp-clang.so"
 (cd "$tmp/site" && tar cf - warp warp_lang-1.18.0.dist-info) | xz -9 -T0 > "$tmp/warp.tar.xz"
-for d in .wpa .wpb; do grep -qx "/$d/" .git/info/exclude || echo "/$d/" >> .git/info/exclude; mkdir -p $d; done
 whl=$(du -sb .whl | cut -f1); tree=$(git ls-files -z | xargs -0 du -cb | tail -1 | cut -f1)
 a=$(( 64 * 1048576 - whl - tree - 1048576 ))
 head -c "$a" "$tmp/warp.tar.xz" > .wpa/part

@@ -6,7 +6,7 @@ For the reference workload: :func:`hhmm_jax.sharding.filter_sharded` (per-step p
 on one device: the largest difference, and the seconds of each (median of ``--repeat`` runs, side by
 side in one process). On a GPU this runs the Pallas kernels inside ``shard_map``.
 
-    python experiments/check_sharded.py --plans 100000 --out sharded.json
+    python benchmarks/check_sharded.py --plans 100000 --out sharded.json
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments.bench_inference import make_workload, slim  # noqa: E402
+from benchmarks.bench_inference import make_workload, slim  # noqa: E402
 from hhmm_jax.fast import choose_method, filter_fast  # noqa: E402
 from hhmm_jax.fast_viterbi import viterbi_fast  # noqa: E402
 from hhmm_jax.fileio import atomic_write_json  # noqa: E402

@@ -6,7 +6,7 @@ division, or by the GPU's reciprocal instruction, one a step). Each variant is c
 then timed ``--repeat`` times (median); its counts are compared with the first variant's (largest
 relative difference), all in one process on one device.
 
-    python experiments/bench_estep.py --plans 1e6 --variants u1_div,u2_rcp,u4_rcp --out estep.json
+    python benchmarks/bench_estep.py --plans 1e6 --variants u1_div,u2_rcp,u4_rcp --out estep.json
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments.bench_inference import make_workload  # noqa: E402
+from benchmarks.bench_inference import make_workload  # noqa: E402
 from hhmm_jax.batch import PlanBatch  # noqa: E402
 from hhmm_jax.fileio import atomic_write_json  # noqa: E402
 from hhmm_jax.params import HHMMParams, default_params  # noqa: E402

@@ -31,7 +31,7 @@ inputs the variant reads and of its outputs, and the largest difference from
 
 Usage::
 
-    PYTHONPATH=. python experiments/bench_inference.py --sizes 1e3,1e4 --out bench_cpu.json
+    PYTHONPATH=. python benchmarks/bench_inference.py --sizes 1e3,1e4 --out bench_cpu.json
 """
 
 from __future__ import annotations

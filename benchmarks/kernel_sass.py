@@ -11,14 +11,14 @@ thread does per iteration (``unroll`` x lanes a thread). Also reported:
 registers a thread (``cuobjdump -res-usage``).
 
 On the H100 the measured plans/s of the kernels timed so far times their
-instructions a lane step was about constant (8.4-9.4e9, BENCHMARKS.md), so a
+instructions a lane step was about constant (8.4-9.4e9, benchmarks/LOG.md), so a
 count predicts a variant's speed before a GPU call; it is a proxy, not a
 measurement (XLA compiles the kernel with its own Triton, not this one).
 
 Needs the ``triton`` wheel (about 1 GB installed; not a project dependency),
 e.g. ``pip install --target /tmp/tsite triton==3.9.0``::
 
-    PYTHONPATH=. .venv/bin/python experiments/kernel_sass.py --triton-site /tmp/tsite \\
+    PYTHONPATH=. .venv/bin/python benchmarks/kernel_sass.py --triton-site /tmp/tsite \\
         --variants pallas,pallas_end,pallas_end_u2,pallas_end_u2_rcp --out sass.json
 
 An older tree's kernel is counted by putting that tree first on the path
@@ -47,7 +47,7 @@ def kernel_ttir(kw: dict) -> str:
     from jax._src.gpu_info import GpuInfo
     from jax._src.pallas.triton import pallas_call_registration as reg
 
-    from experiments.bench_inference import make_workload
+    from benchmarks.bench_inference import make_workload
     from hhmm_jax.fast import _fast
     from hhmm_jax.params import default_params
     from hhmm_jax.sampling import reference_spec
@@ -110,7 +110,7 @@ def loop_instructions(sass: str) -> int:
 
 def count(name: str, triton_site: str, workdir: str) -> dict:
     """Compile variant ``name`` and count its loop (a row of the report)."""
-    from experiments.bench_inference import pallas_variant
+    from benchmarks.bench_inference import pallas_variant
     kind_kw = pallas_variant(name)
     if kind_kw is None:
         raise SystemExit(f"--variants: {name!r} is not a Pallas filter variant (pallas[_end][_bbN][_wN][_pf][_uN][_rcp|_div])")

@@ -8,19 +8,19 @@ physics steps with a fixed open-loop drive/grasp control pattern (physics
 only, no controller or sensors) on ``--threads`` host threads.
 
 ``--variants`` times the same rollout on modified models (speed levers,
-not adopted physics: see BENCHMARKS.md): ``iter2`` (2 solver iterations, 4
+not adopted physics: see benchmarks/LOG.md): ``iter2`` (2 solver iterations, 4
 line-search iterations), ``cg`` (the CG solver), ``capsule_fingers``
 (finger boxes as capsules: capsule-sphere/capsule-capsule collisions instead
 of the convex routines), ``cylinder_foot`` (the pin's box foot as a cylinder),
 ``lean`` (all of ``iter2``, ``capsule_fingers`` and ``cylinder_foot``),
 ``iter3`` (3 and 6 iterations), ``ls4`` (4 line-search iterations, solver
 iterations unchanged), ``valid`` (``iter3``, ``ls4`` and ``cylinder_foot``: the
-levers that kept the simulator's tests and healthy-fleet outcomes, BENCHMARKS.md);
+levers that kept the simulator's tests and healthy-fleet outcomes, benchmarks/LOG.md);
 ``a+b`` applies both. C MuJoCo runs for the ``base`` variant only.
 
 Example (CPU, small)::
 
-    .venv/bin/python experiments/bench_sim.py --sizes 4 16 --steps 40 --json out.json
+    .venv/bin/python benchmarks/bench_sim.py --sizes 4 16 --steps 40 --json out.json
 """
 
 from __future__ import annotations

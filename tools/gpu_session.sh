@@ -1,38 +1,38 @@
 #!/usr/bin/env bash
 # The lent-GPU measurements, one mode per device call (each under 10 minutes):
-#   bash experiments/gpu_session.sh jax        # inference + Viterbi + EM, all variants (carry .bench_site)
-#   bash experiments/gpu_session.sh core       # the issue targets only, ~4 minutes (carry .bench_site)
-#   bash experiments/gpu_session.sh tiny       # the two unmet targets only, ~3 minutes
-#   bash experiments/gpu_session.sh quick      # the first session's short inference + EM run (carry .bench_site)
-#   bash experiments/gpu_session.sh all        # core-like inference + EM, then the MJX levers (carry .bench_site and .whl)
-#   bash experiments/gpu_session.sh mjx        # the MJX fleet (carry .whl: mujoco, mujoco-mjx, trimesh, glfw, pyopengl, websockets)
-#   bash experiments/gpu_session.sh mjxsweep   # MJX speed levers (model variants), carry .whl
-#   bash experiments/gpu_session.sh prefetch   # the filter kernel with prefetch=True against without, B = 1e6 (~1.5 min)
-#   bash experiments/gpu_session.sh kernelab   # the filter kernel of .wpa/old_fast.py against this tree's, B = 1e6 (carry .wpa)
-#   bash experiments/gpu_session.sh defaults   # filter and Viterbi with this tree's defaults against the earlier ones (carry .bench_site)
-#   bash experiments/gpu_session.sh estep      # the Pallas E-step by loop option, 1e6 plans
-#   bash experiments/gpu_session.sh sharded    # the sharded entry points against the unsharded ones, 1e6 plans
-#   bash experiments/gpu_session.sh ptx        # the PTX of both per-action kernels (carry .wpa)
-#   bash experiments/gpu_session.sh emcheck    # EM's Pallas E-step against the XLA E-step on the GPU, 1e5 plans
-#   bash experiments/gpu_session.sh mjxscale   # base and valid at 16384 and 65536 robots, carry .whl
-#   bash experiments/gpu_session.sh warpstage  # then, on the same warm machine (within its 30 s idle time):
-#   bash experiments/gpu_session.sh warp       # MJX's Warp backend (impl="warp"). warp-lang is 150 MB, over one
-#                                              # call's carry: experiments/pack_warp.sh trims it to 80 MB in .wpa and
+#   bash tools/gpu_session.sh jax        # inference + Viterbi + EM, all variants (carry .bench_site)
+#   bash tools/gpu_session.sh core       # the issue targets only, ~4 minutes (carry .bench_site)
+#   bash tools/gpu_session.sh tiny       # the two unmet targets only, ~3 minutes
+#   bash tools/gpu_session.sh quick      # the first session's short inference + EM run (carry .bench_site)
+#   bash tools/gpu_session.sh all        # core-like inference + EM, then the MJX levers (carry .bench_site and .whl)
+#   bash tools/gpu_session.sh mjx        # the MJX fleet (carry .whl: mujoco, mujoco-mjx, trimesh, glfw, pyopengl, websockets)
+#   bash tools/gpu_session.sh mjxsweep   # MJX speed levers (model variants), carry .whl
+#   bash tools/gpu_session.sh prefetch   # the filter kernel with prefetch=True against without, B = 1e6 (~1.5 min)
+#   bash tools/gpu_session.sh kernelab   # the filter kernel of .wpa/old_fast.py against this tree's, B = 1e6 (carry .wpa)
+#   bash tools/gpu_session.sh defaults   # filter and Viterbi with this tree's defaults against the earlier ones (carry .bench_site)
+#   bash tools/gpu_session.sh estep      # the Pallas E-step by loop option, 1e6 plans
+#   bash tools/gpu_session.sh sharded    # the sharded entry points against the unsharded ones, 1e6 plans
+#   bash tools/gpu_session.sh ptx        # the PTX of both per-action kernels (carry .wpa)
+#   bash tools/gpu_session.sh emcheck    # EM's Pallas E-step against the XLA E-step on the GPU, 1e5 plans
+#   bash tools/gpu_session.sh mjxscale   # base and valid at 16384 and 65536 robots, carry .whl
+#   bash tools/gpu_session.sh warpstage  # then, on the same warm machine (within its 30 s idle time):
+#   bash tools/gpu_session.sh warp       # MJX's Warp backend (impl="warp"). warp-lang is 150 MB, over one
+#                                              # call's carry: tools/pack_warp.sh trims it to 80 MB in .wpa and
 #                                              # .wpb; warpstage carries .whl and .wpa, warp carries .wpb
-# Results land in $OUT (JSON + logs). See BENCHMARKS.md for the figures.
+# Results land in $OUT (JSON + logs). See benchmarks/LOG.md for the figures.
 set -u
 export PYTHONUNBUFFERED=1 JAX_PLATFORMS=cuda XLA_PYTHON_CLIENT_PREALLOCATE=false
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi -L | tee "$OUT/device.txt"
 
 inference() {   # TIMEOUT SIZES VARIANTS: bench_inference.py on the reference workload
-  PYTHONPATH=.bench_site:. timeout "$1" python3 experiments/bench_inference.py --sizes "$2" --variants "$3" \
+  PYTHONPATH=.bench_site:. timeout "$1" python3 benchmarks/bench_inference.py --sizes "$2" --variants "$3" \
     --repeat 3 --max-exact 1e5 --max-dynamax 1e5 \
     --out "$OUT/inference_gpu.json" 2>&1 | tee "$OUT/inference_gpu.log" | grep -v Warning | tail -30
 }
 
 em() {   # TIMEOUT SIZES ENGINES ITERS REPEATS NAME: bench_learning.py's sweep at T = 256, K = 16
-  PYTHONPATH=. timeout "$1" python3 experiments/bench_learning.py --no-flat --sizes "$2" --ref-T 256 --ref-K 16 \
+  PYTHONPATH=. timeout "$1" python3 benchmarks/bench_learning.py --no-flat --sizes "$2" --ref-T 256 --ref-K 16 \
     --engines "$3" --sweep-iters "$4" --repeats "$5" --out "$OUT/$6.json" 2>&1 | tee "$OUT/$6.log" | tail -4
 }
 
@@ -44,7 +44,7 @@ install_mujoco() {   # the carried MuJoCo wheels (.whl) into /tmp/site, once per
 sim() {   # TIMEOUT NAME ARGS...: bench_sim.py with the carried MuJoCo wheels
   local limit=$1 name=$2; shift 2
   install_mujoco
-  PYTHONPATH=/tmp/site:. timeout "$limit" python3 experiments/bench_sim.py --steps 40 --threads 16 "$@" \
+  PYTHONPATH=/tmp/site:. timeout "$limit" python3 benchmarks/bench_sim.py --steps 40 --threads 16 "$@" \
     --json "$OUT/$name.json" 2>&1 | tee "$OUT/$name.log" | grep -v "import warp\|solver iterations limit\|To disable the print" | tail -20
 }
 
@@ -56,7 +56,7 @@ before_after() {   # OLD_VARIANTS NEW_VARIANTS: bench_inference at B = 1e6 with 
   old_tree
   for tree in /tmp/old .; do
     local name=$([ $tree = . ] && echo new || echo old) vs=$([ $tree = . ] && echo "$2" || echo "$1")
-    (cd $tree && PYTHONPATH=. timeout 240 python3 experiments/bench_inference.py --sizes 1e6 --variants "$vs" --repeat 5 \
+    (cd $tree && PYTHONPATH=. timeout 240 python3 benchmarks/bench_inference.py --sizes 1e6 --variants "$vs" --repeat 5 \
       --out "$OUT/inference_$name.json" 2>&1 | tee "$OUT/inference_$name.log" | grep -E "^ +1000000 " | sed "s/^/$name /")
   done
 }
@@ -88,7 +88,7 @@ case "${1:-jax}" in
     inference 170 1e5,1e6 scan,pallas,pallas_end,dynamax
     em 90 1e5,1e6 auto 2 1 em_gpu
     ;;
-  mjxsweep)   # speed levers (BENCHMARKS.md, issue 3): model variants at 16384 robots, then 65536
+  mjxsweep)   # speed levers (benchmarks/LOG.md, issue 3): model variants at 16384 robots, then 65536
     sim 400 sim_sweep --sizes 16384 --variants base iter2 iter3 ls4 cg capsule_fingers cylinder_foot lean valid
     sim 200 sim_sweep_large --sizes 65536 --variants base valid --c-max-robots 0
     ;;
@@ -101,7 +101,7 @@ case "${1:-jax}" in
               # fastest new variants against the exact path at 1e5 (max|err|)
     before_after pallas,pallas_end,pallas_end_bb32_pf \
       pallas,pallas_u2,pallas_u2_rcp,pallas_u4_rcp,pallas_end,pallas_end_u2,pallas_end_rcp,pallas_end_u2_rcp,pallas_end_u4_rcp,pallas_end_bb32_u2_rcp,pallas_end_u2_rcp_pf,pallas_end_bb32_u2_rcp_pf
-    (PYTHONPATH=. timeout 120 python3 experiments/bench_inference.py --sizes 1e5 --repeat 3 --max-exact 1e5 \
+    (PYTHONPATH=. timeout 120 python3 benchmarks/bench_inference.py --sizes 1e5 --repeat 3 --max-exact 1e5 \
       --variants exact,pallas_u2_rcp,pallas_end_u2_rcp --out "$OUT/inference_rcp_check.json" 2>&1 | grep -E "^ +100000 ")
     ;;
   defaults)   # issue 6 after the fifth session's defaults (unroll=4, fast_reciprocal): filter and Viterbi at 1e5
@@ -109,26 +109,26 @@ case "${1:-jax}" in
     inference 400 1e5,1e6 "exact,pallas,pallas_u1_div,pallas_u8,pallas_end,pallas_end_u1_div,pallas_end_u8,pallas_end_bb32,dynamax,viterbi_exact,viterbi_pallas,viterbi_pallas_u2,viterbi_pallas_u4"
     ;;
   estep)   # the Pallas E-step by loop option (steps a loop iteration, reciprocal instruction), B = 1e6
-    PYTHONPATH=. timeout 300 python3 experiments/bench_estep.py --plans 1e6 --repeat 3 \
+    PYTHONPATH=. timeout 300 python3 benchmarks/bench_estep.py --plans 1e6 --repeat 3 \
       --variants u1_div,u1_rcp,u2_div,u2_rcp,u4_rcp --out "$OUT/estep.json" 2>&1 | tee "$OUT/estep.log" | grep -v Warning
     ;;
   sharded)   # filter_sharded / viterbi_sharded over the local GPUs (the Pallas kernels inside shard_map) against
              # filter_fast / viterbi_fast on one device, B = 1e6
-    PYTHONPATH=. timeout 240 python3 experiments/check_sharded.py --plans 1e6 --repeat 3 --out "$OUT/sharded.json" \
+    PYTHONPATH=. timeout 240 python3 benchmarks/check_sharded.py --plans 1e6 --repeat 3 --out "$OUT/sharded.json" \
       2>&1 | tee "$OUT/sharded.log" | grep -v Warning | tail -4
     ;;
   ptx)   # the PTX that XLA makes of the old (.wpa/old_fast.py) and this tree's per-action kernels (XLA's own
-         # Triton: a check on experiments/kernel_sass.py's counts, which use the triton wheel)
+         # Triton: a check on benchmarks/kernel_sass.py's counts, which use the triton wheel)
     old_tree
     for tree in /tmp/old .; do
       dump=$OUT/ptx_$([ $tree = . ] && echo new || echo old)
-      (cd $tree && XLA_FLAGS="--xla_dump_to=$dump" PYTHONPATH=. timeout 60 python3 experiments/bench_inference.py \
+      (cd $tree && XLA_FLAGS="--xla_dump_to=$dump" PYTHONPATH=. timeout 60 python3 benchmarks/bench_inference.py \
         --sizes 4096 --variants pallas_end --repeat 1 > /dev/null 2>&1)
       find "$dump" -type f ! -name "*.ptx" -delete
     done
     ;;
   prefetch)   # issue 6's per-action target: the hand-pipelined kernel against the current one, one machine
-    PYTHONPATH=. timeout 200 python3 experiments/bench_inference.py --sizes 1e6 --repeat 5 \
+    PYTHONPATH=. timeout 200 python3 benchmarks/bench_inference.py --sizes 1e6 --repeat 5 \
       --variants pallas,pallas_pf,pallas_end,pallas_end_pf,pallas_end_bb32,pallas_end_bb32_pf \
       --out "$OUT/inference_prefetch.json" 2>&1 | tee "$OUT/inference_prefetch.log" | grep -E "^ +1000000 |device"
     ;;
@@ -139,7 +139,7 @@ case "${1:-jax}" in
     sim 400 sim_scale --sizes 16384 65536 --variants base valid --c-max-robots 16384
     ;;
   warpstage)   # first of two calls on one warm machine (carry .whl and .wpa): MuJoCo's wheels installed, the first
-               # part of the trimmed warp-lang (experiments/pack_warp.sh) kept in /tmp (ignored paths that a call
+               # part of the trimmed warp-lang (tools/pack_warp.sh) kept in /tmp (ignored paths that a call
                # does not carry are removed on the device, /tmp stays while the machine is warm)
     cp .wpa/part /tmp/wpa_part || exit 1
     install_mujoco

@@ -2,17 +2,17 @@
 
 Simulates ``--robots`` robots with no faults (random one-object plans, one
 chunk) for ``--steps`` observation steps on the model variant ``--variant`` of
-:mod:`experiments.bench_sim` and prints how many plans ended in success, in
+:mod:`benchmarks.bench_sim` and prints how many plans ended in success, in
 failure, or were still running at the last step, and the steps the finished
 plans took. With the pinned model a healthy robot should rarely fail; a lever
 that makes grasps fail here changes the physics. To run the simulator's tests
 on a variant too::
 
-    HHMM_MJX_VARIANT=iter3 .venv/bin/python -m pytest tests/test_mjx_env.py -p experiments.variant_plugin
+    HHMM_MJX_VARIANT=iter3 .venv/bin/python -m pytest tests/test_mjx_env.py -p benchmarks.variant_plugin
 
 Example::
 
-    .venv/bin/python experiments/healthy_fleet.py --variant iter2 --seed 1 --steps 160
+    .venv/bin/python benchmarks/healthy_fleet.py --variant iter2 --seed 1 --steps 160
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def main(argv=None):
     import jax
     import numpy as np
 
-    from experiments.bench_sim import _use_variant, last_action, plans_finished
+    from benchmarks.bench_sim import _use_variant, last_action, plans_finished
     from hhmm_jax.spec import STATUS_CODES
     from mjx_env import env, world
     from mjx_env.faults import FaultRates
