@@ -9,7 +9,6 @@ Subcommands (each with ``--help``):
 - ``evaluate``  metrics of the isolation methods on a trace file
 - ``paper``     the paper's scenarios (Figure 3) and Table 2
 - ``uci``       the real-data study on the UCI robot execution failures
-- ``bench``     the benchmarks (inference, sim, learning)
 """
 
 from __future__ import annotations
@@ -324,25 +323,10 @@ def _cmd_uci(a) -> int:
     return 0
 
 
-def _add_bench(sub):
-    p = sub.add_parser("bench", help="run a benchmark script (arguments pass through)",
-                       description="hhmm-fi bench {inference,sim,learning} [-- script options]; see each "
-                                   "script's --help.")
-    p.add_argument("which", choices=["inference", "sim", "learning"])
-    p.add_argument("args", nargs=argparse.REMAINDER, help="options for the benchmark script")
-
-
-def _cmd_bench(a) -> int:
-    import importlib
-    mod = importlib.import_module(f"experiments.bench_{a.which}")
-    args = [x for x in a.args if x != "--"]
-    return int(mod.main(args) or 0)
-
-
 COMMANDS = {"run": (_add_run, _cmd_run), "simulate": (_add_simulate, _cmd_simulate),
             "learn": (_add_learn, _cmd_learn), "isolate": (_add_isolate, _cmd_isolate),
             "evaluate": (_add_evaluate, _cmd_evaluate), "paper": (_add_paper, _cmd_paper),
-            "uci": (_add_uci, _cmd_uci), "bench": (_add_bench, _cmd_bench)}
+            "uci": (_add_uci, _cmd_uci)}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -105,7 +105,7 @@ def test_bad_files_give_clear_errors(tiny_run, tmp_path, damage, capsys):
 
 
 @pytest.mark.parametrize("argv", [["run", "--scale", "huge"], ["run", "--theta", "1.5"],
-                                  ["simulate", "--robots", "0", "--out", "x.npz"], ["bench", "nothing"],
+                                  ["simulate", "--robots", "0", "--out", "x.npz"], ["bench", "inference"],
                                   ["simulate", "--impl", "cuda", "--out", "x.npz"],
                                   ["isolate", "--traces", "t.npz", "--mode", "fast"]])
 def test_bad_options_are_rejected(argv):
@@ -115,7 +115,7 @@ def test_bad_options_are_rejected(argv):
 
 
 def test_every_subcommand_has_help(capsys):
-    for cmd in ("run", "simulate", "learn", "isolate", "evaluate", "paper", "uci", "bench"):
+    for cmd in ("run", "simulate", "learn", "isolate", "evaluate", "paper", "uci"):
         with pytest.raises(SystemExit) as e:
             build_parser().parse_args([cmd, "--help"])
         assert e.value.code == 0
