@@ -1,6 +1,7 @@
 # Two commands do everything on a fresh machine:
 #   make run    -- create .venv, install, run the main job on its built-in defaults
-#   make test   -- create .venv, install, run the whole test suite
+#   make test   -- create .venv, install, run the whole test suite, then a fast subset on the lowest
+#                  versions pyproject.toml claims (tools/check-min-versions, in .venv-min)
 PYTHON ?= $(shell tools/find-python)
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -21,6 +22,7 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)
+	tools/check-min-versions
 
 clean:
-	rm -rf $(VENV) .cache
+	rm -rf $(VENV) .venv-min .cache

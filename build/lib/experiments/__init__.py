@@ -1,0 +1,1 @@
+"""The main job, evaluation, the paper's scenarios, the real-data study and benchmarks."""

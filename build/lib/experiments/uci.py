@@ -1,0 +1,709 @@
+"""Failure classification on the UCI Robot Execution Failures data with per-class HMMs.
+
+The data (Seabra Lopes & Camarinha-Matos, UCI, CC BY 4.0) are five learning
+problems ``lp1 .. lp5``; each record is a label and 15 force/torque samples
+``(Fx, Fy, Fz, Tx, Ty, Tz)`` taken right after a failure was detected.
+
+Where the data come from
+------------------------
+Never copied into the package. :func:`default_data_dir` resolves, in order:
+the ``--uci-data DIR`` option / ``data_dir`` argument, the environment
+variable ``HHMM_UCI_DATA``, and ``../shared/data/uci-robot-execution-failures``
+relative to the repository root. :func:`load_uci` verifies every file against
+``SHA256SUMS`` and parses it strictly (clear :class:`UCIDataError` on a missing
+directory or file, a checksum mismatch, or a malformed record).
+
+Duplicates (the README's trap)
+------------------------------
+Only 251 of the 463 traces are distinct: LP2/LP3 share 46 traces, LP4/LP5 share
+116, and some traces repeat inside one file. Each trace gets an identity hash
+(:func:`trace_id`, SHA-256 of its 15x6 readings); cross-validation groups by it
+(:func:`grouped_stratified_folds`) so identical traces never straddle train and
+test.
+
+Discretisation (fitted on the TRAINING fold only)
+-------------------------------------------------
+:class:`QuantileDiscretiser`. Features per time step, default ``"force_torque"``:
+the six raw components ``Fx, Fy, Fz, Tx, Ty, Tz`` plus the force magnitude
+``|F|`` and torque magnitude ``|T|`` (8 channels). Each feature is cut at its
+empirical quantiles ``1/n, .., (n-1)/n`` (``n = n_bins``, default 4) computed
+on the training traces of the fold only (all 15 steps pooled); ties of the
+integer readings may merge edges, so a channel can use fewer than ``n``
+symbols (its spec still declares ``n``; unused symbols keep only the Dirichlet
+pseudo-count mass). Symbol ``v`` = number of edges ``<= x`` (``np.searchsorted``,
+right side), so values outside the training range fall in the end bins.
+``"components"`` uses the six raw components only.
+
+Models and classification
+-------------------------
+Each trace is one plan of a *flat* spec: one failure type ``ft`` with one
+channel per feature, always active over one action of 15 steps. With one
+action the upper state ``u`` is drawn once and stays fixed, so each class model
+is a two-component mixture (``u``) of 2-state HMMs over ``z`` whose emissions
+(per channel, given ``z``) are shared by the components: 4 hidden states in
+the flattened chain. Per class, parameters are fitted by Baum-Welch EM
+(:func:`learning.em.fit_em`, MAP with pseudo-count 0.5) on all training traces of that class
+batched into one :class:`~hhmm_jax.batch.PlanBatch`. A held-out trace goes to
+``argmax_c log p(y | class c) + log prior_c`` with ``log p`` from
+:func:`hhmm_jax.inference.filter_exact` and the prior the class frequency in
+the training fold (add-one smoothed).
+
+Hierarchical LP4 -> LP5
+-----------------------
+LP5's fine labels refine LP4's coarse ones on the 116 shared traces; the
+refinement map (fine -> coarse) is read off those traces
+(:func:`refinement_map`; it must be a function or loading fails). On LP5's
+folds, coarse class models are trained on the training traces relabelled
+coarse; a test trace is classified coarse first, then among the fine classes
+that refine the predicted coarse class (fine models of the flat LP5 run,
+same folds). Compared against flat LP5 classification in the summary.
+
+Metrics
+-------
+Per class precision, recall, F1 and support, confusion matrices, accuracy with
+a Wilson 95% score interval, macro F1, and a majority-class baseline (the
+training fold's most frequent class predicted for all test traces).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+PROBLEMS: tuple[str, ...] = ("lp1", "lp2", "lp3", "lp4", "lp5")
+EXPECTED_RECORDS: Mapping[str, int] = {"lp1": 88, "lp2": 47, "lp3": 47, "lp4": 117, "lp5": 164}
+N_STEPS, N_AXES = 15, 6
+AXES: tuple[str, ...] = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
+DATA_ENV = "HHMM_UCI_DATA"
+DEFAULT_RELATIVE = Path("..") / "shared" / "data" / "uci-robot-execution-failures"
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+class UCIDataError(ValueError):
+    """The UCI data directory is missing, corrupted or malformed (message says where and why)."""
+
+
+# ---- loading ---------------------------------------------------------------------------------------
+
+def default_data_dir(data_dir: str | os.PathLike | None = None) -> Path:
+    """The data directory: ``data_dir`` if given, else ``$HHMM_UCI_DATA``, else
+    ``<repo>/../shared/data/uci-robot-execution-failures``."""
+    if data_dir is not None:
+        return Path(data_dir)
+    env = os.environ.get(DATA_ENV)
+    if env:
+        return Path(env)
+    return (REPO_ROOT / DEFAULT_RELATIVE).resolve()
+
+
+def trace_id(trace: np.ndarray) -> str:
+    """Identity hash of one ``[15, 6]`` trace (SHA-256 of its int64 readings, 16 hex digits)."""
+    a = np.ascontiguousarray(np.asarray(trace, np.int64))
+    return hashlib.sha256(a.tobytes()).hexdigest()[:16]
+
+
+def read_checksums(data_dir: Path) -> dict[str, str]:
+    path = data_dir / "SHA256SUMS"
+    if not path.is_file():
+        raise UCIDataError(f"{path}: checksum file missing; the UCI directory must hold SHA256SUMS "
+                           "next to lp1.data .. lp5.data")
+    out = {}
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        parts = line.split()
+        if len(parts) != 2 or len(parts[0]) != 64:
+            raise UCIDataError(f"{path}:{i}: expected '<sha256>  <file>', got {line!r}")
+        out[parts[1].lstrip("*")] = parts[0].lower()
+    return out
+
+
+def verify_checksums(data_dir: Path, files: Sequence[str]) -> None:
+    """Raise :class:`UCIDataError` unless every file matches its SHA256SUMS entry."""
+    sums = read_checksums(data_dir)
+    for name in files:
+        if name not in sums:
+            raise UCIDataError(f"{data_dir / 'SHA256SUMS'}: no checksum listed for {name}")
+        got = hashlib.sha256((data_dir / name).read_bytes()).hexdigest()
+        if got != sums[name]:
+            raise UCIDataError(f"{data_dir / name}: checksum mismatch (sha256 {got[:16]}..., SHA256SUMS "
+                               f"says {sums[name][:16]}...); the file is corrupted or was edited; "
+                               "restore the original UCI file")
+
+
+def parse_records(text: str, source: str = "<text>") -> list[tuple[str, np.ndarray]]:
+    """Parse one ``lpN.data`` text into ``(label, [15, 6] int64)`` records.
+
+    Format: a label line (no leading whitespace), then exactly 15 lines of 6
+    integers separated by tabs, records separated by blank lines.
+    """
+    records: list[tuple[str, np.ndarray]] = []
+    label, rows, label_line = None, [], 0
+
+    def close(lineno):
+        nonlocal label, rows
+        if label is None:
+            return
+        if len(rows) != N_STEPS:
+            raise UCIDataError(f"{source}:{label_line}: record {len(records) + 1} ({label!r}) has "
+                               f"{len(rows)} sample lines, expected {N_STEPS}")
+        records.append((label, np.asarray(rows, np.int64)))
+        label, rows = None, []
+
+    for lineno, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            close(lineno)
+            continue
+        if not line[0].isspace():                      # a label line
+            close(lineno)
+            tok = line.strip()
+            if not tok.replace("_", "").isalpha():
+                raise UCIDataError(f"{source}:{lineno}: expected a class label, got {line!r}")
+            label, label_line = tok, lineno
+            continue
+        if label is None:
+            raise UCIDataError(f"{source}:{lineno}: sample line before any label line: {line!r}")
+        fields = line.split()
+        if len(fields) != N_AXES:
+            raise UCIDataError(f"{source}:{lineno}: expected {N_AXES} integers (Fx Fy Fz Tx Ty Tz), "
+                               f"got {len(fields)}: {line!r}")
+        try:
+            rows.append([int(f) for f in fields])
+        except ValueError:
+            raise UCIDataError(f"{source}:{lineno}: non-integer reading in {line!r}") from None
+        if len(rows) > N_STEPS:
+            raise UCIDataError(f"{source}:{lineno}: record {len(records) + 1} ({label!r}) has more than "
+                               f"{N_STEPS} sample lines")
+    close(None)
+    if not records:
+        raise UCIDataError(f"{source}: no records found")
+    return records
+
+
+@dataclasses.dataclass(frozen=True)
+class UCIData:
+    """All records, in file order.
+
+    Attributes:
+      traces: ``[N, 15, 6]`` int64 readings.
+      labels: ``[N]`` str class labels.
+      source: ``[N]`` str problem name (``"lp1"`` ..).
+      ids: ``[N]`` str trace identity hashes (equal readings <=> equal id).
+    """
+
+    traces: np.ndarray
+    labels: np.ndarray
+    source: np.ndarray
+    ids: np.ndarray
+
+    def problem(self, name: str) -> "UCIData":
+        keep = self.source == name
+        return UCIData(self.traces[keep], self.labels[keep], self.source[keep], self.ids[keep])
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+
+def load_uci(data_dir: str | os.PathLike | None = None, problems: Sequence[str] = PROBLEMS,
+             verify: bool = True, check_counts: bool = True) -> UCIData:
+    """Load (and by default verify) the UCI records of ``problems``.
+
+    Raises :class:`UCIDataError` for a missing directory or file, a checksum
+    mismatch, a malformed record, or (``check_counts``) a record count other
+    than the published one.
+    """
+    d = default_data_dir(data_dir)
+    if not d.is_dir():
+        raise UCIDataError(f"{d}: UCI data directory not found; pass --uci-data DIR or set ${DATA_ENV} "
+                           f"(default: <repo>/{DEFAULT_RELATIVE})")
+    files = [f"{p}.data" for p in problems]
+    for f in files:
+        if not (d / f).is_file():
+            raise UCIDataError(f"{d / f}: file missing from the UCI data directory")
+    if verify:
+        verify_checksums(d, files)
+    traces, labels, source = [], [], []
+    for p, f in zip(problems, files):
+        recs = parse_records((d / f).read_text(), source=str(d / f))
+        if check_counts and p in EXPECTED_RECORDS and len(recs) != EXPECTED_RECORDS[p]:
+            raise UCIDataError(f"{d / f}: {len(recs)} records, expected {EXPECTED_RECORDS[p]}")
+        for lab, tr in recs:
+            traces.append(tr)
+            labels.append(lab)
+            source.append(p)
+    traces = np.stack(traces)
+    ids = np.asarray([trace_id(t) for t in traces])
+    return UCIData(traces, np.asarray(labels), np.asarray(source), ids)
+
+
+def refinement_map(data: UCIData, coarse: str = "lp4", fine: str = "lp5") -> dict[str, str]:
+    """The fine -> coarse label map read off the traces both problems share.
+
+    Raises :class:`UCIDataError` if some fine label maps to two coarse labels,
+    or a fine label has no shared trace.
+    """
+    c, f = data.problem(coarse), data.problem(fine)
+    by_id: dict[str, set] = {}
+    for i, lab in zip(c.ids, c.labels):
+        by_id.setdefault(i, set()).add(lab)
+    pairs: dict[str, set] = {}
+    for i, lab in zip(f.ids, f.labels):
+        if i in by_id:
+            pairs.setdefault(lab, set()).update(by_id[i])
+    out = {}
+    for lab in sorted(set(f.labels)):
+        got = pairs.get(lab, set())
+        if len(got) != 1:
+            raise UCIDataError(f"{fine} label {lab!r} refines {sorted(got) or 'no'} {coarse} labels on the "
+                               "shared traces; expected exactly one")
+        out[str(lab)] = str(next(iter(got)))
+    return out
+
+
+def shared_traces(data: UCIData) -> dict[str, int]:
+    """Distinct traces shared by each pair of loaded problems (``"lp2/lp3": 46``, ...), non-zero only.
+
+    Besides the README's LP2/LP3 (46) and LP4/LP5 (116), LP2 and LP3 also share
+    45 traces with LP5, and LP5 holds two traces twice (one with two different
+    labels); per-problem CV groups by trace id, so none of this leaks.
+    """
+    names = list(dict.fromkeys(data.source.tolist()))
+    ids = {p: set(data.ids[data.source == p]) for p in names}
+    out = {}
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            n = len(ids[a] & ids[b])
+            if n:
+                out[f"{a}/{b}"] = n
+    return out
+
+
+# ---- discretisation --------------------------------------------------------------------------------
+
+def features(traces: np.ndarray, kind: str = "force_torque") -> tuple[np.ndarray, tuple[str, ...]]:
+    """``[N, 15, F]`` float features of ``[N, 15, 6]`` readings and their names."""
+    x = np.asarray(traces, np.float64)
+    if kind == "components":
+        return x, AXES
+    if kind == "force_torque":
+        fm = np.linalg.norm(x[..., :3], axis=-1, keepdims=True)
+        tm = np.linalg.norm(x[..., 3:], axis=-1, keepdims=True)
+        return np.concatenate([x, fm, tm], -1), AXES + ("|F|", "|T|")
+    raise ValueError(f"features: unknown kind {kind!r}; use 'force_torque' or 'components'")
+
+
+@dataclasses.dataclass
+class QuantileDiscretiser:
+    """Per-feature quantile bins, fitted on training traces only (see the module docstring).
+
+    Attributes:
+      n_bins: symbols per channel (>= 2).
+      kind: feature set, ``"force_torque"`` (8 channels) or ``"components"`` (6).
+      edges: after :meth:`fit`, one sorted array of interior cut points per channel.
+      fitted_ids: trace ids of the traces it was fitted on (audit trail for leakage tests).
+    """
+
+    n_bins: int = 4
+    kind: str = "force_torque"
+    edges: list | None = None
+    names: tuple[str, ...] = ()
+    fitted_ids: frozenset = frozenset()
+
+    def fit(self, traces: np.ndarray, ids: Sequence[str] | None = None) -> "QuantileDiscretiser":
+        if self.n_bins < 2:
+            raise ValueError(f"n_bins: need >= 2 symbols per channel, got {self.n_bins}")
+        x, self.names = features(traces, self.kind)
+        flat = x.reshape(-1, x.shape[-1])
+        qs = np.arange(1, self.n_bins) / self.n_bins
+        self.edges = [np.unique(np.quantile(flat[:, c], qs)) for c in range(flat.shape[1])]
+        self.fitted_ids = frozenset(ids) if ids is not None else frozenset()
+        return self
+
+    def transform(self, traces: np.ndarray) -> np.ndarray:
+        """``[N, 15, C]`` int symbols in ``0 .. n_bins - 1``."""
+        if self.edges is None:
+            raise RuntimeError("QuantileDiscretiser.transform before fit")
+        x, _ = features(traces, self.kind)
+        out = np.stack([np.searchsorted(e, x[..., c], side="right") for c, e in enumerate(self.edges)], -1)
+        return out.astype(np.int8)
+
+    @property
+    def n_channels(self) -> int:
+        return len(features(np.zeros((1, N_STEPS, N_AXES)), self.kind)[1])
+
+
+# ---- grouped, stratified cross-validation ---------------------------------------------------------
+
+def grouped_stratified_folds(labels: Sequence[str], groups: Sequence[str], n_folds: int,
+                             seed: int) -> list[np.ndarray]:
+    """Test-index arrays of ``n_folds`` folds; all items of a group share a fold.
+
+    Groups are shuffled with ``seed``, taken largest first, and each goes to the
+    fold that currently holds the fewest items of the group's (majority) label,
+    ties to the smaller fold, then at random: class proportions stay close to
+    the whole where the group sizes allow.
+    """
+    labels, groups = np.asarray(labels), np.asarray(groups)
+    rng = np.random.default_rng(seed)
+    uniq = list(dict.fromkeys(groups.tolist()))
+    if n_folds < 2 or n_folds > len(uniq):
+        raise ValueError(f"n_folds: need 2 <= n_folds <= {len(uniq)} distinct groups, got {n_folds}")
+    order = rng.permutation(len(uniq))
+    members = {g: np.flatnonzero(groups == g) for g in uniq}
+    order = sorted(order, key=lambda i: -len(members[uniq[i]]))   # stable: shuffled within a size
+    classes = sorted(set(labels.tolist()))
+    per_class = np.zeros((n_folds, len(classes)))
+    size = np.zeros(n_folds)
+    assign = {}
+    for i in order:
+        g = uniq[i]
+        labs, counts = np.unique(labels[members[g]], return_counts=True)
+        c = classes.index(labs[np.argmax(counts)])
+        key = np.lexsort((rng.random(n_folds), size, per_class[:, c]))
+        f = int(key[0])
+        assign[g] = f
+        for lab in labels[members[g]]:
+            per_class[f, classes.index(lab)] += 1
+        size[f] += len(members[g])
+    fold_of = np.asarray([assign[g] for g in groups])
+    return [np.flatnonzero(fold_of == f) for f in range(n_folds)]
+
+
+# ---- the flat spec, plans and EM -------------------------------------------------------------------
+
+def flat_spec(n_channels: int, n_bins: int, names: Sequence[str] | None = None):
+    """One always-active failure type ``ft`` with ``n_channels`` channels of ``n_bins`` symbols."""
+    from hhmm_jax.spec import ChannelSpec, FailureTypeSpec, Spec
+    names = list(names) if names else [f"ch{c}" for c in range(n_channels)]
+    syms = tuple(f"q{v}" for v in range(n_bins))
+    chans = tuple(ChannelSpec(str(n), syms) for n in names)
+    return Spec(failure_types=(FailureTypeSpec("ft", False, chans),),
+                relations=(("move_to_loc", ("ft",)),), object_classes=("part",))
+
+
+def make_batch(symbols: np.ndarray, spec, pad_to: int | None = None):
+    """One flat plan per trace (``[N, 15, C]`` symbols), padded to ``pad_to`` plans (power of two)."""
+    from hhmm_jax.batch import Action, Plan, bucket, build_batch
+    N, T, C = symbols.shape
+    plans = [Plan((), (Action("move_to_loc", "dest", 0, T),), s[:, None, :]) for s in symbols]
+    B = pad_to or bucket(N, 8)
+    return build_batch(plans, spec, shape=(B, bucket(T, 8), 4, 4))
+
+
+def init_params(spec, symbols: np.ndarray, rng: np.random.Generator, pseudo: float = 1.0):
+    """A symmetry-broken start for EM: empirical symbol frequencies, perturbed per ``z``."""
+    from hhmm_jax.params import HHMMParams
+    C, V = spec.n_channels, spec.n_symbols_max
+    emission = np.zeros((1, C, 2, V))
+    for c in range(C):
+        freq = np.bincount(symbols[..., c].ravel().astype(np.int64), minlength=V)[:V] + pseudo
+        freq = freq / freq.sum()
+        for z in range(2):
+            e = freq * rng.dirichlet(np.full(V, 5.0)) * V
+            emission[0, c, z] = e / e.sum()
+    pi_up = np.array([[0.5, 0.5]])
+    A_up = np.array([[[0.9, 0.1], [0.1, 0.9]]])
+    pi_low = rng.dirichlet([3.0, 3.0], size=(1, 2))
+    A_low = np.stack([rng.dirichlet([4.0, 1.0]), rng.dirichlet([1.0, 4.0])])  # sticky-ish per u
+    A_low = np.stack([A_low, rng.dirichlet([2.0, 2.0], size=2)])[None]
+    return HHMMParams(pi_up, A_up, pi_low, A_low, emission, np.array([0.5]), np.asarray(0.0))
+
+
+def _fit_em(p0, batch, spec, n_iter, pseudo: float = 0.5):
+    """MAP EM (:func:`learning.em.fit_em`): ``(params, log-likelihood history + final)``."""
+    import jax.numpy as jnp
+    from learning.em import fit_em
+    res = fit_em(p0, batch, spec, tol=1e-5, max_iter=n_iter, prior=pseudo, dtype=jnp.float64)
+    params = type(p0)(*(np.asarray(x) for x in res.params))
+    hist = np.asarray(res.log_likelihood)
+    hist = hist[np.isfinite(hist)]
+    return params, np.r_[hist, float(res.final_log_likelihood)]
+
+
+def fit_class_model(symbols: np.ndarray, spec, rng: np.random.Generator, n_iter: int,
+                    pad_to: int | None = None):
+    """EM-fitted parameters for one class from its ``[N, 15, C]`` training symbols.
+
+    Returns ``(params, info)``; ``info`` says which EM ran and its log-likelihood trace.
+    """
+    batch = make_batch(symbols, spec, pad_to)
+    p0 = init_params(spec, symbols, rng)
+    params, ll = _fit_em(p0, batch, spec, n_iter)
+    return params, {"em": "learning.em", "loglik": [float(x) for x in np.atleast_1d(ll)]}
+
+
+def score(params_by_class: Mapping[str, object], symbols: np.ndarray, spec) -> np.ndarray:
+    """``[N, K]`` log-likelihoods of each trace under each class model (``filter_exact``)."""
+    import jax.numpy as jnp
+    from hhmm_jax.inference import filter_exact
+    batch = make_batch(symbols, spec)
+    N = len(symbols)
+    cols = []
+    for c, p in params_by_class.items():
+        f = filter_exact(p, batch, dtype=jnp.float64)
+        cols.append(np.asarray(f.log_likelihood)[:N])
+    return np.stack(cols, -1)
+
+
+# ---- metrics -----------------------------------------------------------------------------------------
+
+def wilson_interval(k: int, n: int) -> tuple[float, float]:
+    """95% Wilson interval of ``k / n`` (:func:`experiments.metrics.wilson_interval`); ``(0, 1)`` when ``n == 0``."""
+    from experiments.metrics import wilson_interval as wilson
+    return (0.0, 1.0) if n <= 0 else wilson(k, n)
+
+
+def classification_report(y_true: Sequence[str], y_pred: Sequence[str],
+                          classes: Sequence[str]) -> dict:
+    """Per-class precision / recall / F1 / support, confusion matrix (rows true), accuracy + Wilson CI."""
+    y_true, y_pred = np.asarray(y_true), np.asarray(y_pred)
+    idx = {c: i for i, c in enumerate(classes)}
+    cm = np.zeros((len(classes), len(classes)), np.int64)
+    for t, p in zip(y_true, y_pred):
+        cm[idx[t], idx[p]] += 1
+    per = {}
+    for i, c in enumerate(classes):
+        tp, sup, pred = cm[i, i], cm[i].sum(), cm[:, i].sum()
+        prec = tp / pred if pred else 0.0
+        rec = tp / sup if sup else 0.0
+        f1 = 2 * prec * rec / (prec + rec) if prec + rec else 0.0
+        per[c] = {"precision": float(prec), "recall": float(rec), "f1": float(f1), "support": int(sup)}
+    n, k = int(cm.sum()), int(np.trace(cm))
+    lo, hi = wilson_interval(k, n)
+    present = [c for c in classes if per[c]["support"] > 0]
+    return {"accuracy": k / n if n else 0.0, "accuracy_ci95": [lo, hi], "n": n, "correct": k,
+            "macro_f1": float(np.mean([per[c]["f1"] for c in present])) if present else 0.0,
+            "per_class": per, "classes": list(classes), "confusion": cm.tolist()}
+
+
+# ---- the study -----------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class StudyConfig:
+    seed: int = 0
+    n_folds: int = 5
+    n_bins: int = 4
+    features: str = "force_torque"
+    n_iter: int = 25
+    n_restarts: int = 1
+
+
+def _log_prior(train_labels: np.ndarray, classes: Sequence[str]) -> np.ndarray:
+    counts = np.asarray([(train_labels == c).sum() for c in classes], np.float64)
+    return np.log((counts + 1) / (counts.sum() + len(classes)))
+
+
+def _fit_classes(sym_train, lab_train, classes, spec, rng, cfg, info_sink):
+    """Per-class EM (best of ``n_restarts`` by final log-likelihood). One PlanBatch per class,
+    padded to a power-of-two plan count so fits of similar size share one compiled loop."""
+    out = {}
+    for c in classes:
+        s = sym_train[lab_train == c]
+        if len(s) == 0:
+            out[c] = None
+            continue
+        best = None
+        for _ in range(cfg.n_restarts):
+            p, info = fit_class_model(s, spec, rng, cfg.n_iter)
+            if best is None or info["loglik"][-1] > best[1]["loglik"][-1]:
+                best = (p, info)
+        out[c] = best[0]
+        info_sink.append({"class": c, "n_train": int(len(s)), **best[1]})
+    return out
+
+
+def _scores(models, sym, spec, classes):
+    present = {c: p for c, p in models.items() if p is not None}
+    ll = np.full((len(sym), len(classes)), -np.inf)
+    if present:
+        got = score(present, sym, spec)
+        for j, c in enumerate(present):
+            ll[:, classes.index(c)] = got[:, j]
+    return ll
+
+
+def run_problem(data: UCIData, cfg: StudyConfig, coarse_map: Mapping[str, str] | None = None) -> dict:
+    """Grouped stratified CV of per-class HMM classification on one problem's records.
+
+    With ``coarse_map`` (fine -> coarse labels), also runs the hierarchical
+    classifier (coarse first, then fine within the predicted coarse class) on
+    the same folds. Returns reports, per-item predictions and fold audit data.
+    """
+    classes = sorted(set(data.labels.tolist()))
+    folds = grouped_stratified_folds(data.labels, data.ids, cfg.n_folds, cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    pred = np.empty(len(data), object)
+    base = np.empty(len(data), object)
+    hpred = np.empty(len(data), object)
+    hcoarse = np.empty(len(data), object)
+    fold_audit, em_info = [], []
+    coarse_classes = sorted(set(coarse_map.values())) if coarse_map else []
+    for f, test in enumerate(folds):
+        train = np.setdiff1d(np.arange(len(data)), test)
+        disc = QuantileDiscretiser(cfg.n_bins, cfg.features).fit(data.traces[train], data.ids[train])
+        spec = flat_spec(len(disc.edges), cfg.n_bins, disc.names)
+        s_tr, s_te = disc.transform(data.traces[train]), disc.transform(data.traces[test])
+        y_tr = data.labels[train]
+        models = _fit_classes(s_tr, y_tr, classes, spec, rng, cfg, em_info)
+        ll = _scores(models, s_te, spec, classes) + _log_prior(y_tr, classes)
+        pred[test] = np.asarray(classes)[ll.argmax(1)]
+        vals, counts = np.unique(y_tr, return_counts=True)
+        base[test] = vals[np.argmax(counts)]
+        if coarse_map:
+            yc_tr = np.asarray([coarse_map[y] for y in y_tr])
+            cmodels = _fit_classes(s_tr, yc_tr, coarse_classes, spec, rng, cfg, em_info)
+            cll = _scores(cmodels, s_te, spec, coarse_classes) + _log_prior(yc_tr, coarse_classes)
+            cp = np.asarray(coarse_classes)[cll.argmax(1)]
+            hcoarse[test] = cp
+            allowed = np.asarray([[coarse_map[c] == k for c in classes] for k in cp])
+            hll = np.where(allowed, ll, -np.inf)
+            hpred[test] = np.asarray(classes)[hll.argmax(1)]
+        fold_audit.append({"fold": f, "test": test.tolist(), "train_ids": sorted(set(data.ids[train])),
+                           "test_ids": sorted(set(data.ids[test])),
+                           "discretiser_fitted_ids": sorted(disc.fitted_ids),
+                           "edges": [e.tolist() for e in disc.edges]})
+    out = {"classes": classes, "report": classification_report(data.labels, pred, classes),
+           "majority_baseline": classification_report(data.labels, base, classes),
+           "predictions": pred.tolist(), "baseline_predictions": base.tolist(),
+           "labels": data.labels.tolist(), "folds": fold_audit, "em": em_info}
+    if coarse_map:
+        true_c = [coarse_map[y] for y in data.labels]
+        out["hierarchical"] = classification_report(data.labels, hpred, classes)
+        out["hierarchical_coarse"] = classification_report(true_c, hcoarse, coarse_classes)
+        out["flat_as_coarse"] = classification_report(true_c, [coarse_map[p] for p in pred], coarse_classes)
+        out["hierarchical_predictions"] = hpred.tolist()
+    return out
+
+
+def _plot_confusion(rep: dict, title: str, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    cm = np.asarray(rep["confusion"])
+    k = len(rep["classes"])
+    fig, ax = plt.subplots(figsize=(1.2 * k + 2.5, 1.1 * k + 2))
+    ax.imshow(cm, cmap="Blues")
+    ax.set_xticks(range(k), rep["classes"], rotation=45, ha="right")
+    ax.set_yticks(range(k), rep["classes"])
+    for i in range(k):
+        for j in range(k):
+            ax.text(j, i, str(cm[i, j]), ha="center", va="center",
+                    color="white" if cm[i, j] > cm.max() / 2 else "black")
+    lo, hi = rep["accuracy_ci95"]
+    ax.set_title(f"{title}\nacc {rep['accuracy']:.3f} [{lo:.3f}, {hi:.3f}], n={rep['n']}", fontsize=9)
+    ax.set_xlabel("predicted")
+    ax.set_ylabel("true")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _brief(rep: dict) -> dict:
+    return {k: rep[k] for k in ("accuracy", "accuracy_ci95", "n", "correct", "macro_f1")}
+
+
+def run_uci_study(data_dir: str | os.PathLike | None = None, out_dir: str | os.PathLike = "results/uci",
+                  seed: int = 0, n_folds: int = 5, problems: Sequence[str] = PROBLEMS,
+                  hierarchical: bool = True, n_bins: int = 4, features: str = "force_torque",
+                  n_iter: int = 25, n_restarts: int = 1) -> dict:
+    """Run the whole study; write ``summary.json``, ``per_class.csv``, ``predictions.csv`` and
+    ``confusion_<name>.png`` under ``out_dir``; return the summary dict.
+
+    ``hierarchical`` (needs lp4 and lp5 loaded) adds the LP4 -> LP5 classifier,
+    evaluated on LP5's records and folds and compared with flat LP5.
+    """
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    t0 = time.time()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = StudyConfig(seed, n_folds, n_bins, features, n_iter, n_restarts)
+    need = list(dict.fromkeys(list(problems) + (["lp4", "lp5"] if hierarchical else [])))
+    data = load_uci(data_dir, need)
+    cmap = refinement_map(data) if hierarchical else None
+    results, summary = {}, {"config": dataclasses.asdict(cfg), "data_dir": str(default_data_dir(data_dir)),
+                            "n_records": len(data), "n_distinct": int(len(set(data.ids))),
+                            "shared_traces": shared_traces(data), "problems": {}}
+    for p in problems:
+        results[p] = run_problem(data.problem(p), cfg, cmap if (hierarchical and p == "lp5") else None)
+    if hierarchical and "lp5" not in problems:
+        results["lp5"] = run_problem(data.problem("lp5"), cfg, cmap)
+    rows, preds = [], []
+    for p, r in results.items():
+        entry = {"hmm": {**_brief(r["report"]), "per_class": r["report"]["per_class"],
+                         "confusion": r["report"]["confusion"]},
+                 "majority_baseline": _brief(r["majority_baseline"]), "classes": r["classes"],
+                 "em": sorted({e["em"] for e in r["em"]}),
+                 "fold_sizes": [len(f["test"]) for f in r["folds"]]}
+        _plot_confusion(r["report"], f"{p} per-class HMM", out / f"confusion_{p}.png")
+        for c, m in r["report"]["per_class"].items():
+            rows.append({"problem": p, "method": "hmm", "class": c, **m})
+        if "hierarchical" in r:
+            entry["hierarchical_lp4_lp5"] = {**_brief(r["hierarchical"]),
+                                             "per_class": r["hierarchical"]["per_class"],
+                                             "confusion": r["hierarchical"]["confusion"],
+                                             "coarse_stage": _brief(r["hierarchical_coarse"]),
+                                             "flat_lp5_collapsed_to_coarse": _brief(r["flat_as_coarse"]),
+                                             "refinement_map": dict(cmap)}
+            _plot_confusion(r["hierarchical"], "lp4->lp5 hierarchical", out / "confusion_lp4_lp5_hier.png")
+            for c, m in r["hierarchical"]["per_class"].items():
+                rows.append({"problem": p, "method": "hierarchical_lp4_lp5", "class": c, **m})
+        for i, (y, yh, yb) in enumerate(zip(r["labels"], r["predictions"], r["baseline_predictions"])):
+            preds.append({"problem": p, "index": i, "label": y, "hmm": yh, "majority": yb,
+                          "hierarchical": r.get("hierarchical_predictions", [""] * len(r["labels"]))[i]})
+        if p in problems or p == "lp5":
+            summary["problems"][p] = entry
+    summary["seconds"] = time.time() - t0
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    with open(out / "per_class.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, ["problem", "method", "class", "precision", "recall", "f1", "support"])
+        w.writeheader()
+        w.writerows(rows)
+    with open(out / "predictions.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, ["problem", "index", "label", "hmm", "majority", "hierarchical"])
+        w.writeheader()
+        w.writerows(preds)
+    return summary
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description="Per-class HMM failure classification on the UCI "
+                                             "Robot Execution Failures data (grouped CV).")
+    ap.add_argument("--uci-data", default=None,
+                    help=f"data directory (default: ${DATA_ENV}, else <repo>/{DEFAULT_RELATIVE})")
+    ap.add_argument("--out", default="results/uci")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--folds", type=int, default=5)
+    ap.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=PROBLEMS)
+    ap.add_argument("--no-hierarchical", action="store_true")
+    ap.add_argument("--bins", type=int, default=4)
+    ap.add_argument("--features", default="force_torque", choices=["force_torque", "components"])
+    ap.add_argument("--em-iters", type=int, default=25)
+    ap.add_argument("--restarts", type=int, default=1)
+    a = ap.parse_args(argv)
+    s = run_uci_study(a.uci_data, a.out, a.seed, a.folds, a.problems, not a.no_hierarchical, a.bins,
+                      a.features, a.em_iters, a.restarts)
+    for p, e in s["problems"].items():
+        h, b = e["hmm"], e["majority_baseline"]
+        line = (f"{p}: acc {h['accuracy']:.3f} [{h['accuracy_ci95'][0]:.3f}, {h['accuracy_ci95'][1]:.3f}] "
+                f"macroF1 {h['macro_f1']:.3f} | majority {b['accuracy']:.3f}")
+        if "hierarchical_lp4_lp5" in e:
+            hh = e["hierarchical_lp4_lp5"]
+            line += (f" | hier {hh['accuracy']:.3f} [{hh['accuracy_ci95'][0]:.3f}, {hh['accuracy_ci95'][1]:.3f}]"
+                     f" (coarse stage {hh['coarse_stage']['accuracy']:.3f})")
+        print(line)
+    print(f"{s['seconds']:.1f} s; em: {sorted({x for e in s['problems'].values() for x in e['em']})}")
+    return s
+
+
+if __name__ == "__main__":
+    main()

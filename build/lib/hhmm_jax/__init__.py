@@ -1,0 +1,25 @@
+"""hhmm_jax: batched two-level HHMM failure isolation in JAX.
+
+The public surface is small; everything else lives in its module:
+
+- specification: :class:`Spec`, :func:`paper_spec`, :func:`instantiate_models`
+- data: :class:`Plan`, :class:`Action`, :func:`build_batch`, :class:`PlanBatch`, :class:`Traces`
+- parameters: :class:`HHMMParams`, :func:`default_params`, :func:`load_params`, :func:`save_params`
+- exact inference: :func:`filter_exact`, :func:`smooth_exact`, :func:`viterbi_exact`,
+  online :func:`init_filter_state` / :func:`filter_update`
+- paper mode: :func:`paper_posterior`
+- isolation: :func:`rank_candidates`, :func:`condition_on_action`, :func:`isolation_records`
+- sampling: :func:`sample`; state counts (Table 2): :func:`count_states`
+"""
+
+from hhmm_jax.batch import Action, Plan, PlanBatch, build_batch, model_names
+from hhmm_jax.inference import (FilterResult, SmoothResult, ViterbiResult, filter_exact, filter_update,
+                                init_filter_state, smooth_exact, viterbi_exact)
+from hhmm_jax.params import HHMMParams, default_params, load_params, save_params
+from hhmm_jax.spec import Spec, instantiate_models, paper_spec
+from hhmm_jax.traces import Labels, Traces
+
+__all__ = ["Action", "Plan", "PlanBatch", "build_batch", "model_names", "FilterResult", "SmoothResult",
+           "ViterbiResult", "filter_exact", "filter_update", "init_filter_state", "smooth_exact",
+           "viterbi_exact", "HHMMParams", "default_params", "load_params", "save_params", "Spec",
+           "instantiate_models", "paper_spec", "Labels", "Traces"]

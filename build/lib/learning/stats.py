@@ -1,0 +1,195 @@
+"""Sufficient statistics of the two-level chain and their normalisation into CPTs.
+
+Every estimator of this package (supervised counting, EM, and the checks of
+the gradient fit) produces or consumes :class:`Counts`: (expected) counts of
+each CPT entry, pooled over the models of a parameter group. :func:`normalise`
+turns counts into :class:`~hhmm_jax.params.HHMMParams` row by row:
+
+    theta[row, j] = (n[row, j] + a[row, j]) / sum_j' (n[row, j'] + a[row, j'])
+
+over the entries ``j`` the *structure* allows (``structure[row, j]`` True),
+and 0 elsewhere. ``a`` are Dirichlet pseudo-counts (the MAP estimate under a
+``Dirichlet(1 + a)`` prior; ``a = 0`` is maximum likelihood). A row whose
+total is 0 (no data and no pseudo-count) keeps its ``fallback`` row (the
+caller's initial or prior parameters), so an empty group never yields NaN.
+Pseudo-counts never fill a structural zero: they are masked by the structure.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hhmm_jax.params import HHMMParams, validate_params
+from hhmm_jax.spec import Spec
+
+CPT_FIELDS: tuple[str, ...] = ("pi_up", "A_up", "pi_low", "A_low", "emission")
+"""The fields of :class:`HHMMParams` that are CPTs (rows sum to one)."""
+
+
+class Counts(NamedTuple):
+    """(Expected) counts of every CPT entry, per group (a pytree of arrays).
+
+    Attributes:
+      pi_up: ``[G, 2]`` upper state at a model's first active action.
+      A_up: ``[G, 2, 2]`` upper transitions ``u -> u'`` between active actions.
+      pi_low: ``[G, 2, 2]`` ``(u, z)`` at the first step of an active action.
+      A_low: ``[G, 2, 2, 2]`` ``(u, z, z')`` inside an action.
+      emission: ``[G, C, 2, V]`` ``(channel, z, symbol)`` on active steps with an observed symbol.
+    """
+
+    pi_up: Any
+    A_up: Any
+    pi_low: Any
+    A_low: Any
+    emission: Any
+
+
+def structure_mask(params: HHMMParams, spec: Spec | None = None) -> Counts:
+    """The structure of ``params``: True where an entry may be non-zero.
+
+    Entries that are 0 in ``params`` (structural zeros, symbols past a
+    channel's count, channels a failure type lacks) stay 0 under every
+    estimator given this mask. With ``spec``, entries the spec rules out
+    (padding symbols and channels) are False even if ``params`` has them.
+    """
+    mask = Counts(*(np.asarray(getattr(params, f)) > 0 for f in CPT_FIELDS))
+    if spec is not None:
+        mask = mask._replace(emission=mask.emission & emission_support(spec))
+    return mask
+
+
+def full_structure(spec: Spec) -> Counts:
+    """The structure allowing every entry the spec defines (no structural zeros)."""
+    G = len(spec.groups)
+    return Counts(np.ones((G, 2), bool), np.ones((G, 2, 2), bool), np.ones((G, 2, 2), bool),
+                  np.ones((G, 2, 2, 2), bool), emission_support(spec))
+
+
+def emission_support(spec: Spec) -> np.ndarray:
+    """``[G, C, 2, V]`` bool: symbols that exist for each group's channels."""
+    nsym = spec.n_symbols_table()[spec.group_failure_type()]                 # [G, C]
+    V = spec.n_symbols_max
+    sup = np.arange(V)[None, None, :] < nsym[:, :, None]                     # [G, C, V]
+    return np.broadcast_to(sup[:, :, None, :], sup.shape[:2] + (2, V)).copy()
+
+
+def pseudo_counts(structure: Counts, concentration: float | Counts = 1.0) -> Counts:
+    """Dirichlet pseudo-counts ``a`` (MAP under ``Dirichlet(1 + a)``), zero off the structure.
+
+    Args:
+      structure: from :func:`structure_mask`.
+      concentration: a non-negative scalar for every allowed entry, or a
+        :class:`Counts` of per-entry pseudo-counts.
+    """
+    if isinstance(concentration, Counts):
+        check_counts(concentration, "prior")
+        return Counts(*(np.where(s, np.asarray(a, np.float64), 0.0) for s, a in zip(structure, concentration)))
+    a = float(concentration)
+    if not np.isfinite(a) or a < 0:
+        raise ValueError(f"prior: pseudo-count {concentration!r} must be finite and >= 0")
+    return Counts(*(np.where(s, a, 0.0) for s in structure))
+
+
+def check_counts(counts: Counts, name: str = "counts") -> None:
+    """Raise ``ValueError`` naming the field if concrete counts are negative or not finite."""
+    for f, c in zip(CPT_FIELDS, counts):
+        if isinstance(c, jax.core.Tracer):
+            continue
+        a = np.asarray(c, np.float64)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name}.{f}: contains NaN or inf")
+        if np.any(a < 0):
+            raise ValueError(f"{name}.{f}: contains negative entries (min {a.min():.3g}); counts are >= 0")
+
+
+def check_structure(structure: Counts, spec: Spec) -> None:
+    """Shapes of a structure mask against the spec."""
+    G, C, V = len(spec.groups), spec.n_channels, spec.n_symbols_max
+    shapes = {"pi_up": (G, 2), "A_up": (G, 2, 2), "pi_low": (G, 2, 2), "A_low": (G, 2, 2, 2),
+              "emission": (G, C, 2, V)}
+    for f, s in zip(CPT_FIELDS, structure):
+        if np.shape(s) != shapes[f]:
+            raise ValueError(f"structure.{f}: shape {np.shape(s)} does not match the spec's {shapes[f]}")
+
+
+def normalise(counts: Counts, structure: Counts, fallback: HHMMParams, prior: Counts | None = None,
+              xp=jnp) -> HHMMParams:
+    """Counts to CPTs (see the module docstring); jit-able.
+
+    Args:
+      counts: ``[G, ...]`` non-negative counts.
+      structure: bool masks of the same shapes.
+      fallback: parameters whose rows are kept where a row has no mass;
+        also supplies ``cause_strength`` and ``leak``.
+      prior: pseudo-counts (same shapes) or None.
+      xp: ``jax.numpy`` (default, jit-able) or ``numpy``.
+    Returns:
+      :class:`HHMMParams` in the counts' dtype.
+    """
+    out = {}
+    for f, n, s in zip(CPT_FIELDS, counts, structure):
+        n = xp.where(s, n, 0)
+        if prior is not None:
+            n = n + xp.where(s, xp.asarray(getattr(prior, f), n.dtype), 0)
+        tot = n.sum(-1, keepdims=True)
+        fb = xp.asarray(getattr(fallback, f), n.dtype)
+        out[f] = xp.where(tot > 0, n / xp.where(tot > 0, tot, 1), fb)
+    dt = out["pi_up"].dtype
+    return HHMMParams(**out, cause_strength=xp.asarray(fallback.cause_strength, dt),
+                      leak=xp.asarray(fallback.leak, dt))
+
+
+def pool_by_group(per_model: Counts, model_group: jax.Array, model_mask: jax.Array, n_groups: int) -> Counts:
+    """Sum per-model statistics ``[B, M, ...]`` into groups ``[G, ...]`` (segment sums over ``model_group``)."""
+    ids = jnp.where(model_mask, model_group, n_groups).reshape(-1)       # padded models -> dropped segment
+
+    def seg(x):
+        flat = x.reshape((-1,) + x.shape[2:])
+        return jax.ops.segment_sum(flat, ids, num_segments=n_groups + 1)[:n_groups]
+
+    return Counts(*(seg(x) for x in per_model))
+
+
+def empty_groups(per_group_models: np.ndarray) -> list[int]:
+    """Indices of groups with no model in the data (``per_group_models [G]`` counts)."""
+    return [int(g) for g in np.flatnonzero(np.asarray(per_group_models) == 0)]
+
+
+def models_per_group(model_group, model_mask, n_groups: int) -> np.ndarray:
+    """``[G]`` number of real models of each group in a batch (host NumPy)."""
+    mg = np.asarray(model_group)[np.asarray(model_mask)]
+    return np.bincount(mg.astype(np.int64), minlength=n_groups)[:n_groups]
+
+
+def check_params_for(params: HHMMParams, spec: Spec, name: str = "params") -> None:
+    """Validate ``params`` against ``spec`` with a message that names ``name``."""
+    try:
+        validate_params(params, spec)
+    except ValueError as e:
+        msg = str(e)
+        if msg.startswith("params"):
+            msg = name + msg[len("params"):]
+        raise ValueError(f"{msg} (parameters and data must come from the same specification, "
+                         f"fingerprint {spec.fingerprint()})") from None
+
+
+def check_group_coverage(spec: Spec, n_models: np.ndarray, prior: Counts | None, on_empty: str) -> None:
+    """Raise if a group has no data and no prior while ``on_empty == "error"``."""
+    if on_empty not in ("keep", "error"):
+        raise ValueError(f"on_empty: {on_empty!r} is not 'keep' or 'error'")
+    if on_empty == "keep" or prior is not None:
+        return
+    empty = empty_groups(n_models)
+    if empty:
+        names = [spec.groups[g] for g in empty]
+        raise ValueError(f"groups {names}: no data and no prior (prior=None, on_empty='error'); "
+                         "give a prior, more traces, or on_empty='keep' to keep their initial parameters")
+
+
+__all__ = ["Counts", "CPT_FIELDS", "structure_mask", "full_structure", "emission_support", "pseudo_counts",
+           "check_counts", "check_structure", "normalise", "pool_by_group", "models_per_group",
+           "check_params_for", "check_group_coverage"]

@@ -1,0 +1,234 @@
+"""Fleet runs -> hhmm_jax traces: chunked, resumable, reproducible.
+
+:func:`simulate` runs one batch of given plans and faults and converts the
+per-step records into :class:`hhmm_jax.traces.Traces` (a padded
+:class:`~hhmm_jax.batch.PlanBatch` plus :class:`~hhmm_jax.traces.Labels`).
+:func:`simulate_fleet` draws random plans and faults for ``n_robots``
+robots and runs them in chunks of a fixed size (one compilation), writing
+each finished chunk atomically (``chunk_00000.npz``, the hhmm_jax traces
+format, see :mod:`hhmm_jax.traces`) so that an interrupted run resumes from
+the last finished chunk. Same key, same traces.
+
+Ground truth (per model, on the batch's padded axes):
+  * ``u_action[k, m]`` = 1 iff model ``m``'s fault is active (onset reached)
+    at the last step of executed action ``k``; faults persist, so this is
+    "active at any time during the action". For the shared External model:
+    any external event so far. ``-1`` where ``m`` is not related to ``k``.
+  * ``u[t, m]``: ``u_action`` of the action running at ``t`` on active steps;
+    on passive steps the last value is extended; ``-1`` before the model's
+    first active action and on padding.
+  * ``z[t, m]`` (active steps only) = 1 iff the fault is active *and
+    manifesting* at ``t``: vision(X): X is in the camera's view; localization:
+    the believed pose is off by > 5 cm (+0.3 x yaw error); gripper: the gripper
+    is engaged (fingers commanded closed, or a grip expected); external: the
+    moved/removed object is the action's target and the robot's scene map of it
+    is > 15 cm off the truth.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Sequence
+
+import jax
+import numpy as np
+
+from hhmm_jax.batch import Action, Plan, build_batch, take_plans
+from hhmm_jax.spec import Spec, instantiate_models, paper_spec
+from hhmm_jax.traces import Labels, Traces, load_traces, save_traces
+from hhmm_jax.fileio import FileFormatError
+from mjx_env import world
+from mjx_env.env import SimConfig, rollout
+from mjx_env.faults import FaultRates, Faults, sample_faults
+from mjx_env.plans import SimPlan, plans_to_arrays, random_plans
+
+STATUS = {True: "success", False: "failure"}
+
+
+def _n_models(spec: Spec) -> int:
+    return len(instantiate_models(spec, list(world.OBJECT_CLASSES)))
+
+
+def records_to_traces(rec, plans: Sequence[SimPlan], faults: Faults, cfg: SimConfig, spec: Spec) -> Traces:
+    """Convert per-step records (``Record`` of ``[B, T, ...]`` arrays) into Traces."""
+    rec = {k: np.asarray(v) for k, v in rec._asdict().items()}
+    B, T = rec["exec_idx"].shape
+    K, M = cfg.max_exec_actions, _n_models(spec)
+    names = spec.failure_type_names
+    hplans, zs, uacts = [], [], []
+    for b, sp in enumerate(plans):
+        ex = rec["exec_idx"][b]
+        slot_of = [world.OBJECT_CLASSES.index(c) for _, c in sp.objects]
+        objnames = [n for n, _ in sp.objects]
+        models = instantiate_models(spec, [c for _, c in sp.objects], objnames)
+        n_exec = int(ex.max()) + 1 if (ex >= 0).any() else 0
+        if n_exec == 0:
+            raise RuntimeError(f"robot {b}: executed no action")
+        acts = []
+        for k in range(n_exec):
+            ts = np.flatnonzero(ex == k)
+            t0, t1 = int(ts[0]), int(ts[-1])
+            at, tg = int(rec["atype"][b, t0]), int(rec["target"][b, t0])
+            typ = spec.action_types[at]
+            target = world.ZONES[tg] if typ == "move_to_loc" else objnames[slot_of.index(tg)]
+            status = STATUS[bool(rec["success"][b, t1])] if rec["finished"][b, t1] else "running"
+            acts.append((typ, target, t0, t1 + 1, status, tg))
+        Tp = acts[-1][3]
+        C = spec.n_channels
+        sym = np.full((Tp, len(models), C), -1, np.int8)
+        z = np.full((Tp, len(models)), -1, np.int8)
+        ua = np.zeros((len(acts), len(models)), np.int8)
+        for m, mi in enumerate(models):
+            ft = names[mi.failure_type]
+            slot = slot_of[mi.object_index] if mi.object_index >= 0 else -1
+            for k, (typ, _, t0, t1, _, tg) in enumerate(acts):
+                on_obj = typ != "move_to_loc" and tg == slot
+                act = rec["active"][b, t1 - 1]
+                sl = slice(t0, t1)
+                if ft == "vision":
+                    if on_obj:
+                        sym[sl, m, :2] = rec["symbols"][b, sl, :2]
+                    z[sl, m] = rec["z"][b, sl, 0]
+                    ua[k, m] = act[slot]
+                elif ft == "localization":
+                    sym[sl, m, 0] = rec["symbols"][b, sl, 2]
+                    z[sl, m] = rec["z"][b, sl, 1]
+                    ua[k, m] = act[3]
+                elif ft == "gripper":
+                    sym[sl, m, 0] = rec["symbols"][b, sl, 3]
+                    z[sl, m] = rec["z"][b, sl, 2]
+                    ua[k, m] = act[4]
+                elif ft == "external":
+                    if slot < 0 or on_obj:
+                        sym[sl, m, 0] = rec["symbols"][b, sl, 4]
+                    z[sl, m] = rec["z"][b, sl, 3]
+                    ua[k, m] = act[5:8].any() if slot < 0 else act[5 + slot]
+                else:
+                    raise ValueError(f"spec: the simulator has no sensors for failure type {ft!r}")
+        hplans.append(Plan(tuple(sp.objects), tuple(Action(a[0], a[1], a[2], a[3], a[4]) for a in acts), sym))
+        zs.append(z)
+        uacts.append(ua)
+    batch = build_batch(hplans, spec, shape=(B, T, K, M))
+    related, active = np.asarray(batch.related), np.asarray(batch.active)
+    u_action = np.full((B, K, M), -1, np.int8)
+    zl = np.full((B, T, M), -1, np.int8)
+    for b in range(B):
+        ka, ma = uacts[b].shape
+        u_action[b, :ka, :ma] = uacts[b]
+        zl[b, :zs[b].shape[0], :ma] = zs[b]
+    u_action = np.where(related, u_action, -1).astype(np.int8)
+    zl = np.where(active, zl, -1).astype(np.int8)
+    sa = np.clip(np.asarray(batch.step_action), 0, None)
+    u_step = np.where(active, np.take_along_axis(u_action, sa[:, :, None], axis=1), -1)
+    u = np.full((B, T, M), -1, np.int8)
+    last = np.full((B, M), -1, np.int8)
+    smask = np.asarray(batch.step_mask)
+    for t in range(T):
+        last = np.where(active[:, t], u_step[:, t], last)
+        u[:, t] = np.where(smask[:, t][:, None] & np.asarray(batch.model_mask), last, -1)
+    O = 3
+    obj_slot = np.full((B, O), -1, np.int32)
+    for b, sp in enumerate(plans):
+        for j, (_, c) in enumerate(sp.objects):
+            obj_slot[b, j] = world.OBJECT_CLASSES.index(c)
+    extras = {k: np.asarray(v) for k, v in faults._asdict().items()}
+    extras.update(object_slot=obj_slot, pose=rec["pose"].astype(np.float32),
+                  belief=rec["belief"].astype(np.float32), obj_xyz=rec["obj_xyz"].astype(np.float32),
+                  touch=rec["touch"].astype(np.float32))
+    return Traces(batch, Labels(u, zl, u_action), extras)
+
+
+def simulate(key, plans: Sequence[SimPlan], faults: Faults, config: SimConfig = SimConfig(),
+             spec: Spec | None = None, seed: int = 0) -> Traces:
+    """Run the given plans (one robot each) with the given faults; returns Traces.
+
+    Validation (plans, shapes) happens here, before anything is jitted.
+    ``seed`` draws start positions of plans without ``object_xy``.
+    """
+    spec = spec or paper_spec()
+    pa = plans_to_arrays(plans, config.max_plan_actions, seed)
+    B = len(plans)
+    for name, v in faults._asdict().items():
+        if np.shape(v)[0] != B:
+            raise ValueError(f"faults.{name}: leading axis {np.shape(v)[0]} != number of plans {B}")
+    keys = jax.random.split(key, B)
+    rec = rollout(config, pa, faults, keys)
+    return records_to_traces(jax.device_get(rec), plans, faults, config, spec)
+
+
+def concat_traces(parts: Sequence[Traces]) -> Traces:
+    """Concatenate Traces of equal padded shape along the plan axis."""
+    cat = lambda xs: np.concatenate([np.asarray(x) for x in xs], axis=0)
+    batch = type(parts[0].batch)(*(cat([p.batch[i] for p in parts]) for i in range(len(parts[0].batch))))
+    labels = Labels(*(cat([p.labels[i] for p in parts]) for i in range(3)))
+    extras = {k: cat([p.extras[k] for p in parts]) for k in parts[0].extras}
+    return Traces(batch, labels, extras)
+
+
+def _chunk_inputs(key, i: int, size: int, rates: FaultRates, min_objects: int, max_objects: int, cfg: SimConfig):
+    k = jax.random.fold_in(key, i)
+    seed = int(np.asarray(jax.random.randint(k, (), 0, 2 ** 31 - 1)))
+    rng = np.random.default_rng(seed)
+    plans = random_plans(rng, size, min_objects, max_objects)
+    pa = plans_to_arrays(plans, cfg.max_plan_actions, seed)
+    faults = sample_faults(rng, pa.in_plan, pa.object_xy, rates)
+    plans = [SimPlan(p.objects, p.actions, tuple(map(tuple, pa.object_xy[b][[world.OBJECT_CLASSES.index(c) for _, c in p.objects]].tolist())))
+             for b, p in enumerate(plans)]
+    return k, plans, faults, seed
+
+
+def simulate_fleet(key, config: SimConfig = SimConfig(), n_robots: int = 16, rates: FaultRates = FaultRates(),
+                   spec: Spec | None = None, chunk_size: int = 16, out_dir: str | os.PathLike | None = None,
+                   min_objects: int = 1, max_objects: int = 1, progress: bool = True) -> Traces:
+    """Random plans under random faults for ``n_robots`` robots -> Traces.
+
+    Args:
+      key: PRNG key; chunk ``i`` uses ``fold_in(key, i)`` (same key, same traces).
+      config: simulator configuration (``n_steps`` must fit the plans: a healthy one-object
+        fetch-and-place takes 109-173 observation steps, more after retries; the default is 240).
+      n_robots: fleet size; run in chunks of ``chunk_size`` robots (one compiled shape;
+        the last chunk is filled up and trimmed).
+      rates: fault rates (validated in ``FaultRates``).
+      out_dir: if given, each finished chunk is written atomically to
+        ``out_dir/chunk_%05d.npz`` and existing valid chunks are reused (resume).
+      min_objects, max_objects: objects per random plan (1..3).
+      progress: show a tqdm bar over chunks.
+    """
+    spec = spec or paper_spec()
+    if not isinstance(rates, FaultRates):
+        raise ValueError(f"rates: expected FaultRates, got {type(rates).__name__}")
+    if int(n_robots) < 1 or int(chunk_size) < 1:
+        raise ValueError(f"n_robots/chunk_size: must be >= 1, got {n_robots}/{chunk_size}")
+    if 4 * max_objects > config.max_plan_actions:
+        raise ValueError(f"max_objects: {max_objects} objects need {4 * max_objects} plan actions, "
+                         f"config.max_plan_actions={config.max_plan_actions}")
+    n_chunks = -(-int(n_robots) // int(chunk_size))
+    out = Path(out_dir) if out_dir is not None else None
+    parts = []
+    it = range(n_chunks)
+    if progress:
+        from tqdm.auto import tqdm
+        it = tqdm(it, desc="mjx fleet", unit="chunk")
+    for i in it:
+        path = out / f"chunk_{i:05d}.npz" if out is not None else None
+        if path is not None and path.exists():
+            try:
+                tr, _, prov = load_traces(path, spec)
+                if prov.get("config") == repr(config) and tr.batch.shape[0] == chunk_size:
+                    parts.append(tr)
+                    continue
+            except FileFormatError:
+                pass            # damaged or foreign chunk: recompute it
+        k, plans, faults, seed = _chunk_inputs(key, i, chunk_size, rates, min_objects, max_objects, config)
+        tr = simulate(k, plans, faults, config, spec, seed)
+        if path is not None:
+            save_traces(path, tr, spec, provenance={"config": repr(config), "chunk": i, "seed": seed,
+                                                    "simulator": "mjx_env"})
+        parts.append(tr)
+    full = concat_traces(parts)
+    if n_chunks * chunk_size != n_robots:
+        idx = np.arange(n_robots)
+        full = Traces(take_plans(full.batch, idx), Labels(*(x[idx] for x in full.labels)),
+                      {k: v[idx] for k, v in full.extras.items()})
+    return full
