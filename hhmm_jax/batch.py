@@ -205,7 +205,13 @@ def validate_plan(plan: Plan, spec: Spec, index: int = 0) -> tuple[ModelInstance
 
 
 def validate_batch(batch: PlanBatch, spec: Spec) -> None:
-    """Consistency checks of a batch from any source (file, simulator) against a spec."""
+    """Consistency checks of a batch from any source (file, simulator) against a spec.
+
+    Shapes; indices inside the spec; padding holding :func:`build_batch`'s fill values; each plan's
+    actions tiling ``[0, T_plan)`` in order with ``step_action``/``step_mask`` agreeing, statuses known
+    (``running`` only last); symbols in range; the derived masks equal to :func:`derive_masks`.
+    Raises ``ValueError`` naming the field, the plan and the fix.
+    """
     B, T, K, M, C = batch.shape
     if C != spec.n_channels:
         raise ValueError(f"batch.symbols: {C} channels, but the spec has C={spec.n_channels}")
@@ -223,6 +229,9 @@ def validate_batch(batch: PlanBatch, spec: Spec) -> None:
         raise ValueError("batch.model_type: indices outside the spec's failure types")
     if np.any(arr["action_mask"] & ((arr["action_type"] < 0) | (arr["action_type"] >= len(spec.action_types)))):
         raise ValueError("batch.action_type: indices outside the spec's action types")
+    _check_padding(arr)
+    _check_actions(arr, spec)
+    _check_steps(arr)
     nsym = spec.n_symbols_table()[np.clip(arr["model_type"], 0, None)]   # [B, M, C]
     sym = arr["symbols"].astype(np.int64)
     bad = (sym < -1) | (sym >= nsym[:, None])
@@ -237,6 +246,93 @@ def validate_batch(batch: PlanBatch, spec: Spec) -> None:
         if not np.array_equal(v, arr[k]):
             raise ValueError(f"batch.{k}: does not match the mask derived from the plan structure and spec "
                              "(traces made with another relation table?)")
+
+
+def _raise_first(bad, message) -> None:
+    """``ValueError(message(*index))`` for the first True entry of ``bad`` (``[B, ...]`` bool), if any."""
+    if bad.any():
+        raise ValueError(message(*(int(i) for i in np.argwhere(bad)[0])))
+
+
+def _check_padding(arr: dict) -> None:
+    """Padding actions and models hold the fill values of :func:`build_batch`."""
+    am, mm = arr["action_mask"].astype(bool), arr["model_mask"].astype(bool)
+    for field, mask, fill in (("action_type", am, -1), ("action_object", am, -1), ("action_start", am, 0),
+                              ("action_end", am, 0), ("action_status", am, -1), ("model_type", mm, -1),
+                              ("model_object", mm, -1)):
+        a = arr[field]
+        axis = "action" if mask is am else "model"
+        _raise_first(~mask & (a != fill), lambda b, i, f=field, a=a, x=axis, v=fill: (
+            f"batch.{f}[plan {b}, {x} {i}]: {a[b, i]} on a padding {x} ({x}_mask False); padding holds {v}"))
+    _raise_first(am & ~np.cumprod(am, axis=1).astype(bool), lambda b, k: (
+        f"batch.action_mask[plan {b}, action {k}]: a real action after a padding one; a plan's real actions "
+        "come first (action_mask True), padding after them"))
+
+
+def _check_actions(arr: dict, spec: Spec) -> None:
+    """Real actions tile ``[0, T_plan)`` in order; object indices and statuses fit their action."""
+    am = arr["action_mask"].astype(bool)
+    start, end = arr["action_start"].astype(np.int64), arr["action_end"].astype(np.int64)
+    prev_end = np.concatenate([np.zeros_like(end[:, :1]), end[:, :-1]], axis=1)
+    T = arr["step_mask"].shape[1]
+    _raise_first(am & (start != prev_end), lambda b, k: (
+        f"batch.action_start[plan {b}, action {k}]: {start[b, k]}, but the previous action ends at step "
+        f"{prev_end[b, k]}; actions must tile [0, T_plan) in order (the first starts at 0, "
+        "action_start[k+1] == action_end[k])"))
+    _raise_first(am & (end <= start), lambda b, k: (
+        f"batch.action_end[plan {b}, action {k}]: {end[b, k]} <= action_start {start[b, k]}; every action "
+        "needs at least one step (action_start < action_end)"))
+    _raise_first(am & (end > T), lambda b, k: (
+        f"batch.action_end[plan {b}, action {k}]: {end[b, k]} is past the batch's last step; "
+        f"action_end must be <= T={T}"))
+    takes_obj = spec.action_takes_object()[np.clip(arr["action_type"], 0, None)]
+    obj = arr["action_object"]
+    _raise_first(am & (takes_obj != (obj >= 0)), lambda b, k: (
+        f"batch.action_object[plan {b}, action {k}]: {obj[b, k]} for a "
+        f"{spec.action_types[arr['action_type'][b, k]]} action; object actions need an object index >= 0, "
+        "the others -1"))
+    status = arr["action_status"]
+    codes = sorted(STATUS_CODES.values())
+    _raise_first(am & ~np.isin(status, codes), lambda b, k: (
+        f"batch.action_status[plan {b}, action {k}]: {status[b, k]} is not a status code; use one of "
+        f"{dict(STATUS_CODES)}"))
+    last = np.arange(am.shape[1])[None, :] == am.sum(1, keepdims=True) - 1
+    _raise_first(am & (status == STATUS_CODES["running"]) & ~last, lambda b, k: (
+        f"batch.action_status[plan {b}, action {k}]: 'running' ({STATUS_CODES['running']}) on an action "
+        "that is not the plan's last; only the last action can still be running"))
+
+
+def _check_steps(arr: dict) -> None:
+    """``step_mask`` is True exactly on ``[0, T_plan)`` and ``step_action[t] == k`` exactly on action ``k``'s
+    steps (``-1`` off the plan); call after :func:`_check_actions`."""
+    am, sa, smask = arr["action_mask"].astype(bool), arr["step_action"], arr["step_mask"]
+    B, K = am.shape
+    T = smask.shape[1]
+    n_act = am.sum(1)
+    if K:
+        k = np.clip(sa, 0, K - 1)
+        start_at = np.take_along_axis(arr["action_start"], k, axis=1)
+        end_at = np.take_along_axis(arr["action_end"], k, axis=1)
+        t_plan = np.where(n_act > 0, arr["action_end"][np.arange(B), np.maximum(n_act - 1, 0)], 0)
+    else:
+        start_at = end_at = np.zeros_like(sa)
+        t_plan = np.zeros(B, np.int64)
+    t = np.arange(T)[None, :]
+    in_plan = t < t_plan[:, None]
+    _raise_first(smask != in_plan, lambda b, t: (
+        f"batch.step_mask[plan {b}, step {t}]: {bool(smask[b, t])}, but the plan's actions cover steps "
+        f"[0, {t_plan[b]}); step_mask must be True exactly there"))
+    inside = (sa >= 0) & (sa < n_act[:, None]) & (start_at <= t) & (t < end_at)
+
+    def message(b, t):
+        if not in_plan[b, t]:
+            return (f"batch.step_action[plan {b}, step {t}]: {sa[b, t]} after the plan's last step "
+                    f"{t_plan[b] - 1}; step_action is -1 off the plan's steps")
+        k = int(np.searchsorted(arr["action_end"][b, :n_act[b]], t, side="right"))
+        return (f"batch.step_action[plan {b}, step {t}]: {sa[b, t]}, but step {t} lies in action {k}; "
+                "step_action[t] must be k exactly on [action_start[k], action_end[k])")
+
+    _raise_first(np.where(in_plan, ~inside, sa != -1), message)
 
 
 # ---- building --------------------------------------------------------------------------------------

@@ -60,7 +60,8 @@ def read_json(path: str | os.PathLike, schema: str, versions: tuple[int, ...]) -
     if not isinstance(doc, dict) or doc.get("schema") != schema:
         found = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
         raise FileFormatError(f"{path}: expected a {schema!r} file, found schema {found!r}")
-    if doc.get("schema_version") not in versions:
+    version = doc.get("schema_version")
+    if type(version) is not int or version not in versions:   # `True in (1,)` holds: no bools
         raise FileFormatError(
             f"{path}: schema_version {doc.get('schema_version')!r} is not supported "
             f"(this version reads {list(versions)}); re-create the file with this version")

@@ -16,8 +16,9 @@ File format (JSON, ``schema = "hhmm_jax.params"``, ``schema_version = 1``)::
          "cause_strength": c}},                         # noisy-OR strength
      "leak": l, "provenance": {...}}
 
-Every row must be non-negative and sum to one; :func:`validate_params` says
-which row of which group is wrong.
+Every field is required (none is defaulted) and numbers must be JSON numbers;
+keys not listed here are ignored. Every row must be non-negative and sum to
+one; :func:`validate_params` says which row of which group is wrong.
 """
 
 from __future__ import annotations
@@ -184,49 +185,104 @@ def params_to_dict(params: HHMMParams, spec: Spec, provenance: Mapping | None = 
             "groups": groups, "leak": float(p.leak), "provenance": dict(provenance or {})}
 
 
-def params_from_dict(doc: Mapping, source: str = "params") -> tuple[HHMMParams, Spec, dict]:
-    """Parse and validate a parameter document; returns ``(params, spec, provenance)``."""
+_FIELD_FIX = {
+    "spec": "add the specification (Spec.to_dict()) the parameters were made for",
+    "spec_fingerprint": "add the spec's fingerprint (Spec.fingerprint(); save_params writes it)",
+    "groups": "add one entry per parameter group of the spec",
+    "pi_up": "add [P(u=ok), P(u=faulty)]", "A_up": "add the 2x2 upper transition",
+    "pi_low": "add [[P(z|u=ok)], [P(z|u=faulty)]]", "A_low": "add the 2x2x2 lower transition [u][z][z']",
+    "emission": "add {channel: [[P(y|z=ok)], [P(y|z=faulty)]]}",
+    "cause_strength": "add the noisy-OR strength of this group, a probability in [0, 1] (defaults use 0.8)",
+    "leak": "add the probability that an action fails with no modelled fault, in [0, 1] (defaults use 0.02)",
+    "provenance": "add an object saying where the parameters come from ({} if unknown)",
+}
+
+
+def _required(doc, key: str, where: str, source: str):
+    """``doc[key]``; ``FileFormatError`` naming ``where + key`` and the fix if it is absent or null."""
+    if not isinstance(doc, Mapping):
+        raise FileFormatError(f"{source}: {where.rstrip('.') or 'the document'} must be a JSON object, "
+                              f"got {type(doc).__name__}")
+    if doc.get(key) is None:
+        raise FileFormatError(f"{source}: {where}{key} is missing; "
+                              f"{_FIELD_FIX.get(key, 'add it (format: hhmm_jax/params.py)')}")
+    return doc[key]
+
+
+def _number(x, name: str, source: str) -> float:
+    """``x`` as a float; ``FileFormatError`` naming ``name`` unless it is a JSON number (not a bool)."""
+    if type(x) is bool or not isinstance(x, (int, float)):
+        raise FileFormatError(f"{source}: {name} must be a number, got {x!r}")
+    return float(x)
+
+
+def _table(x, name: str, shape: tuple, source: str) -> np.ndarray:
+    """``x`` as a float64 array of ``shape``; ``FileFormatError`` naming ``name`` for non-numbers or a bad shape."""
     try:
-        spec = Spec.from_dict(doc["spec"])
-        G, C, V = len(spec.groups), spec.n_channels, spec.n_symbols_max
-        gft = spec.group_failure_type()
-        out = {k: np.zeros(s) for k, s in (("pi_up", (G, 2)), ("A_up", (G, 2, 2)), ("pi_low", (G, 2, 2)),
-                                             ("A_low", (G, 2, 2, 2)), ("emission", (G, C, 2, V)),
-                                             ("cause_strength", (G,)))}
-        missing = set(spec.groups) - set(doc["groups"])
-        if missing:
-            raise FileFormatError(f"{source}: groups {sorted(missing)} are missing")
-        for g, gname in enumerate(spec.groups):
-            gd = doc["groups"][gname]
-            for k in ("pi_up", "A_up", "pi_low", "A_low"):
-                a = np.asarray(gd[k], np.float64)
-                if a.shape != out[k].shape[1:]:
-                    raise FileFormatError(f"{source}: groups[{gname!r}].{k} has shape {a.shape}, "
-                                          f"expected {out[k].shape[1:]}")
-                out[k][g] = a
-            ft = spec.failure_types[gft[g]]
-            for c, ch in enumerate(ft.channels):
-                if ch.name not in gd["emission"]:
-                    raise FileFormatError(f"{source}: groups[{gname!r}].emission lacks channel {ch.name!r}")
-                a = np.asarray(gd["emission"][ch.name], np.float64)
-                if a.shape != (2, ch.n_symbols):
-                    raise FileFormatError(f"{source}: groups[{gname!r}].emission[{ch.name!r}] has shape "
-                                          f"{a.shape}, expected (2, {ch.n_symbols})")
-                out["emission"][g, c, :, :ch.n_symbols] = a
-            out["cause_strength"][g] = float(gd.get("cause_strength", 0.8))
-        params = HHMMParams(out["pi_up"], out["A_up"], out["pi_low"], out["A_low"], out["emission"],
-                            out["cause_strength"], np.asarray(float(doc.get("leak", 0.02))))
+        a = np.asarray(x)
+    except ValueError as e:
+        raise FileFormatError(f"{source}: {name} is not a rectangular table of numbers ({e})") from e
+    if a.dtype.kind not in "iuf":
+        raise FileFormatError(f"{source}: {name} must hold numbers only (no true/false/null/strings), "
+                              f"got {a.dtype} entries")
+    if a.shape != shape:
+        raise FileFormatError(f"{source}: {name} has shape {a.shape}, expected {shape}")
+    return a.astype(np.float64)
+
+
+def params_from_dict(doc: Mapping, source: str = "params") -> tuple[HHMMParams, Spec, dict]:
+    """Parse and validate a parameter document; returns ``(params, spec, provenance)``.
+
+    Every field of the format is required (none is defaulted); errors name the field and the fix.
+    Keys the format does not have are ignored.
+    """
+    version = doc.get("schema_version") if isinstance(doc, Mapping) else None
+    if not isinstance(doc, Mapping) or doc.get("schema") != PARAMS_SCHEMA or type(version) is not int \
+            or version != PARAMS_VERSION:
+        found = (doc.get("schema"), version) if isinstance(doc, Mapping) else type(doc).__name__
+        raise FileFormatError(f"{source}: expected schema {PARAMS_SCHEMA!r} with schema_version {PARAMS_VERSION}, "
+                              f"found {found!r}; re-create the file with save_params")
+    try:
+        spec = Spec.from_dict(_required(doc, "spec", "", source))
     except FileFormatError:
         raise
-    except (KeyError, TypeError, ValueError) as e:
-        raise FileFormatError(f"{source}: malformed parameter document ({type(e).__name__}: {e})") from e
-    if doc.get("spec_fingerprint") not in (None, spec.fingerprint()):
+    except ValueError as e:
+        raise FileFormatError(f"{source}: {e}") from e
+    fingerprint = _required(doc, "spec_fingerprint", "", source)
+    if fingerprint != spec.fingerprint():
         raise FileFormatError(f"{source}: spec_fingerprint does not match its spec (edited by hand?)")
+    G, C, V = len(spec.groups), spec.n_channels, spec.n_symbols_max
+    gft = spec.group_failure_type()
+    out = {k: np.zeros(s) for k, s in (("pi_up", (G, 2)), ("A_up", (G, 2, 2)), ("pi_low", (G, 2, 2)),
+                                         ("A_low", (G, 2, 2, 2)), ("emission", (G, C, 2, V)), ("cause_strength", (G,)))}
+    groups = _required(doc, "groups", "", source)
+    missing = set(spec.groups) - set(groups) if isinstance(groups, Mapping) else ()
+    if missing:
+        raise FileFormatError(f"{source}: groups {sorted(missing)} are missing")
+    for g, gname in enumerate(spec.groups):
+        gd = _required(groups, gname, "groups.", source)
+        where = f"groups[{gname!r}]."
+        for k in ("pi_up", "A_up", "pi_low", "A_low"):
+            out[k][g] = _table(_required(gd, k, where, source), where + k, out[k].shape[1:], source)
+        em = _required(gd, "emission", where, source)
+        for c, ch in enumerate(spec.failure_types[gft[g]].channels):
+            if not isinstance(em, Mapping) or ch.name not in em:
+                raise FileFormatError(f"{source}: {where}emission lacks channel {ch.name!r}")
+            out["emission"][g, c, :, :ch.n_symbols] = _table(em[ch.name], f"{where}emission[{ch.name!r}]",
+                                                             (2, ch.n_symbols), source)
+        out["cause_strength"][g] = _number(_required(gd, "cause_strength", where, source), where + "cause_strength",
+                                           source)
+    leak = _number(_required(doc, "leak", "", source), "leak", source)
+    provenance = _required(doc, "provenance", "", source)
+    if not isinstance(provenance, Mapping):
+        raise FileFormatError(f"{source}: provenance must be a JSON object, got {type(provenance).__name__}")
+    params = HHMMParams(out["pi_up"], out["A_up"], out["pi_low"], out["A_low"], out["emission"],
+                        out["cause_strength"], np.asarray(leak))
     try:
         validate_params(params, spec)
     except ValueError as e:
         raise FileFormatError(f"{source}: {e}") from e
-    return params, spec, dict(doc.get("provenance", {}))
+    return params, spec, dict(provenance)
 
 
 def save_params(path: str | Path, params: HHMMParams, spec: Spec, provenance: Mapping | None = None) -> Path:

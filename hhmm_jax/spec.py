@@ -36,6 +36,9 @@ STATUS_CODES: Mapping[str, int] = {"success": 0, "failure": 1, "running": 2}
 OK, FAULTY = 0, 1
 """Hidden-state indices at both levels."""
 
+MAX_SYMBOLS = 127
+"""The most symbols a channel may have: batches and trace files store symbols as int8 (``-1`` missing)."""
+
 
 @dataclasses.dataclass(frozen=True)
 class ChannelSpec:
@@ -44,7 +47,8 @@ class ChannelSpec:
     Attributes:
       name: channel name, e.g. ``"similarity"``.
       symbols: the symbol names; symbol ``v`` is ``symbols[v]``. The first
-        symbol is the "nominal" reading by convention.
+        symbol is the "nominal" reading by convention. At most
+        :data:`MAX_SYMBOLS` (127): batches store symbols as int8.
     """
 
     name: str
@@ -127,6 +131,11 @@ class Spec:
                     raise ValueError(
                         f"Spec.failure_types[{f.name!r}].channels[{c.name!r}]: "
                         f"a channel needs at least 2 symbols, got {c.n_symbols}")
+                if c.n_symbols > MAX_SYMBOLS:
+                    raise ValueError(
+                        f"Spec.failure_types[{f.name!r}].channels[{c.name!r}]: {c.n_symbols} symbols, but a "
+                        f"channel may have at most {MAX_SYMBOLS} (symbols are stored as int8); merge symbols "
+                        "or bin the reading coarser")
         for action, related in self.relations:
             if action not in self.action_types:
                 raise ValueError(

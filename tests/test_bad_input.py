@@ -179,7 +179,7 @@ def test_params_file_empty_truncated_corrupt(tmp_path):
     with pytest.raises(FileFormatError, match=r"cut.json: not valid JSON \(truncated or corrupt\?\)"):
         load_params(tmp_path / "cut.json")
     (tmp_path / "bad.json").write_text(text.replace('"pi_up"', '"pi_upp"', 1))
-    with pytest.raises(FileFormatError, match=r"bad.json: malformed parameter document \(KeyError: 'pi_up'\)"):
+    with pytest.raises(FileFormatError, match=r"bad.json: groups\['vision'\]\.pi_up is missing; add \[P\(u=ok\)"):
         load_params(tmp_path / "bad.json")
 
 
