@@ -4,6 +4,7 @@ Subcommands (each with ``--help``):
 
 - ``run``       the whole pipeline (simulate, learn, isolate, evaluate, paper, real data, report)
 - ``simulate``  a fleet's traces to a trace file
+- ``import``    your robot's log (CSV or Parquet) and a spec file to a trace file
 - ``learn``     parameters from a trace file (EM, supervised counting, or gradient)
 - ``isolate``   ranked causes for every failed plan of a trace file
 - ``evaluate``  metrics of the isolation methods on a trace file
@@ -62,15 +63,25 @@ def _add_run(sub):
                    help="folder of the UCI robot execution failures (default: $HHMM_UCI_DATA or "
                         "../shared/data/uci-robot-execution-failures beside the repository)")
     p.add_argument("--no-scenarios", action="store_true", help="skip the paper's scenarios and Table 2")
+    p.add_argument("--traces", type=Path, default=None,
+                   help="learn and evaluate on this trace file (e.g. from hhmm-fi import) instead of simulating; "
+                        "its plans are split into training and held-out plans by --seed; the scenarios and the "
+                        "UCI study are skipped")
+    p.add_argument("--heldout-traces", type=Path, default=None,
+                   help="with --traces: the held-out plans (then --traces is all training)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
     p.add_argument("--resume", action="store_true", help="finish an interrupted run in the same folder")
 
 
 def _cmd_run(a) -> int:
     from experiments.pipeline import RunConfig, run_pipeline
+    if a.heldout_traces and not a.traces:
+        raise SystemExit("error: --heldout-traces needs --traces (the training plans)")
     cfg = RunConfig(seed=a.seed, scale="gpu" if a.gpu else a.scale, source=a.source, theta=a.theta, at=a.at,
                     max_objects=a.max_objects, uci_data=str(a.uci_data) if a.uci_data else None,
-                    scenarios=not a.no_scenarios)
+                    scenarios=not a.no_scenarios and a.traces is None,
+                    traces=str(a.traces) if a.traces else None,
+                    heldout_traces=str(a.heldout_traces) if a.heldout_traces else None)
     report = run_pipeline(cfg, a.out, overwrite=a.overwrite, resume=a.resume)
     summary = json.loads((a.out / "metrics.json").read_text())["summary"]
     print(f"\nIsolation on {summary[0]['cases'] if summary else 0} held-out failures (top-1 accuracy, 95% CI):")
@@ -195,7 +206,7 @@ def _cmd_isolate(a) -> int:
     from hhmm_jax.traces import load_traces
     if a.out:
         _refuse_existing(a.out, a.overwrite)
-    traces, spec, _ = load_traces(a.traces)
+    traces, spec, prov = load_traces(a.traces)
     params = load_params(a.params, spec)[0] if a.params else default_params(spec)
     b = traces.batch
     probs = (filter_exact(params, b).p_up_action_end if a.mode == "exact"
@@ -204,11 +215,14 @@ def _cmd_isolate(a) -> int:
     posterior = None
     if a.mode == "exact" and a.at != "every":
         posterior = condition_on_action(probs, b, params, at=a.at)
-    names, objects = _model_names(spec, b)
+    names, objects = _model_names(spec, b, traces.object_names)
     records = isolation_records(ranking, names=names, objects=objects, posterior=posterior)
+    real = np.asarray(b.action_mask).any(1)            # padded plans (no actions) are not plans
+    ids = prov.get("plan_ids")
     out = {"traces": str(a.traces), "mode": a.mode, "at": a.at, "theta": a.theta,
-           "plans": [{"plan": i, "found": bool(np.asarray(ranking.found)[i].any()), "causes": r}
-                     for i, r in enumerate(records)]}
+           "plans": [{"plan": i, **({"id": ids[i]} if ids else {}),
+                      "found": bool(np.asarray(ranking.found)[i].any()), "causes": r}
+                     for i, r in enumerate(records) if real[i]]}
     if a.out:
         atomic_write_json(a.out, out)
         print(f"wrote {a.out}")
@@ -218,8 +232,11 @@ def _cmd_isolate(a) -> int:
     return 0
 
 
-def _model_names(spec, batch):
-    """Display names and object labels of each plan's models, from the batch alone (as :func:`instantiate_models`)."""
+def _model_names(spec, batch, object_names=None):
+    """Display names and object labels of each plan's models, from the batch (as :func:`instantiate_models`).
+
+    ``object_names`` ``[B][O_b]`` (a traces file's) names the objects; default ``A, B, ...``.
+    """
     import numpy as np
 
     from hhmm_jax.spec import default_object_name
@@ -233,7 +250,8 @@ def _model_names(spec, batch):
                 o.append("")
                 continue
             ft = spec.failure_types[mt[b, m]].name
-            obj = "" if mo[b, m] < 0 else default_object_name(int(mo[b, m]))
+            obj = "" if mo[b, m] < 0 else (object_names[b][mo[b, m]] if object_names is not None
+                                           else default_object_name(int(mo[b, m])))
             n.append(f"{ft}({obj})" if obj else ft)
             o.append(obj)
         names.append(n)
@@ -266,6 +284,9 @@ def _cmd_evaluate(a) -> int:
     traces, spec, _ = load_traces(a.traces)
     hand = default_params(spec)
     learned = load_params(a.params, spec)[0] if a.params else hand
+    if not (traces.labels.u_action >= 0).any():
+        raise SystemExit(f"error: {a.traces} has no ground truth to evaluate against (imported logs: add "
+                         "truth.<model> columns)")
     cases = evaluation_cases(traces, at=a.at)
     if len(cases.plan) == 0:
         raise SystemExit(f"error: {a.traces} has no failed plan to evaluate")
@@ -339,7 +360,18 @@ def _cmd_bench(a) -> int:
     return int(mod.main(args) or 0)
 
 
+def _add_import(sub):
+    from experiments.importer import add_import
+    add_import(sub)
+
+
+def _cmd_import(a) -> int:
+    from experiments.importer import cmd_import
+    return cmd_import(a)
+
+
 COMMANDS = {"run": (_add_run, _cmd_run), "simulate": (_add_simulate, _cmd_simulate),
+            "import": (_add_import, _cmd_import),
             "learn": (_add_learn, _cmd_learn), "isolate": (_add_isolate, _cmd_isolate),
             "evaluate": (_add_evaluate, _cmd_evaluate), "paper": (_add_paper, _cmd_paper),
             "uci": (_add_uci, _cmd_uci), "bench": (_add_bench, _cmd_bench)}

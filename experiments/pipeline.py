@@ -15,6 +15,13 @@
 7. write ``report.html`` (self-contained), ``metrics.json``, CSVs and PNGs.
 
 The same configuration and seed give the same numbers.
+
+With ``RunConfig(traces=FILE)`` (``hhmm-fi run --traces FILE``) step 1 takes
+a trace file instead (an imported robot log, see :mod:`experiments.importer`,
+or a simulated fleet): its plans are split into training and held-out
+plans by the seed (or ``heldout_traces`` is the held-out set), the spec is
+the file's, counting runs only where the traces have lower-state labels,
+and steps 5 and 6 (the simulator's scenarios, the UCI study) are skipped.
 """
 
 from __future__ import annotations
@@ -63,6 +70,9 @@ class RunConfig:
         fetch-and-place.
       uci_data: folder of the UCI data set (``None``: :func:`default_uci_dir`); skipped if absent.
       scenarios: reproduce the paper's scenarios and Table 2.
+      traces: a trace file to learn and evaluate on instead of simulated fleets
+        (``None``: simulate); split into training and held-out plans by ``seed``.
+      heldout_traces: with ``traces``: the held-out plans (then ``traces`` is all training).
     """
 
     seed: int = 0
@@ -73,6 +83,8 @@ class RunConfig:
     max_objects: int = 2
     uci_data: str | None = None
     scenarios: bool = True
+    traces: str | None = None
+    heldout_traces: str | None = None
 
     def __post_init__(self):
         if self.scale not in SCALES:
@@ -83,6 +95,8 @@ class RunConfig:
             raise ValueError(f"theta: {self.theta} is outside [0, 1]")
         if self.at not in ("first", "last"):
             raise ValueError(f"at: {self.at!r} is not 'first' or 'last'")
+        if self.heldout_traces is not None and self.traces is None:
+            raise ValueError("heldout_traces: give traces (the training plans) too")
 
     @property
     def sizes(self) -> tuple[int, int, int, int, int]:
@@ -171,11 +185,16 @@ METHOD_TITLES = {
 
 def evaluate(traces: Traces, cases: Cases, spec: Spec, params: dict[str, HHMMParams], theta: float,
              seed: int) -> tuple[dict[str, Any], list[dict]]:
-    """All methods on the held-out cases: ``(metrics per method, one record per case and method)``."""
+    """All methods on the held-out cases: ``(metrics per method, one record per case and method)``.
+
+    A method whose parameter set (:data:`METHOD_PARAMS`) is not in ``params`` is left out.
+    """
     type_names = np.asarray(list(spec.failure_type_names) + ["-"])
     fault_type = type_names[np.where(cases.model_mask, cases.model_type, -1)]
     out, records = {}, []
     for name in METHOD_PARAMS:
+        if METHOD_PARAMS[name] not in params:
+            continue
         fn = METHODS["exact" if name == "exact_counted" else name]
         res = fn(traces, cases, spec, params[METHOD_PARAMS[name]])
         iso = None
@@ -213,11 +232,27 @@ def summary_rows(metrics: dict[str, Any]) -> list[dict]:
 def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False, resume: bool = False,
                  log=print) -> Path:
     """Run the whole job into ``out``; returns the report's path."""
+    parts = None
+    if config.traces:   # bad files are refused before the run folder is touched
+        from experiments.importer import imported_parts
+        spec, parts = imported_parts(config.traces, config.heldout_traces, config.seed)
+    else:
+        spec = paper_spec()
     run = RunFolder(out, dataclasses.asdict(config), overwrite=overwrite, resume=resume)
-    spec = paper_spec()
     n_train, n_held, n_lab, _, em_iters = config.sizes
 
-    for which, n in (("train", n_train), ("heldout", n_held), ("labelled", n_lab)):
+    if parts is not None:
+        def split():
+            for which, (tr, ids) in parts.items():
+                save_traces(run.file(f"traces_{which}.npz"), tr, spec, provenance={
+                    "source": "traces", "traces": config.traces, "heldout_traces": config.heldout_traces,
+                    "which": which, "seed": config.seed, **({"plan_ids": ids} if ids is not None else {})})
+            return {which: {"plans": int(tr.batch.symbols.shape[0]),
+                            "plans_with_failure": int((np.asarray(tr.batch.action_status) == 1).any(1).sum())}
+                    for which, (tr, _) in parts.items()}
+        run.step("split_traces", split, log)
+    fleets = () if parts is not None else (("train", n_train), ("heldout", n_held), ("labelled", n_lab))
+    for which, n in fleets:
         def sim(which=which, n=n):
             tr = simulate_traces(config, which, n, spec, chunk_dir=run.file(f"chunks_{which}"))
             save_traces(run.file(f"traces_{which}.npz"), tr, spec,
@@ -235,10 +270,17 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
         save_params(run.file("params_em.json"), em, spec,
                     provenance={"method": "em", "data": "traces_train.npz", "seed": config.seed, **{
                         k: v for k, v in em_info.items() if k != "history"}})
-        counted, c_info = learn_counts(load("labelled"), spec, hand)
-        save_params(run.file("params_counted.json"), counted, spec,
-                    provenance={"method": "supervised counting", "data": "traces_labelled.npz",
-                                "seed": config.seed})
+        labelled = "train" if parts is not None else "labelled"
+        lab = load(labelled)
+        from experiments.importer import countable
+        if parts is None or countable(lab):
+            counted, c_info = learn_counts(lab, spec, hand)
+            save_params(run.file("params_counted.json"), counted, spec,
+                        provenance={"method": "supervised counting", "data": f"traces_{labelled}.npz",
+                                    "seed": config.seed})
+        else:
+            c_info = {"skipped": "supervised counting needs lower-state (z) labels on every related action; "
+                                 "these traces do not have them (imported logs label only u)"}
         save_params(run.file("params_hand.json"), hand, spec, provenance={"method": "hand-set defaults"})
         return {"em": em_info, "counting": c_info}
     learned = run.step("learn", learn, log)
@@ -246,7 +288,8 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
     def evaluate_step():
         held = load("heldout")
         cases = evaluation_cases(held, at=config.at)
-        params = {name: load_params(run.file(f"params_{name}.json"), spec)[0] for name in ("hand", "em", "counted")}
+        params = {name: load_params(run.file(f"params_{name}.json"), spec)[0] for name in ("hand", "em", "counted")
+                  if run.file(f"params_{name}.json").exists()}
         metrics, records = evaluate(held, cases, spec, params, config.theta, config.seed)
         M.write_csv(run.file("cases.csv"), records)
         rows = summary_rows(metrics)
@@ -255,13 +298,14 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
         from hhmm_jax.fileio import atomic_write_json
         atomic_write_json(run.file("metrics.json"), M.to_jsonable(
             {"config": dataclasses.asdict(config), "n_cases": int(len(cases.plan)),
-             "n_heldout": int(held.batch.symbols.shape[0]), "methods": metrics, "summary": rows}))
+             "n_heldout": int(np.asarray(held.batch.action_mask).any(1).sum()), "methods": metrics,
+             "summary": rows}))
         _evaluation_plots(run, metrics, config.theta)
         return {"n_cases": int(len(cases.plan)), "summary": M.to_jsonable(rows)}
     evaluation = run.step("evaluate", evaluate_step, log)
 
     scen = None
-    if config.scenarios:
+    if config.scenarios and parts is None:
         def scenarios_step():
             from experiments.scenarios import reproduce_paper
             return reproduce_paper(run.path, spec, load_params(run.file("params_em.json"), spec)[0],
@@ -271,6 +315,8 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
     uci_dir = Path(config.uci_data) if config.uci_data else default_uci_dir()
 
     def uci_step():
+        if parts is not None:
+            return {"skipped": "not run on imported traces (hhmm-fi uci runs the UCI study on its own)"}
         if not uci_dir.exists():
             return {"skipped": f"UCI data not found at {uci_dir} (set --uci-data or HHMM_UCI_DATA)"}
         from experiments.uci import run_uci_study

@@ -45,10 +45,37 @@ class ChannelSpec:
       name: channel name, e.g. ``"similarity"``.
       symbols: the symbol names; symbol ``v`` is ``symbols[v]``. The first
         symbol is the "nominal" reading by convention.
+      thresholds: optional cut points that turn a raw reading into a symbol
+        (``n_symbols - 1`` of them, finite, strictly increasing; see
+        :meth:`discretise`); ``None`` for categorical channels.
+      nominal_high: with thresholds: large readings are nominal (symbol 0 is
+        the highest bin), else small ones are.
     """
 
     name: str
     symbols: tuple[str, ...]
+    thresholds: tuple[float, ...] | None = None
+    nominal_high: bool = False
+
+    def __post_init__(self):
+        if self.thresholds is None:
+            return
+        t = np.asarray(self.thresholds, float)
+        if len(t) != len(self.symbols) - 1 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+            raise ValueError(f"ChannelSpec({self.name!r}).thresholds: need {len(self.symbols) - 1} finite, "
+                             f"strictly increasing cut points for {len(self.symbols)} symbols, "
+                             f"got {list(self.thresholds)}")
+
+    def discretise(self, value: float) -> int:
+        """The symbol of a finite raw reading (needs ``thresholds``).
+
+        The cut points ``t`` split the line into bins ``(-inf, t0), [t0, t1), ...,
+        [t_last, inf)`` (a reading on a cut point belongs to the bin above it).
+        Symbol ``i`` is bin ``i`` counted from below, or from above if
+        ``nominal_high``.
+        """
+        b = int(np.searchsorted(np.asarray(self.thresholds, float), float(value), side="right"))
+        return len(self.thresholds) - b if self.nominal_high else b
 
     @property
     def n_symbols(self) -> int:
@@ -105,6 +132,8 @@ class Spec:
       respect_objects: if True (the paper), a model bound to object X relates
         only to actions on X; if False it relates to every action of a related
         type (used by the "without relations" baseline).
+      object_actions: the action types whose argument is an object; ``None``
+        means those of :data:`OBJECT_ACTIONS` among ``action_types``.
     """
 
     failure_types: tuple[FailureTypeSpec, ...]
@@ -112,6 +141,7 @@ class Spec:
     object_classes: tuple[str, ...]
     action_types: tuple[str, ...] = ACTION_TYPES
     respect_objects: bool = True
+    object_actions: tuple[str, ...] | None = None
 
     def __post_init__(self):
         names = [f.name for f in self.failure_types]
@@ -138,6 +168,10 @@ class Spec:
                         f"Spec.relations[{action!r}]: unknown failure type {r!r}; known: {names}")
         if len(set(self.object_classes)) != len(self.object_classes):
             raise ValueError(f"Spec.object_classes: duplicates in {self.object_classes}")
+        for a in self.object_actions or ():
+            if a not in self.action_types:
+                raise ValueError(f"Spec.object_actions: unknown action type {a!r}; "
+                                 f"known: {list(self.action_types)}")
 
     # ---- derived, static tables -------------------------------------------------
     @property
@@ -196,7 +230,8 @@ class Spec:
 
     def action_takes_object(self) -> np.ndarray:
         """``[A]`` bool: action types whose argument is an object."""
-        return np.asarray([a in OBJECT_ACTIONS for a in self.action_types], bool)
+        takes = OBJECT_ACTIONS if self.object_actions is None else self.object_actions
+        return np.asarray([a in takes for a in self.action_types], bool)
 
     def without_relations(self) -> "Spec":
         """The same spec with every action related to every failure type.
@@ -210,16 +245,26 @@ class Spec:
 
     # ---- serialisation --------------------------------------------------------------
     def to_dict(self) -> dict:
-        return {
+        """A JSON-able dict; the optional ``thresholds`` and ``object_actions`` appear only when set."""
+        def channel(c: ChannelSpec) -> dict:
+            d = {"name": c.name, "symbols": list(c.symbols)}
+            if c.thresholds is not None:
+                d["thresholds"] = list(c.thresholds)
+                d["nominal"] = "high" if c.nominal_high else "low"
+            return d
+        out = {
             "failure_types": [
                 {"name": f.name, "per_object": f.per_object, "group_by_class": f.group_by_class,
-                 "channels": [{"name": c.name, "symbols": list(c.symbols)} for c in f.channels]}
+                 "channels": [channel(c) for c in f.channels]}
                 for f in self.failure_types],
             "relations": {a: list(r) for a, r in self.relations},
             "object_classes": list(self.object_classes),
             "action_types": list(self.action_types),
             "respect_objects": self.respect_objects,
         }
+        if self.object_actions is not None:
+            out["object_actions"] = list(self.object_actions)
+        return out
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "Spec":
@@ -228,7 +273,10 @@ class Spec:
                 FailureTypeSpec(
                     name=str(f["name"]), per_object=bool(f["per_object"]),
                     group_by_class=bool(f.get("group_by_class", False)),
-                    channels=tuple(ChannelSpec(str(c["name"]), tuple(map(str, c["symbols"])))
+                    channels=tuple(ChannelSpec(str(c["name"]), tuple(map(str, c["symbols"])),
+                                               None if c.get("thresholds") is None
+                                               else tuple(map(float, c["thresholds"])),
+                                               c.get("nominal") == "high")
                                    for c in f["channels"]))
                 for f in d["failure_types"])
             return cls(
@@ -236,7 +284,9 @@ class Spec:
                 relations=tuple((str(a), tuple(map(str, r))) for a, r in d["relations"].items()),
                 object_classes=tuple(map(str, d["object_classes"])),
                 action_types=tuple(map(str, d.get("action_types", ACTION_TYPES))),
-                respect_objects=bool(d.get("respect_objects", True)))
+                respect_objects=bool(d.get("respect_objects", True)),
+                object_actions=None if d.get("object_actions") is None
+                else tuple(map(str, d["object_actions"])))
         except (KeyError, TypeError, AttributeError) as e:
             raise ValueError(f"spec: malformed specification ({type(e).__name__}: {e}); "
                              "expected keys failure_types, relations, object_classes") from e

@@ -19,7 +19,11 @@ archive (zip, compressed, no pickles), written atomically, holding
       {"schema": "hhmm_jax.traces", "schema_version": 1,
        "spec": {...Spec.to_dict()...}, "spec_fingerprint": "...",
        "shape": {"B": B, "T": T, "K": K, "M": M, "C": C},
-       "extras": ["<name>", ...], "provenance": {...}}
+       "extras": ["<name>", ...], "provenance": {...},
+       "object_names": [["cup1", "bottle1"], ...]}   # optional, one list per plan
+
+  ``object_names`` (imported logs) gives each plan's objects their display
+  names, in object-index order; without it objects are named ``A, B, ...``.
 
 On load every array must be present with the documented dtype kind and
 shape, the fingerprint must match the stored spec (and the caller's spec if
@@ -69,11 +73,14 @@ class Traces(NamedTuple):
       labels: the hidden truth (:class:`Labels`).
       extras: a dict of NumPy arrays with leading axis ``B`` (e.g. fault
         onset steps from the simulator); may be empty.
+      object_names: ``[B][O_b]`` display names of each plan's objects, or
+        ``None`` for the default ``A, B, ...``.
     """
 
     batch: PlanBatch
     labels: Labels
     extras: dict
+    object_names: tuple | None = None
 
 
 # ---- file format ----------------------------------------------------------------------------------
@@ -117,6 +124,8 @@ def save_traces(path: str | Path, traces: Traces, spec: Spec, provenance: Mappin
             "spec": spec.to_dict(), "spec_fingerprint": spec.fingerprint(),
             "shape": {"B": B, "T": T, "K": K, "M": M, "C": C},
             "extras": sorted(traces.extras or {}), "provenance": dict(provenance or {})}
+    if traces.object_names is not None:
+        meta["object_names"] = _check_object_names(traces.object_names, batch, "traces.object_names")
     blob = json.dumps(meta, allow_nan=False).encode("utf-8")
     arrays["meta"] = np.frombuffer(blob, np.uint8)
     return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
@@ -130,6 +139,21 @@ def _check_labels(batch: PlanBatch, labels: Labels, where: str) -> None:
             raise ValueError(f"{where}.labels.{name}: shape {a.shape}, expected {shape}")
         if np.any((a < -1) | (a > 1)):
             raise ValueError(f"{where}.labels.{name}: values outside {{-1, 0, 1}}")
+
+
+def _check_object_names(names, batch: PlanBatch, where: str) -> list[list[str]]:
+    """``[B][O_b]`` strings, at least as many per plan as the objects its actions and models use."""
+    B = batch.shape[0]
+    if not isinstance(names, (list, tuple)) or len(names) != B:
+        raise ValueError(f"{where}: expected one list of names per plan (B={B})")
+    used = np.maximum(np.asarray(batch.model_object).max(1, initial=-1),
+                      np.asarray(batch.action_object).max(1, initial=-1)) + 1
+    out = []
+    for b, row in enumerate(names):
+        if not isinstance(row, (list, tuple)) or not all(isinstance(n, str) for n in row) or len(row) < used[b]:
+            raise ValueError(f"{where}[{b}]: expected a list of at least {used[b]} object names, got {row!r}")
+        out.append(list(row))
+    return out
 
 
 def load_traces(path: str | Path, spec: Spec | None = None) -> tuple[Traces, Spec, dict]:
@@ -211,7 +235,12 @@ def load_traces(path: str | Path, spec: Spec | None = None) -> tuple[Traces, Spe
     provenance = meta.get("provenance", {})
     if not isinstance(provenance, dict):
         raise FileFormatError(f"{path}: 'provenance' must be a JSON object")
-    return Traces(batch=batch, labels=labels, extras=extras), file_spec, provenance
+    try:
+        names = meta.get("object_names")
+        names = None if names is None else tuple(map(tuple, _check_object_names(names, batch, "object_names")))
+    except ValueError as e:
+        raise FileFormatError(f"{path}: {e}") from e
+    return Traces(batch=batch, labels=labels, extras=extras, object_names=names), file_spec, provenance
 
 
 __all__ = ["Labels", "Traces", "save_traces", "load_traces", "TRACES_SCHEMA", "TRACES_VERSION"]
