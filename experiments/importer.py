@@ -308,7 +308,8 @@ def _plan_rows(table: Table, cols: _Columns) -> list[tuple[str, list[int]]]:
                 raise LogError(f"{table.path}: {table.where[r]}, column 'step': {_text(row[si])!r} is not an "
                                "integer step")
             if prev_step is not None and x != prev_step + 1:
-                why = (f"steps {int(prev_step) + 1}..{int(x) - 1} are missing" if x > prev_step + 1 else
+                lo, hi = int(prev_step) + 1, int(x) - 1
+                why = ((f"step {lo} is missing" if lo == hi else f"steps {lo}..{hi} are missing") if x > prev_step + 1 else
                        "steps must increase by one: sort the log by plan and step, or remove duplicate rows")
                 raise LogError(f"{table.path}: {table.where[r]}, column 'step': step {int(x)} follows step "
                                f"{int(prev_step)} in plan {pid!r}; {why}")
@@ -356,8 +357,8 @@ def _actions(table: Table, cols: _Columns, spec: Spec, pid: str, rows: list[int]
                            f"{list(spec.action_types)}")
         target = _text(row[ti]) if ti is not None else ""
         if takes[spec.action_types.index(a)] and target not in objects:
-            raise LogError(f"{where}, column 'target': {a} acts on an object, and {target!r} is not one of plan "
-                           f"{pid!r}'s objects {list(objects)}; declare it in the 'objects' column")
+            raise LogError(f"{where}, column 'target': {a} acts on an object, and {target!r} is not one of the "
+                           f"objects of plan {pid!r} {list(objects)}; declare it in the 'objects' column")
         status = _text(row[st]).lower()
         if status not in STATUSES + ("",):
             raise LogError(f"{where}, column 'status': {_text(row[st])!r} is not a status; use success, failure, "

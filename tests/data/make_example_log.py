@@ -42,6 +42,7 @@ def example_traces(spec: Spec, n_plans: int, seed: int):
     structure = structure_from_arrays(spec, classes, n_obj, act_type, act_obj, durations)
     params = model_truth_params(spec)
     params = params._replace(pi_up=np.tile([0.8, 0.2], (len(spec.groups), 1)))   # faults common enough to see
+    params = params.astype(np.float32)          # the same draws whether or not jax_enable_x64 is on
     tr = sample_traces(jax.random.PRNGKey(seed), spec, params, structure)
     keep = np.arange(n_plans)
     traces = Traces(take_plans(type(tr.batch)(*map(np.asarray, tr.batch)), keep),
