@@ -309,8 +309,10 @@ def _plan_rows(table: Table, cols: _Columns) -> list[tuple[str, list[int]]]:
                                "integer step")
             if prev_step is not None and x != prev_step + 1:
                 lo, hi = int(prev_step) + 1, int(x) - 1
-                why = ((f"step {lo} is missing" if lo == hi else f"steps {lo}..{hi} are missing") if x > prev_step + 1 else
-                       "steps must increase by one: sort the log by plan and step, or remove duplicate rows")
+                if x < prev_step + 1:
+                    why = "steps must increase by one: sort the log by plan and step, or remove duplicate rows"
+                else:
+                    why = f"step {lo} is missing" if lo == hi else f"steps {lo}..{hi} are missing"
                 raise LogError(f"{table.path}: {table.where[r]}, column 'step': step {int(x)} follows step "
                                f"{int(prev_step)} in plan {pid!r}; {why}")
             prev_step = x
@@ -530,7 +532,7 @@ def log_rows(traces: Traces, spec: Spec, objects: Sequence[Sequence[tuple[str, s
             for ch in ft.channels:
                 sensor_cols.setdefault(_sensor_column(ft.name, obj, ch.name), None)
             truth_cols.setdefault(f"truth.{ft.name}({obj})" if obj else f"truth.{ft.name}", None)
-    header = ["plan", "step", "action", "target", "status", "objects", *sensor_cols] + (list(truth_cols) if truth else [])
+    header = ["plan", "step", "action", "target", "status", "objects", *sensor_cols, *(truth_cols if truth else ())]
     pos = {c: i for i, c in enumerate(header)}
     sym, u = np.asarray(b_.symbols), np.asarray(traces.labels.u)
     a_type, a_obj = np.asarray(b_.action_type), np.asarray(b_.action_object)

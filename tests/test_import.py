@@ -134,6 +134,10 @@ def test_parquet_log_reads_like_csv(sampled, tmp_path):
         cols[c] = [float(v) if v else None for v in vals] if c in numeric else [v or None for v in vals]
     pq.write_table(pa.table(cols), tmp_path / "log.parquet")
     _assert_same(import_log(read_table(tmp_path / "log.parquet"), spec).traces, import_log(table, spec).traces)
+    cols["action"][2] = "fly"
+    pq.write_table(pa.table(cols), tmp_path / "bad.parquet")
+    with pytest.raises(LogError, match=r"bad.parquet: row 3, column 'action': unknown action type 'fly'"):
+        import_log(read_table(tmp_path / "bad.parquet"), spec)
 
 
 def test_split_is_deterministic_and_stratified(sampled):
@@ -231,7 +235,8 @@ BAD_LOGS = {
                        ["missing column 'gripper.pressure'", "plan 'a'", "line 2"]),
     "missing required column": ([",".join(r.split(",")[1:]) for r in ROWS], HEADER.split(",", 1)[1],
                                 ["missing column 'plan'"]),
-    "gap in steps": (ROWS[:2] + ROWS[3:], HEADER, ["line 4", "column 'step'", "step 3 follows step 1", "step 2 is missing"]),
+    "gap in steps": (ROWS[:2] + ROWS[3:], HEADER,
+                     ["line 4", "column 'step'", "step 3 follows step 1", "step 2 is missing"]),
     "duplicate step": (ROWS[:2] + [ROWS[1]] + ROWS[2:], HEADER, ["line 4", "column 'step'", "step 1 follows step 1"]),
     "interleaved plans": (ROWS[:4] + ROWS[4:5] + [ROWS[3].replace("a,3", "a,4")], HEADER,
                           ["line 7", "column 'plan'", "plan 'a' appears again", "line 2"]),
@@ -280,6 +285,14 @@ def test_unknown_log_suffix(tmp_path):
     p.write_text("plan\n")
     with pytest.raises(LogError, match="unknown log format '.txt'"):
         read_table(p)
+
+
+def test_object_names_must_fit_the_plans(tmp_path):
+    spec = load_spec_file(SPEC)
+    tr = import_log(read_table(_write(tmp_path)), spec).traces
+    for bad in ((("cup1",),), ((), ("cup1",)), (("cup1",), (3,))):
+        with pytest.raises(ValueError, match="traces.object_names"):
+            save_traces(tmp_path / "t.npz", tr._replace(object_names=bad), spec)
 
 
 def test_parquet_without_pyarrow_is_a_clear_error(tmp_path, monkeypatch):
@@ -353,7 +366,8 @@ def test_custom_object_action(tmp_path):
     b = import_log(read_table(log), spec).traces.batch
     np.testing.assert_array_equal(np.asarray(b.action_object)[0, :2], [0, -1])
     np.testing.assert_array_equal(np.asarray(b.symbols)[0, :3, :2, 0], [[0, 0], [1, 1], [-1, -1]])
-    bad = _write(tmp_path, ["p,pour,c2,success,c1:cup,yes,3"], "plan,action,target,status,objects,vision(c1).seen,gripper.tilt")
+    bad = _write(tmp_path, ["p,pour,c2,success,c1:cup,yes,3"],
+                 "plan,action,target,status,objects,vision(c1).seen,gripper.tilt")
     with pytest.raises(LogError, match="column 'target'"):
         import_log(read_table(bad), spec)
 
