@@ -262,7 +262,7 @@ def test_missing_or_bad_meta_shape_refused(saved):
 
 
 def test_unknown_meta_keys_are_ignored(saved, traces):
-    rewrite(saved, lambda e: e["meta"].update(written_by={"tool": "x"}, object_names=[["A"]] * 6))
+    rewrite(saved, lambda e: e["meta"].update(written_by={"tool": "x"}, some_future_field=[1, 2]))
     loaded, _, _ = load_traces(saved, SPEC)
     np.testing.assert_array_equal(loaded.batch.symbols, traces.batch.symbols)
 
