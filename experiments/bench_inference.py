@@ -428,8 +428,8 @@ def main(argv=None):
               + (f"  [{r['note'][:60]}]" if r["note"].startswith(("failed", "not")) else "")
               + ("  [ran the scan engine]" if r["variant"].startswith("pallas") and "engine=scan" in r["note"] else ""))
     if args.out:
-        with open(args.out, "w") as fh:
-            json.dump(dict(info=info, rows=rows), fh, indent=1)
+        from hhmm_jax.fileio import atomic_write_text
+        atomic_write_text(args.out, json.dumps(dict(info=info, rows=rows), indent=1))
 
 
 if __name__ == "__main__":

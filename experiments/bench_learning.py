@@ -226,8 +226,8 @@ def args_out(args, rows, flat):
         doc = {"args": vars(args), "machine": platform.platform(), "cpu_count": os.cpu_count(),
                "devices": [str(d) for d in jax.devices()],
                "jax": jax.__version__, "batch_sizes": rows, "flat": flat}
-        with open(args.out, "w") as fh:
-            json.dump(doc, fh, indent=2)
+        from hhmm_jax.fileio import atomic_write_text
+        atomic_write_text(args.out, json.dumps(doc, indent=2))
         print(f"wrote {args.out}")
 
 

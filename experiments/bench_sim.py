@@ -69,8 +69,8 @@ def main(argv=None):
     print("device:", rows[0]["device"])
     fleet(a, rows)
     if a.json:
-        with open(a.json, "w") as fh:
-            json.dump(rows, fh, indent=2)
+        from hhmm_jax.fileio import atomic_write_text
+        atomic_write_text(a.json, json.dumps(rows, indent=2))
 
 
 def _modify(m, variant):

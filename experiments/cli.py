@@ -206,9 +206,10 @@ def _cmd_isolate(a) -> int:
         posterior = condition_on_action(probs, b, params, at=a.at)
     names, objects = _model_names(spec, b)
     records = isolation_records(ranking, names=names, objects=objects, posterior=posterior)
+    from hhmm_jax.provenance import environment_info
     out = {"traces": str(a.traces), "mode": a.mode, "at": a.at, "theta": a.theta,
            "plans": [{"plan": i, "found": bool(np.asarray(ranking.found)[i].any()), "causes": r}
-                     for i, r in enumerate(records)]}
+                     for i, r in enumerate(records)], "written_by": environment_info()}
     if a.out:
         atomic_write_json(a.out, out)
         print(f"wrote {a.out}")
@@ -273,7 +274,9 @@ def _cmd_evaluate(a) -> int:
                                 a.theta, a.seed)
     a.out.mkdir(parents=True, exist_ok=True)
     rows = summary_rows(metrics)
-    atomic_write_json(a.out / "metrics.json", M.to_jsonable({"methods": metrics, "summary": rows}))
+    from hhmm_jax.provenance import environment_info
+    atomic_write_json(a.out / "metrics.json", M.to_jsonable({"methods": metrics, "summary": rows,
+                                                             "written_by": environment_info()}))
     M.write_csv(a.out / "cases.csv", records)
     M.write_csv(a.out / "metrics.csv", [{**r, "top1_ci": str(r["top1_ci"])} for r in rows])
     for r in rows:
@@ -300,7 +303,8 @@ def _cmd_paper(a) -> int:
     spec = paper_spec()
     params = load_params(a.params, spec)[0] if a.params else default_params(spec)
     res = reproduce_paper(a.out, spec, params, seed=a.seed)
-    atomic_write_json(a.out / "scenarios.json", res)
+    from hhmm_jax.provenance import environment_info
+    atomic_write_json(a.out / "scenarios.json", {**res, "written_by": environment_info()})
     for r in res["table2"]:
         print(f"scenario {r['scenario']}: ours {r['ours_without']} -> {r['ours_with']} (gain {r['ours_gain']:.1%}); "
               f"paper {r['paper_without']} -> {r['paper_with']} ({r['paper_gain']:.1%})")
@@ -349,6 +353,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hhmm-fi", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog="Run 'hhmm-fi COMMAND --help' for a command's options.")
+    from hhmm_jax.provenance import package_version
+    parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add, _ in COMMANDS.values():
         add(sub)

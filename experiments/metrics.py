@@ -63,7 +63,6 @@ Decisions (written down because the data admits several readings)
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import math
 import statistics
@@ -72,6 +71,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from hhmm_jax.fileio import atomic_write_csv
 
 NONE_LABEL = "none"
 TIE_POLICIES = ("expected", "optimistic", "pessimistic")
@@ -912,7 +913,7 @@ def case_records(
 
 def write_csv(path: str | Path, records: Sequence[Mapping[str, Any]],
               fieldnames: Sequence[str] | None = None) -> Path:
-    """Write one row per record with the ``csv`` module and return the path.
+    """Write one row per record with the ``csv`` module, atomically, and return the path.
 
     ``fieldnames`` default to the union of the records' keys in first-seen
     order; missing fields are empty, NaN / None are written as empty cells.
@@ -928,13 +929,8 @@ def write_csv(path: str | Path, records: Sequence[Mapping[str, Any]],
             return value.item()
         return value
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="", encoding="utf-8") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(fieldnames), extrasaction="raise", restval="")
-        writer.writeheader()
-        for record in records:
-            writer.writerow({key: cell(value) for key, value in record.items()})
-    return path
+    return atomic_write_csv(path, ({key: cell(value) for key, value in record.items()} for record in records),
+                            fieldnames)
 
 
 # --------------------------------------------------------------------------

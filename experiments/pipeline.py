@@ -253,9 +253,11 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
         M.write_csv(run.file("metrics.csv"), [{**r, "top1_ci": f"{r['top1_ci'][0]:.3f}-{r['top1_ci'][1]:.3f}"}
                                                for r in rows])
         from hhmm_jax.fileio import atomic_write_json
+        from hhmm_jax.provenance import environment_info
         atomic_write_json(run.file("metrics.json"), M.to_jsonable(
             {"config": dataclasses.asdict(config), "n_cases": int(len(cases.plan)),
-             "n_heldout": int(held.batch.symbols.shape[0]), "methods": metrics, "summary": rows}))
+             "n_heldout": int(held.batch.symbols.shape[0]), "methods": metrics, "summary": rows,
+             "written_by": environment_info()}))
         _evaluation_plots(run, metrics, config.theta)
         return {"n_cases": int(len(cases.plan)), "summary": M.to_jsonable(rows)}
     evaluation = run.step("evaluate", evaluate_step, log)

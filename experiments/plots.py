@@ -17,6 +17,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from hhmm_jax.fileio import atomic_save_figure  # noqa: E402
+
 DPI = 110
 
 
@@ -24,8 +26,10 @@ def _save(fig, out_path) -> Path:
     path = Path(out_path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI, format="png")
-    plt.close(fig)
+    try:
+        atomic_save_figure(fig, path, dpi=DPI, format="png")
+    finally:
+        plt.close(fig)
     return path
 
 

@@ -27,6 +27,9 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Union
 
+from hhmm_jax.fileio import atomic_write_text
+from hhmm_jax.provenance import environment_line
+
 CSS = """
 body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; color: #222;
        max-width: 1100px; margin: 2em auto; padding: 0 1.2em; line-height: 1.5; }
@@ -259,8 +262,10 @@ def write_html_report(
     sections: Sequence[Union[Section, Mapping[str, Any]]],
     **kwargs: Any,
 ) -> Path:
-    """Write :func:`build_html_report` to ``path`` (UTF-8) and return it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(build_html_report(title, sections, **kwargs), encoding="utf-8")
-    return path
+    """Write :func:`build_html_report` to ``path`` (UTF-8, atomically) and return it.
+
+    The footer ends with a line naming the writer (:func:`hhmm_jax.provenance.environment_line`).
+    """
+    written_by = f"Written by {environment_line()}."
+    kwargs["footer"] = f"{kwargs['footer']}\n\n{written_by}" if kwargs.get("footer") else written_by
+    return atomic_write_text(path, build_html_report(title, sections, **kwargs))

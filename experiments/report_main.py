@@ -123,7 +123,7 @@ def write_main_report(run: Path, config, learned: dict, evaluation: dict, scen: 
                                 [Table(scen["table2"])] + _img(run, "table2.png")))
     if uci:
         sections.append(Section("Real data: UCI robot execution failures", EXPLAIN["uci"], _uci_blocks(run, uci)))
-    files = sorted(p.name for p in run.iterdir() if p.is_file())
+    files = sorted(p.name for p in run.iterdir() if p.is_file() and not p.name.startswith("."))  # no lock/temp
     sections.append(Section("Files", "Everything in this run folder (formats in the project README).",
                             [Table({"file": files})]))
     return write_html_report(run / "report.html", "Failure isolation: evaluation report", sections,

@@ -603,7 +603,8 @@ def _plot_confusion(rep: dict, title: str, path: Path) -> None:
     ax.set_xlabel("predicted")
     ax.set_ylabel("true")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    from hhmm_jax.fileio import atomic_save_figure
+    atomic_save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -663,15 +664,13 @@ def run_uci_study(data_dir: str | os.PathLike | None = None, out_dir: str | os.P
         if p in problems or p == "lp5":
             summary["problems"][p] = entry
     summary["seconds"] = time.time() - t0
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    with open(out / "per_class.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, ["problem", "method", "class", "precision", "recall", "f1", "support"])
-        w.writeheader()
-        w.writerows(rows)
-    with open(out / "predictions.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, ["problem", "index", "label", "hmm", "majority", "hierarchical"])
-        w.writeheader()
-        w.writerows(preds)
+    from hhmm_jax.fileio import atomic_write_csv, atomic_write_text
+    from hhmm_jax.provenance import environment_info
+    atomic_write_text(out / "summary.json", json.dumps({**summary, "written_by": environment_info()}, indent=2))
+    atomic_write_csv(out / "per_class.csv", rows,
+                     ["problem", "method", "class", "precision", "recall", "f1", "support"])
+    atomic_write_csv(out / "predictions.csv", preds,
+                     ["problem", "index", "label", "hmm", "majority", "hierarchical"])
     return summary
 
 

@@ -16,8 +16,11 @@ from hhmm_jax.batch import Action, Plan, PlanBatch, build_batch, model_names
 from hhmm_jax.inference import (FilterResult, SmoothResult, ViterbiResult, filter_exact, filter_update,
                                 init_filter_state, smooth_exact, viterbi_exact)
 from hhmm_jax.params import HHMMParams, default_params, load_params, save_params
+from hhmm_jax.provenance import package_version as _package_version
 from hhmm_jax.spec import Spec, instantiate_models, paper_spec
 from hhmm_jax.traces import Labels, Traces
+
+__version__ = _package_version()
 
 __all__ = ["Action", "Plan", "PlanBatch", "build_batch", "model_names", "FilterResult", "SmoothResult",
            "ViterbiResult", "filter_exact", "filter_update", "init_filter_state", "smooth_exact",

@@ -14,7 +14,8 @@ File format (JSON, ``schema = "hhmm_jax.params"``, ``schema_version = 1``)::
          "A_low": [[[z->z' | u=ok]], [[z->z' | u=faulty]]],
          "emission": {"<channel>": [[P(y|z=ok)], [P(y|z=faulty)]]},
          "cause_strength": c}},                         # noisy-OR strength
-     "leak": l, "provenance": {...}}
+     "leak": l, "provenance": {...},
+     "written_by": {...hhmm_jax.provenance.environment_info()...}}   # ignored on load
 
 Every row must be non-negative and sum to one; :func:`validate_params` says
 which row of which group is wrong.
@@ -28,6 +29,7 @@ from typing import Any, Mapping, NamedTuple
 import numpy as np
 
 from hhmm_jax.fileio import FileFormatError, atomic_write_json, read_json
+from hhmm_jax.provenance import environment_info
 from hhmm_jax.spec import Spec
 
 PARAMS_SCHEMA = "hhmm_jax.params"
@@ -231,7 +233,7 @@ def params_from_dict(doc: Mapping, source: str = "params") -> tuple[HHMMParams, 
 
 def save_params(path: str | Path, params: HHMMParams, spec: Spec, provenance: Mapping | None = None) -> Path:
     """Validate and write parameters atomically (see module docstring for the format)."""
-    return atomic_write_json(path, params_to_dict(params, spec, provenance))
+    return atomic_write_json(path, {**params_to_dict(params, spec, provenance), "written_by": environment_info()})
 
 
 def load_params(path: str | Path, spec: Spec | None = None) -> tuple[HHMMParams, Spec, dict]:

@@ -19,7 +19,8 @@ archive (zip, compressed, no pickles), written atomically, holding
       {"schema": "hhmm_jax.traces", "schema_version": 1,
        "spec": {...Spec.to_dict()...}, "spec_fingerprint": "...",
        "shape": {"B": B, "T": T, "K": K, "M": M, "C": C},
-       "extras": ["<name>", ...], "provenance": {...}}
+       "extras": ["<name>", ...], "provenance": {...},
+       "written_by": {...hhmm_jax.provenance.environment_info()...}}
 
 On load every array must be present with the documented dtype kind and
 shape, the fingerprint must match the stored spec (and the caller's spec if
@@ -38,6 +39,7 @@ import numpy as np
 
 from hhmm_jax.batch import PlanBatch, validate_batch
 from hhmm_jax.fileio import FileFormatError, atomic_write
+from hhmm_jax.provenance import environment_info
 from hhmm_jax.spec import Spec
 
 TRACES_SCHEMA = "hhmm_jax.traces"
@@ -116,7 +118,8 @@ def save_traces(path: str | Path, traces: Traces, spec: Spec, provenance: Mappin
     meta = {"schema": TRACES_SCHEMA, "schema_version": TRACES_VERSION,
             "spec": spec.to_dict(), "spec_fingerprint": spec.fingerprint(),
             "shape": {"B": B, "T": T, "K": K, "M": M, "C": C},
-            "extras": sorted(traces.extras or {}), "provenance": dict(provenance or {})}
+            "extras": sorted(traces.extras or {}), "provenance": dict(provenance or {}),
+            "written_by": environment_info()}
     blob = json.dumps(meta, allow_nan=False).encode("utf-8")
     arrays["meta"] = np.frombuffer(blob, np.uint8)
     return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))

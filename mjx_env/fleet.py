@@ -27,6 +27,8 @@ Ground truth (per model, on the batch's padded axes):
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 from pathlib import Path
 from typing import Sequence
@@ -38,6 +40,7 @@ from hhmm_jax.batch import Action, Plan, build_batch, take_plans
 from hhmm_jax.spec import Spec, instantiate_models, paper_spec
 from hhmm_jax.traces import Labels, Traces, load_traces, save_traces
 from hhmm_jax.fileio import FileFormatError
+from hhmm_jax.provenance import package_version
 from mjx_env import world
 from mjx_env.env import SimConfig, rollout
 from mjx_env.faults import FaultRates, Faults, sample_faults
@@ -178,6 +181,38 @@ def _chunk_inputs(key, i: int, size: int, rates: FaultRates, min_objects: int, m
     return k, plans, faults, seed
 
 
+def _key_doc(key) -> dict:
+    """A PRNG key (typed or raw ``uint32``) as JSON: its implementation and its data."""
+    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        impl, data = str(jax.random.key_impl(key)), jax.random.key_data(key)
+    else:
+        impl, data = str(jax.config.jax_default_prng_impl), key     # a raw key: the default implementation
+    return {"impl": impl, "data": np.asarray(data).ravel().tolist()}
+
+
+def chunk_key(key, i: int, chunk_size: int, config: SimConfig, rates: FaultRates, spec: Spec,
+              min_objects: int, max_objects: int) -> dict:
+    """Everything that determines chunk ``i`` of :func:`simulate_fleet`, as a JSON-normal dict.
+
+    A cached chunk is reused only if its stored key equals this one.
+    """
+    doc = {"simulator": "mjx_env", "hhmm_fi": package_version(), "key": _key_doc(key), "chunk": int(i),
+           "chunk_size": int(chunk_size), "config": repr(config), "rates": dataclasses.asdict(rates),
+           "spec_fingerprint": spec.fingerprint(), "objects": [int(min_objects), int(max_objects)]}
+    return json.loads(json.dumps(doc, allow_nan=False))
+
+
+def _cached_chunk(path: Path, spec: Spec, want: dict) -> Traces | None:
+    """The chunk stored at ``path`` if it is valid and was made with key ``want``, else ``None``."""
+    if not path.exists():
+        return None
+    try:
+        tr, _, prov = load_traces(path, spec)
+    except FileFormatError:
+        return None         # damaged or foreign chunk: recompute it
+    return tr if prov.get("chunk_key") == want else None
+
+
 def simulate_fleet(key, config: SimConfig = SimConfig(), n_robots: int = 16, rates: FaultRates = FaultRates(),
                    spec: Spec | None = None, chunk_size: int = 16, out_dir: str | os.PathLike | None = None,
                    min_objects: int = 1, max_objects: int = 1, progress: bool = True) -> Traces:
@@ -191,7 +226,8 @@ def simulate_fleet(key, config: SimConfig = SimConfig(), n_robots: int = 16, rat
         the last chunk is filled up and trimmed).
       rates: fault rates (validated in ``FaultRates``).
       out_dir: if given, each finished chunk is written atomically to
-        ``out_dir/chunk_%05d.npz`` and existing valid chunks are reused (resume).
+        ``out_dir/chunk_%05d.npz`` with its :func:`chunk_key`; an existing valid chunk
+        is reused (resume) only if its key is the same, else it is recomputed.
       min_objects, max_objects: objects per random plan (1..3).
       progress: show a tqdm bar over chunks.
     """
@@ -212,19 +248,16 @@ def simulate_fleet(key, config: SimConfig = SimConfig(), n_robots: int = 16, rat
         it = tqdm(it, desc="mjx fleet", unit="chunk")
     for i in it:
         path = out / f"chunk_{i:05d}.npz" if out is not None else None
-        if path is not None and path.exists():
-            try:
-                tr, _, prov = load_traces(path, spec)
-                if prov.get("config") == repr(config) and tr.batch.shape[0] == chunk_size:
-                    parts.append(tr)
-                    continue
-            except FileFormatError:
-                pass            # damaged or foreign chunk: recompute it
+        want = chunk_key(key, i, chunk_size, config, rates, spec, min_objects, max_objects)
+        tr = _cached_chunk(path, spec, want) if path is not None else None
+        if tr is not None and tr.batch.shape[0] == chunk_size:
+            parts.append(tr)
+            continue
         k, plans, faults, seed = _chunk_inputs(key, i, chunk_size, rates, min_objects, max_objects, config)
         tr = simulate(k, plans, faults, config, spec, seed)
         if path is not None:
             save_traces(path, tr, spec, provenance={"config": repr(config), "chunk": i, "seed": seed,
-                                                    "simulator": "mjx_env"})
+                                                    "simulator": "mjx_env", "chunk_key": want})
         parts.append(tr)
     full = concat_traces(parts)
     if n_chunks * chunk_size != n_robots:
