@@ -216,12 +216,14 @@ def _cmd_isolate(a) -> int:
         posterior = condition_on_action(probs, b, params, at=a.at)
     names, objects = _model_names(spec, b, traces.object_names)
     records = isolation_records(ranking, names=names, objects=objects, posterior=posterior)
+    from hhmm_jax.provenance import environment_info
     real = np.asarray(b.action_mask).any(1)            # padded plans (no actions) are not plans
     ids = prov.get("plan_ids")
     out = {"traces": str(a.traces), "mode": a.mode, "at": a.at, "theta": a.theta,
            "plans": [{"plan": i, **({"id": ids[i]} if ids else {}),
                       "found": bool(np.asarray(ranking.found)[i].any()), "causes": r}
-                     for i, r in enumerate(records) if real[i]]}
+                     for i, r in enumerate(records) if real[i]],
+           "written_by": environment_info()}
     if a.out:
         atomic_write_json(a.out, out)
         print(f"wrote {a.out}")
@@ -293,7 +295,9 @@ def _cmd_evaluate(a) -> int:
                                 a.theta, a.seed)
     a.out.mkdir(parents=True, exist_ok=True)
     rows = summary_rows(metrics)
-    atomic_write_json(a.out / "metrics.json", M.to_jsonable({"methods": metrics, "summary": rows}))
+    from hhmm_jax.provenance import environment_info
+    atomic_write_json(a.out / "metrics.json", M.to_jsonable({"methods": metrics, "summary": rows,
+                                                             "written_by": environment_info()}))
     M.write_csv(a.out / "cases.csv", records)
     M.write_csv(a.out / "metrics.csv", [{**r, "top1_ci": str(r["top1_ci"])} for r in rows])
     for r in rows:
@@ -320,7 +324,8 @@ def _cmd_paper(a) -> int:
     spec = paper_spec()
     params = load_params(a.params, spec)[0] if a.params else default_params(spec)
     res = reproduce_paper(a.out, spec, params, seed=a.seed)
-    atomic_write_json(a.out / "scenarios.json", res)
+    from hhmm_jax.provenance import environment_info
+    atomic_write_json(a.out / "scenarios.json", {**res, "written_by": environment_info()})
     for r in res["table2"]:
         print(f"scenario {r['scenario']}: ours {r['ours_without']} -> {r['ours_with']} (gain {r['ours_gain']:.1%}); "
               f"paper {r['paper_without']} -> {r['paper_with']} ({r['paper_gain']:.1%})")
@@ -365,6 +370,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hhmm-fi", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog="Run 'hhmm-fi COMMAND --help' for a command's options.")
+    from hhmm_jax.provenance import package_version
+    parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add, _ in COMMANDS.values():
         add(sub)

@@ -21,7 +21,8 @@ archive (zip, compressed, no pickles), written atomically, holding
        "spec": {...Spec.to_dict()...}, "spec_fingerprint": "...",
        "shape": {"B": B, "T": T, "K": K, "M": M, "C": C},
        "extras": ["<name>", ...], "provenance": {...},
-       "object_names": [["cup1", "bottle1"], ...]}   # optional, one list per plan
+       "object_names": [["cup1", "bottle1"], ...],   # optional, one list per plan
+       "written_by": {...hhmm_jax.provenance.environment_info()...}}
 
   ``object_names`` (imported logs) gives each plan's objects their display
   names, in object-index order; without it objects are named ``A, B, ...``.
@@ -53,6 +54,7 @@ from numpy.lib import format as npy_format
 
 from hhmm_jax.batch import PlanBatch, validate_batch
 from hhmm_jax.fileio import FileFormatError, atomic_write
+from hhmm_jax.provenance import environment_info
 from hhmm_jax.spec import Spec
 
 TRACES_SCHEMA = "hhmm_jax.traces"
@@ -170,7 +172,8 @@ def save_traces(path: str | Path, traces: Traces, spec: Spec, provenance: Mappin
     meta = {"schema": TRACES_SCHEMA, "schema_version": TRACES_VERSION,
             "spec": spec.to_dict(), "spec_fingerprint": spec.fingerprint(),
             "shape": {"B": B, "T": T, "K": K, "M": M, "C": C},
-            "extras": sorted(traces.extras or {}), "provenance": dict(provenance or {})}
+            "extras": sorted(traces.extras or {}), "provenance": dict(provenance or {}),
+            "written_by": environment_info()}
     if traces.object_names is not None:
         meta["object_names"] = _check_object_names(traces.object_names, batch, "traces.object_names")
     blob = json.dumps(meta, allow_nan=False).encode("utf-8")
