@@ -12,8 +12,9 @@ contributes nothing, so partially labelled traces are fine):
 - ``emission[c, z, y]``: ``(z_t, y_t[c])`` at active steps with an observed symbol.
 
 :func:`fit_supervised` normalises them with :func:`learning.stats.normalise`
-(ML, or Dirichlet MAP with ``prior``; structural zeros kept; empty rows keep
-the initial parameters).
+(ML, or Dirichlet MAP with ``prior``; structural zeros kept; rows without
+labelled data keep the initial parameters, with or without a prior; traces
+without plans are refused).
 
 Noisy-OR (:func:`estimate_noisy_or`): with the true ``u_action`` known, the
 status of each finished action is ``OR`` of latent activations ``x_i ~
@@ -39,8 +40,9 @@ from hhmm_jax.params import HHMMParams
 from hhmm_jax.spec import Spec
 from hhmm_jax.traces import Labels, Traces
 from learning.inputs import check_batch, check_labels
-from learning.stats import (Counts, check_counts, check_group_coverage, check_params_for, check_structure,
-                            models_per_group, normalise, pool_by_group, pseudo_counts, structure_mask)
+from learning.stats import (Counts, check_counts, check_group_coverage, check_has_plans, check_params_for,
+                            check_structure, models_per_group, normalise, observations_per_group, pool_by_group,
+                            pseudo_counts, structure_mask)
 
 
 def _onehot(x, n, dtype):
@@ -114,8 +116,8 @@ def fit_supervised(traces: Traces, spec: Spec, init: HHMMParams, *, prior: float
       prior: pseudo-counts per allowed entry (scalar) or per entry
         (:class:`Counts`); MAP under ``Dirichlet(1 + prior)``.
       structure: bool masks (default :func:`structure_mask` of ``init``).
-      on_empty: ``"keep"`` (a group with no data keeps ``init``) or
-        ``"error"`` (raise if a group has no data and ``prior`` is None).
+      on_empty: ``"keep"`` (a group without labelled observations keeps
+        ``init``, prior or not) or ``"error"`` (raise if a group has none).
       noisy_or: also estimate ``cause_strength`` and ``leak`` (:func:`estimate_noisy_or`).
     """
     check_params_for(init, spec, "init")
@@ -124,8 +126,9 @@ def fit_supervised(traces: Traces, spec: Spec, init: HHMMParams, *, prior: float
     structure = structure_mask(init, spec) if structure is None else structure
     check_structure(structure, spec)
     a = None if prior is None else pseudo_counts(structure, prior)
+    check_has_plans(traces.batch, "traces.batch")
     n_models = models_per_group(traces.batch.model_group, traces.batch.model_mask, len(spec.groups))
-    check_group_coverage(spec, n_models, a, on_empty)
+    check_group_coverage(spec, observations_per_group(traces.batch, len(spec.groups), traces.labels), on_empty)
     counts = label_counts(traces, spec, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32,
                           validate=False)
     counts = Counts(*(np.asarray(c, np.float64) for c in counts))

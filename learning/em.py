@@ -25,8 +25,9 @@ parameters (log-likelihood ``-inf``) contributes no counts.
 M-step: :func:`learning.stats.normalise` with the structure mask and the
 optional Dirichlet pseudo-counts (then EM climbs the log *posterior*; the
 reported history is always the log-likelihood). Rows without expected counts
-keep their current value, so the log-likelihood never decreases (for ML) and
-no NaN appears.
+(a group with no active step in the data) keep their current value, hence
+the initial one, even with a prior, so the log-likelihood never decreases
+(for ML) and no NaN appears. A batch without plans is refused.
 
 Semi-supervised: where a label is known (``labels.u`` / ``labels.z`` >= 0 on
 an active step) the evidence of that step is multiplied by the indicator of
@@ -58,8 +59,8 @@ from learning.estep import e_step, log_likelihood
 from learning.estep_pallas import e_step_pallas
 from learning.inputs import check_batch, check_labels, check_loop_settings, checked_fit_inputs
 from learning.order import canonical_order
-from learning.stats import (Counts, check_group_coverage, check_params_for, models_per_group, normalise,
-                            pseudo_counts, structure_mask)
+from learning.stats import (Counts, check_group_coverage, check_has_plans, check_params_for, normalise,
+                            observations_per_group, pseudo_counts, structure_mask)
 
 TRACE_COUNT = {"fit_em": 0, "expected_counts": 0}
 """How often the jitted functions were traced (a test checks that a second call does not retrace)."""
@@ -212,7 +213,8 @@ def fit_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels | N
       max_iter: the most iterations (static: it sizes the history).
       prior: Dirichlet pseudo-counts (scalar or :class:`Counts`), or None (ML).
       structure: bool masks of allowed entries (default: ``init > 0``).
-      on_empty: ``"keep"`` or ``"error"`` for a group with no data and no prior.
+      on_empty: a group without observations (no active step) keeps its
+        initial CPTs (``"keep"``) or is refused (``"error"``).
       reorder: apply :func:`learning.order.canonical_order` to the result (label switching).
       dtype: float32 or float64 (default float64 if x64 is enabled).
       engine: the E-step (:data:`ENGINES`): ``"auto"`` runs the Pallas kernel on a
@@ -273,8 +275,8 @@ def prepare_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels
         structure = structure_mask(init, spec)
     engine, _ = choose_engine(batch, labels, dtype, engine)
     a = None if prior is None else pseudo_counts(structure, prior)
-    check_group_coverage(spec, models_per_group(batch.model_group, batch.model_mask, len(spec.groups)), a,
-                         on_empty)
+    check_has_plans(batch)
+    check_group_coverage(spec, observations_per_group(batch, len(spec.groups)), on_empty)
     clamp = None if labels is None else clamp_from_labels(batch, labels, dtype)
     structure = Counts(*(jnp.asarray(s) for s in structure))
     a = None if a is None else Counts(*(jnp.asarray(x, dtype) for x in a))

@@ -9,10 +9,12 @@ turns counts into :class:`~hhmm_jax.params.HHMMParams` row by row:
 
 over the entries ``j`` the *structure* allows (``structure[row, j]`` True),
 and 0 elsewhere. ``a`` are Dirichlet pseudo-counts (the MAP estimate under a
-``Dirichlet(1 + a)`` prior; ``a = 0`` is maximum likelihood). A row whose
-total is 0 (no data and no pseudo-count) keeps its ``fallback`` row (the
-caller's initial or prior parameters), so an empty group never yields NaN.
-Pseudo-counts never fill a structural zero: they are masked by the structure.
+``Dirichlet(1 + a)`` prior; ``a = 0`` is maximum likelihood). A row without
+data (its counts sum to 0 over the allowed entries) keeps its ``fallback``
+row (the caller's initial or prior parameters) whatever the pseudo-counts:
+they smooth the rows the data reach and never replace an initial row by the
+flat prior mean, and an empty group never yields NaN. Pseudo-counts never
+fill a structural zero: they are masked by the structure.
 """
 
 from __future__ import annotations
@@ -123,8 +125,8 @@ def normalise(counts: Counts, structure: Counts, fallback: HHMMParams, prior: Co
     Args:
       counts: ``[G, ...]`` non-negative counts.
       structure: bool masks of the same shapes.
-      fallback: parameters whose rows are kept where a row has no mass;
-        also supplies ``cause_strength`` and ``leak``.
+      fallback: parameters whose rows are kept where a row has no data
+        (even with a prior); also supplies ``cause_strength`` and ``leak``.
       prior: pseudo-counts (same shapes) or None.
       xp: ``jax.numpy`` (default, jit-able) or ``numpy``.
     Returns:
@@ -133,11 +135,12 @@ def normalise(counts: Counts, structure: Counts, fallback: HHMMParams, prior: Co
     out = {}
     for f, n, s in zip(CPT_FIELDS, counts, structure):
         n = xp.where(s, n, 0)
+        seen = n.sum(-1, keepdims=True) > 0                 # the data reach this row
         if prior is not None:
             n = n + xp.where(s, xp.asarray(getattr(prior, f), n.dtype), 0)
         tot = n.sum(-1, keepdims=True)
         fb = xp.asarray(getattr(fallback, f), n.dtype)
-        out[f] = xp.where(tot > 0, n / xp.where(tot > 0, tot, 1), fb)
+        out[f] = xp.where(seen, n / xp.where(tot > 0, tot, 1), fb)
     dt = out["pi_up"].dtype
     return HHMMParams(**out, cause_strength=xp.asarray(fallback.cause_strength, dt),
                       leak=xp.asarray(fallback.leak, dt))
@@ -154,15 +157,35 @@ def pool_by_group(per_model: Counts, model_group: jax.Array, model_mask: jax.Arr
     return Counts(*(seg(x) for x in per_model))
 
 
-def empty_groups(per_group_models: np.ndarray) -> list[int]:
-    """Indices of groups with no model in the data (``per_group_models [G]`` counts)."""
-    return [int(g) for g in np.flatnonzero(np.asarray(per_group_models) == 0)]
+def empty_groups(per_group: np.ndarray) -> list[int]:
+    """Indices of the groups whose count is 0 (``per_group [G]``: models or observations)."""
+    return [int(g) for g in np.flatnonzero(np.asarray(per_group) == 0)]
 
 
 def models_per_group(model_group, model_mask, n_groups: int) -> np.ndarray:
     """``[G]`` number of real models of each group in a batch (host NumPy)."""
     mg = np.asarray(model_group)[np.asarray(model_mask)]
     return np.bincount(mg.astype(np.int64), minlength=n_groups)[:n_groups]
+
+
+def observations_per_group(batch, n_groups: int, labels=None) -> np.ndarray:
+    """``[G]`` active steps of real models of each group in a batch (host NumPy).
+
+    With ``labels``, only the steps with a known ``u`` or ``z`` label count
+    (what supervised counting can use). A group with 0 keeps its initial CPTs.
+    """
+    seen = np.asarray(batch.active) & np.asarray(batch.model_mask)[:, None, :]          # [B, T, M]
+    if labels is not None:
+        seen = seen & ((np.asarray(labels.u) >= 0) | (np.asarray(labels.z) >= 0))
+    groups = np.broadcast_to(np.asarray(batch.model_group)[:, None, :], seen.shape)[seen]
+    return np.bincount(groups.astype(np.int64), minlength=n_groups)[:n_groups]
+
+
+def check_has_plans(batch, name: str = "batch") -> None:
+    """Raise ``ValueError`` if the batch holds no plan with a real step (nothing to learn from)."""
+    if not np.asarray(batch.step_mask).any():
+        raise ValueError(f"{name}: no plans (B={np.shape(batch.step_mask)[0]} and no real step); there is "
+                         "nothing to learn from; give traces with at least one plan")
 
 
 def check_params_for(params: HHMMParams, spec: Spec, name: str = "params") -> None:
@@ -177,19 +200,23 @@ def check_params_for(params: HHMMParams, spec: Spec, name: str = "params") -> No
                          f"fingerprint {spec.fingerprint()})") from None
 
 
-def check_group_coverage(spec: Spec, n_models: np.ndarray, prior: Counts | None, on_empty: str) -> None:
-    """Raise if a group has no data and no prior while ``on_empty == "error"``."""
+def check_group_coverage(spec: Spec, n_observations: np.ndarray, on_empty: str) -> None:
+    """Raise if a group has no observations (:func:`observations_per_group`) while ``on_empty == "error"``.
+
+    With ``"keep"`` such a group keeps its initial CPTs (a prior does not change them, see :func:`normalise`).
+    """
     if on_empty not in ("keep", "error"):
         raise ValueError(f"on_empty: {on_empty!r} is not 'keep' or 'error'")
-    if on_empty == "keep" or prior is not None:
+    if on_empty == "keep":
         return
-    empty = empty_groups(n_models)
+    empty = empty_groups(n_observations)
     if empty:
         names = [spec.groups[g] for g in empty]
-        raise ValueError(f"groups {names}: no data and no prior (prior=None, on_empty='error'); "
-                         "give a prior, more traces, or on_empty='keep' to keep their initial parameters")
+        raise ValueError(f"groups {names}: no observations (no active step of a model of the group; "
+                         "on_empty='error'); give more traces, or on_empty='keep' to keep their initial "
+                         "parameters")
 
 
 __all__ = ["Counts", "CPT_FIELDS", "structure_mask", "full_structure", "emission_support", "pseudo_counts",
            "check_counts", "check_structure", "normalise", "pool_by_group", "models_per_group",
-           "check_params_for", "check_group_coverage"]
+           "observations_per_group", "check_has_plans", "check_params_for", "check_group_coverage"]
