@@ -10,33 +10,148 @@ Subcommands (each with ``--help``):
 - ``paper``     the paper's scenarios (Figure 3) and Table 2
 - ``uci``       the real-data study on the UCI robot execution failures
 - ``bench``     the benchmarks (inference, sim, learning)
+
+Errors you can fix (a bad option, file or output path, data that do not
+suit the command, a full disk) print one line ``error: ...`` naming the
+problem and the fix, and exit with status 2; ``hhmm-fi --debug COMMAND ...``
+prints the traceback first. Any other exception is a bug: it propagates
+with its traceback (exit status 1).
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import json
+import os
 import sys
+import traceback
 from pathlib import Path
+
+SEED_MAX = 2**32 - 1
+"""Seeds lie in ``[0, 2**32 - 1]``."""
+
+
+class CLIError(Exception):
+    """A problem the user can fix: :func:`main` prints it as one line ``error: ...`` and returns 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line ``error: ...`` (exit status 2), like the commands'."""
+
+    def error(self, message):
+        self.exit(2, f"error: {self.prog}: {message}; see '{self.prog} --help'\n")
+
+
+def _int(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+
+
+def _float(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
 
 
 def _positive_int(text: str) -> int:
-    v = int(text)
+    v = _int(text)
     if v < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
     return v
 
 
+def _seed(text: str) -> int:
+    v = _int(text)
+    if not 0 <= v <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"a seed must lie in [0, {SEED_MAX}] (2**32 - 1), got {v}")
+    return v
+
+
+def _tolerance(text: str) -> float:
+    v = _float(text)
+    if not 0.0 <= v < 1.0:
+        raise argparse.ArgumentTypeError(f"must lie in [0, 1), got {v}")
+    return v
+
+
 def _unit_float(text: str) -> float:
-    v = float(text)
+    v = _float(text)
     if not 0.0 <= v <= 1.0:
         raise argparse.ArgumentTypeError(f"must lie in [0, 1], got {v}")
     return v
 
 
-def _refuse_existing(path: Path, overwrite: bool) -> None:
-    if path.exists() and not overwrite:
-        raise SystemExit(f"error: {path} exists; pass --overwrite to replace it")
+def check_output_path(path: Path, overwrite: bool, kind: str = "file", option: str = "--out") -> Path:
+    """Check, before any work, that ``path`` can be written as a ``kind`` (``"file"`` or ``"folder"``).
+
+    Raises :class:`CLIError` naming ``option``, the problem and the fix if the
+    target is a folder where a file is wanted (or a file where a folder is);
+    if it exists (a file, or a folder that is not empty) and ``overwrite`` is
+    False; if its nearest existing parent is a file, not a folder; or if that
+    folder is not writable. Missing parent folders are fine: the writers
+    create them.
+    """
+    if kind not in ("file", "folder"):
+        raise ValueError(f"kind: {kind!r} is not 'file' or 'folder'")
+    path = Path(path)
+    where = f"{option} {path}"
+    if path.is_dir():
+        if kind == "file":
+            raise CLIError(f"{where}: is a folder; give the name of a file to write")
+        if not overwrite and any(path.iterdir()):
+            raise CLIError(f"{where}: the folder exists and is not empty; pass --overwrite to write into it, "
+                           "or choose a new folder")
+    elif path.exists():
+        if kind == "folder":
+            raise CLIError(f"{where}: is a file, not a folder; give the name of a folder")
+        if not overwrite:
+            raise CLIError(f"{where}: exists; pass --overwrite to replace it")
+    parent = path if path.is_dir() else path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise CLIError(f"{where}: {parent} is a file, not a folder; choose a path inside a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise CLIError(f"{where}: cannot write in {parent} (read-only or no permission); choose a writable "
+                       "location")
+    return path
+
+
+def _input_file(path: Path, option: str) -> Path:
+    """``path`` if it is an existing file, else :class:`CLIError` naming ``option``."""
+    if path.is_dir():
+        raise CLIError(f"{option} {path}: is a folder; give a file")
+    if not path.exists():
+        raise CLIError(f"{option} {path}: file not found; check the path")
+    return path
+
+
+def _load_traces(path: Path, option: str = "--traces"):
+    """``(traces, spec, provenance)`` of the trace file given as ``option``."""
+    from hhmm_jax.traces import load_traces
+    return load_traces(_input_file(path, option))
+
+
+def _params_or_default(path: Path | None, spec, option: str):
+    """The parameters of the file given as ``option``, or the hand-set CPTs if it was not given."""
+    from hhmm_jax.params import default_params, load_params
+    if path is None:
+        return default_params(spec)
+    try:
+        return load_params(_input_file(path, option), spec)[0]
+    except UnicodeDecodeError:
+        raise CLIError(f"{option} {path}: not a parameter file (not UTF-8 JSON text); give a .json file "
+                       "written by 'hhmm-fi learn'") from None
+
+
+def _has_labels(traces) -> bool:
+    """Whether the traces carry any ground truth (a known ``u`` or ``z`` label)."""
+    import numpy as np
+    return bool((np.asarray(traces.labels.u) >= 0).any() or (np.asarray(traces.labels.z) >= 0).any())
 
 
 def _add_run(sub):
@@ -46,7 +161,7 @@ def _add_run(sub):
                                    "reproduce the paper's scenarios and Table 2; study the UCI data; write "
                                    "report.html in the run folder.")
     p.add_argument("--out", type=Path, default=Path("runs/main"), help="run folder (default: runs/main)")
-    p.add_argument("--seed", type=int, default=0, help="master seed (default 0); same seed, same numbers")
+    p.add_argument("--seed", type=_seed, default=0, help="master seed (default 0); same seed, same numbers")
     p.add_argument("--scale", choices=["cpu", "gpu", "tiny"], default="cpu",
                    help="fleet sizes: cpu (a few minutes on 2 cores, default), gpu (thousands of robots), "
                         "tiny (smoke test)")
@@ -60,14 +175,18 @@ def _add_run(sub):
                    help="objects per random plan: 1 to this many, random classes (default 2)")
     p.add_argument("--uci-data", type=Path, default=None,
                    help="folder of the UCI robot execution failures (default: $HHMM_UCI_DATA or "
-                        "../shared/data/uci-robot-execution-failures beside the repository)")
+                        "../shared/data/uci-robot-execution-failures beside the repository; the study is "
+                        "skipped if the default folder is missing, an error if the folder given here is)")
     p.add_argument("--no-scenarios", action="store_true", help="skip the paper's scenarios and Table 2")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
     p.add_argument("--resume", action="store_true", help="finish an interrupted run in the same folder")
 
 
 def _cmd_run(a) -> int:
-    from experiments.pipeline import RunConfig, run_pipeline
+    from experiments.pipeline import RunConfig, check_uci_dir, run_pipeline
+    check_output_path(a.out, True, "folder")      # where only: RunFolder refuses or resumes an existing run
+    if a.uci_data is not None:
+        check_uci_dir(a.uci_data, "--uci-data")
     cfg = RunConfig(seed=a.seed, scale="gpu" if a.gpu else a.scale, source=a.source, theta=a.theta, at=a.at,
                     max_objects=a.max_objects, uci_data=str(a.uci_data) if a.uci_data else None,
                     scenarios=not a.no_scenarios)
@@ -86,7 +205,7 @@ def _add_simulate(sub):
                                    "version 1) with ground truth.")
     p.add_argument("--out", type=Path, required=True, help="trace file to write (.npz)")
     p.add_argument("--robots", type=_positive_int, default=32, help="fleet size (default 32)")
-    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed (default 0)")
     p.add_argument("--source", choices=["mjx", "model"], default="mjx", help="MJX fleet (default) or the generative model")
     p.add_argument("--max-objects", type=int, choices=[1, 2, 3], default=2,
                    help="objects per random plan: 1 to this many (default 2)")
@@ -104,7 +223,9 @@ def _cmd_simulate(a) -> int:
 
     from hhmm_jax.spec import paper_spec
     from hhmm_jax.traces import save_traces
-    _refuse_existing(a.out, a.overwrite)
+    check_output_path(a.out, a.overwrite)
+    if a.chunk_dir is not None:
+        check_output_path(a.chunk_dir, True, "folder", "--chunk-dir")     # finished chunks are reused
     spec = paper_spec()
     key = jax.random.PRNGKey(a.seed)
     if a.source == "model":
@@ -114,11 +235,7 @@ def _cmd_simulate(a) -> int:
     else:
         from experiments.pipeline import sim_config
         from mjx_env.fleet import simulate_fleet
-        try:
-            cfg = sim_config(a.max_objects, a.impl)
-        except ValueError as e:   # e.g. --impl warp without warp-lang
-            print(f"error: {e}", file=sys.stderr)
-            return 2
+        cfg = sim_config(a.max_objects, a.impl)      # ValueError (one line, exit 2): --impl warp without warp-lang
         tr = simulate_fleet(key, cfg, n_robots=a.robots, spec=spec, chunk_size=min(a.chunk_size, a.robots),
                             out_dir=a.chunk_dir, max_objects=a.max_objects)
     save_traces(a.out, tr, spec, provenance={"source": a.source, "seed": a.seed, "robots": a.robots,
@@ -135,24 +252,35 @@ def _add_learn(sub):
     p.add_argument("--out", type=Path, required=True, help="parameter file to write (.json)")
     p.add_argument("--method", choices=["em", "count", "gradient"], default="em", help="learning method (default em)")
     p.add_argument("--init", type=Path, default=None, help="starting/prior parameters (default: hand-set CPTs)")
-    p.add_argument("--max-iter", type=_positive_int, default=50, help="EM iterations / gradient steps (default 50)")
-    p.add_argument("--tol", type=float, default=1e-5, help="EM relative log-likelihood tolerance (default 1e-5)")
-    p.add_argument("--seed", type=int, default=0, help="seed of gradient minibatches (default 0)")
+    p.add_argument("--max-iter", type=_positive_int, default=50,
+                   help="EM iterations / gradient epochs (default 50)")
+    p.add_argument("--tol", type=_tolerance, default=1e-5,
+                   help="EM relative log-likelihood tolerance, in [0, 1) (default 1e-5)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of gradient minibatches (default 0)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing parameter file")
 
 
 def _cmd_learn(a) -> int:
     import jax
+    import numpy as np
 
-    from hhmm_jax.params import HHMMParams, default_params, load_params, save_params
-    from hhmm_jax.traces import load_traces
-    _refuse_existing(a.out, a.overwrite)
-    traces, spec, _ = load_traces(a.traces)
-    init = load_params(a.init, spec)[0] if a.init else default_params(spec)
+    from hhmm_jax.params import HHMMParams, save_params
+    from learning.stats import observations_per_group
+    check_output_path(a.out, a.overwrite)
+    traces, spec, _ = _load_traces(a.traces)
+    init = _params_or_default(a.init, spec, "--init")
+    if not np.asarray(traces.batch.step_mask).any():
+        raise CLIError(f"--traces {a.traces}: holds no plans; there is nothing to learn from")
+    if a.method == "count" and not _has_labels(traces):
+        raise CLIError(f"--traces {a.traces}: has no ground-truth labels; --method count needs labelled traces "
+                       "(e.g. from 'hhmm-fi simulate'); use --method em for unlabelled ones")
+    n_obs = observations_per_group(traces.batch, len(spec.groups), traces.labels if a.method == "count" else None)
+    empty = [spec.groups[g] for g in np.flatnonzero(n_obs == 0)]
+    if empty:
+        print(f"warning: no observations of group(s) {', '.join(empty)} in {a.traces}: their CPTs keep the "
+              f"initial values ({'--init ' + str(a.init) if a.init else 'hand-set'})", file=sys.stderr)
     prov = {"method": a.method, "data": str(a.traces), "seed": a.seed}
     if a.method == "em":
-        if not 0 <= a.tol < 1:
-            raise SystemExit(f"error: --tol must lie in [0, 1), got {a.tol}")
         from learning.em import fit_em
         res = fit_em(init, traces.batch, spec, max_iter=a.max_iter, tol=a.tol, prior=1.0)
         params = res.params
@@ -162,9 +290,9 @@ def _cmd_learn(a) -> int:
         params = fit_supervised(traces, spec, init, prior=1.0, noisy_or=True).params
     else:
         from learning.gradient import fit_gradient
-        res = fit_gradient(init, traces.batch, spec, jax.random.PRNGKey(a.seed), max_steps=a.max_iter)
+        res = fit_gradient(init, traces.batch, spec, jax.random.PRNGKey(a.seed), max_epochs=a.max_iter)
         params = res.params
-    import numpy as np
+        prov.update(epochs=int(res.n_epochs), best_epoch=int(res.best_epoch))
     params = HHMMParams(*(np.asarray(x, np.float64) for x in params))
     save_params(a.out, params, spec, provenance=prov)
     print(f"wrote {a.out} ({a.method})")
@@ -191,12 +319,10 @@ def _cmd_isolate(a) -> int:
     from hhmm_jax.inference import filter_exact
     from hhmm_jax.isolation import condition_on_action, isolation_records, rank_candidates
     from hhmm_jax.paper import paper_posterior
-    from hhmm_jax.params import default_params, load_params
-    from hhmm_jax.traces import load_traces
     if a.out:
-        _refuse_existing(a.out, a.overwrite)
-    traces, spec, _ = load_traces(a.traces)
-    params = load_params(a.params, spec)[0] if a.params else default_params(spec)
+        check_output_path(a.out, a.overwrite)
+    traces, spec, _ = _load_traces(a.traces)
+    params = _params_or_default(a.params, spec, "--params")
     b = traces.batch
     probs = (filter_exact(params, b).p_up_action_end if a.mode == "exact"
              else paper_posterior(b, params).action_upper_faulty)
@@ -248,29 +374,38 @@ def _add_evaluate(sub):
     p.add_argument("--traces", type=Path, required=True, help="labelled trace file (.npz)")
     p.add_argument("--params", type=Path, default=None,
                    help="learned parameters for the exact methods (default: hand-set CPTs)")
+    p.add_argument("--counted-params", type=Path, default=None,
+                   help="parameters learned by counting (learn --method count) for the reference row "
+                        "exact_counted (default: that row is left out)")
     p.add_argument("--theta", type=_unit_float, default=0.5, help="threshold (default 0.5)")
     p.add_argument("--at", choices=["first", "last"], default="first", help="which failed action (default first)")
-    p.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="bootstrap seed (default 0)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
 
 
 def _cmd_evaluate(a) -> int:
+    import numpy as np
+
     from experiments import metrics as M
     from experiments.methods import evaluation_cases
     from experiments.pipeline import evaluate, summary_rows
     from hhmm_jax.fileio import atomic_write_json
-    from hhmm_jax.params import default_params, load_params
-    from hhmm_jax.traces import load_traces
-    _refuse_existing(a.out / "metrics.json", a.overwrite)
-    traces, spec, _ = load_traces(a.traces)
-    hand = default_params(spec)
-    learned = load_params(a.params, spec)[0] if a.params else hand
+    from hhmm_jax.params import default_params
+    check_output_path(a.out, a.overwrite, "folder")
+    traces, spec, _ = _load_traces(a.traces)
+    params = {"hand": default_params(spec), "em": _params_or_default(a.params, spec, "--params")}
+    if a.counted_params is not None:
+        params["counted"] = _params_or_default(a.counted_params, spec, "--counted-params")
     cases = evaluation_cases(traces, at=a.at)
     if len(cases.plan) == 0:
-        raise SystemExit(f"error: {a.traces} has no failed plan to evaluate")
-    metrics, records = evaluate(traces, cases, spec, {"hand": hand, "em": learned, "counted": learned},
-                                a.theta, a.seed)
+        raise CLIError(f"--traces {a.traces}: no plan has a failed action, so there is nothing to evaluate")
+    unknown = cases.candidates & (np.asarray(traces.labels.u_action)[cases.plan, cases.action] < 0)
+    if unknown.any():
+        raise CLIError(f"--traces {a.traces}: evaluate needs ground-truth labels (the truly faulty models), and "
+                       f"{int(unknown.any(1).sum())} of {len(cases.plan)} failed plans have none; to rank the "
+                       "causes of unlabelled traces use 'hhmm-fi isolate'")
+    metrics, records = evaluate(traces, cases, spec, params, a.theta, a.seed)
     a.out.mkdir(parents=True, exist_ok=True)
     rows = summary_rows(metrics)
     atomic_write_json(a.out / "metrics.json", M.to_jsonable({"methods": metrics, "summary": rows}))
@@ -287,18 +422,17 @@ def _add_paper(sub):
                                    "time in paper and exact mode, and counts states with/without relations.")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--params", type=Path, default=None, help="parameters for exact mode (default: hand-set)")
-    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed (default 0)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
 
 
 def _cmd_paper(a) -> int:
     from experiments.scenarios import reproduce_paper
     from hhmm_jax.fileio import atomic_write_json
-    from hhmm_jax.params import default_params, load_params
     from hhmm_jax.spec import paper_spec
-    _refuse_existing(a.out / "scenarios.json", a.overwrite)
+    check_output_path(a.out, a.overwrite, "folder")
     spec = paper_spec()
-    params = load_params(a.params, spec)[0] if a.params else default_params(spec)
+    params = _params_or_default(a.params, spec, "--params")
     res = reproduce_paper(a.out, spec, params, seed=a.seed)
     atomic_write_json(a.out / "scenarios.json", res)
     for r in res["table2"]:
@@ -311,15 +445,20 @@ def _add_uci(sub):
     p = sub.add_parser("uci", help="the real-data study (UCI robot execution failures)")
     p.add_argument("--data", type=Path, default=None, help="data folder (default: $HHMM_UCI_DATA or ../shared/data/...)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--seed", type=int, default=0, help="cross-validation seed (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="cross-validation seed (default 0)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
 
 
 def _cmd_uci(a) -> int:
-    from experiments.pipeline import default_uci_dir
+    from experiments.pipeline import check_uci_dir, default_uci_dir
     from experiments.uci import run_uci_study
-    _refuse_existing(a.out / "uci_summary.json", a.overwrite)
-    res = run_uci_study(a.data or default_uci_dir(), a.out, seed=a.seed)
+    check_output_path(a.out, a.overwrite, "folder")
+    if a.data is not None:
+        data = check_uci_dir(a.data, "--data")
+    else:
+        data = check_uci_dir(default_uci_dir(), "the default UCI data folder",
+                             "pass --data DIR or set $HHMM_UCI_DATA")
+    res = run_uci_study(data, a.out, seed=a.seed)
     print(json.dumps(res.get("summary", res), indent=1, default=str)[:4000])
     return 0
 
@@ -346,9 +485,11 @@ COMMANDS = {"run": (_add_run, _cmd_run), "simulate": (_add_simulate, _cmd_simula
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="hhmm-fi", description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="Run 'hhmm-fi COMMAND --help' for a command's options.")
+    parser = _Parser(prog="hhmm-fi", description=__doc__.split("\n\n")[0],
+                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                     epilog="Run 'hhmm-fi COMMAND --help' for a command's options.")
+    parser.add_argument("--debug", action="store_true",
+                        help="print the traceback of an error too (by default an error you can fix is one line)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add, _ in COMMANDS.values():
         add(sub)
@@ -370,15 +511,51 @@ def enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    enable_compilation_cache()
-    from hhmm_jax.fileio import FileFormatError
+_OS_HINTS = {
+    errno.ENOSPC: "free some disk space or write to another disk",
+    errno.EDQUOT: "free some space in your quota or write elsewhere",
+    errno.EACCES: "check the permissions or choose another location",
+    errno.EPERM: "check the permissions or choose another location",
+    errno.EROFS: "the file system is read-only; choose another location",
+    errno.ENOENT: "check the path",
+    errno.ENOTDIR: "a part of the path is a file, not a folder",
+    errno.EISDIR: "give a file, not a folder",
+}
+
+
+def _error_line(e: Exception) -> str:
+    """One line naming the problem and, where known, the fix."""
     from experiments.runfolder import RunFolderError
+    from experiments.uci import UCIDataError
+    from hhmm_jax.fileio import FileFormatError
+    if isinstance(e, OSError):
+        msg = f"{e.filename}: {e.strerror or e}" if e.filename else str(e.strerror or e)
+        if e.errno in _OS_HINTS:
+            msg += f"; {_OS_HINTS[e.errno]}"
+    else:
+        msg = str(e)
+        if not isinstance(e, (CLIError, FileFormatError, RunFolderError, UCIDataError)):
+            msg += " (hhmm-fi --debug shows where)"       # a ValueError from validation deeper down
+    return "error: " + " ".join(msg.split())
+
+
+def main(argv=None) -> int:
+    """Run ``hhmm-fi`` (module docstring); returns the exit status.
+
+    An error the user can fix (:class:`CLIError`, a ``ValueError`` such as
+    :class:`~hhmm_jax.fileio.FileFormatError`, :class:`~experiments.runfolder.RunFolderError`
+    or :class:`~experiments.uci.UCIDataError`, or an ``OSError`` such as a full
+    disk) prints one line ``error: ...`` to stderr and returns 2 (with
+    ``--debug``, after its traceback). Other exceptions propagate.
+    """
+    args = build_parser().parse_args(argv)
     try:
+        enable_compilation_cache()
         return COMMANDS[args.command][1](args)
-    except (FileFormatError, RunFolderError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    except (CLIError, ValueError, OSError) as e:
+        if args.debug:
+            traceback.print_exc()
+        print(_error_line(e), file=sys.stderr)
         return 2
 
 

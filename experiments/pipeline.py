@@ -11,7 +11,8 @@
    for reference, exact mode with counted CPTs;
 4. compute metrics per method and per fault type, with confidence intervals;
 5. reproduce the paper's scenarios (Figure 3) and Table 2;
-6. run the real-data study on the UCI robot execution failures (if found);
+6. run the real-data study on the UCI robot execution failures (skipped if the
+   default folder is missing; a ``uci_data`` folder given but missing is an error);
 7. write ``report.html`` (self-contained), ``metrics.json``, CSVs and PNGs.
 
 The same configuration and seed give the same numbers.
@@ -48,6 +49,17 @@ def default_uci_dir() -> Path:
     return default_data_dir()
 
 
+def check_uci_dir(path: str | Path, option: str, fix: str = "give the folder of the UCI robot execution "
+                  "failures data") -> Path:
+    """``path`` if it is a folder, else :class:`~experiments.uci.UCIDataError` naming ``option`` and ``fix``."""
+    from experiments.uci import UCIDataError
+    path = Path(path)
+    if not path.is_dir():
+        what = "is a file, not a folder" if path.exists() else "no such folder"
+        raise UCIDataError(f"{option} {path}: {what}; {fix}")
+    return path
+
+
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
     """Everything that determines a run's numbers.
@@ -61,7 +73,8 @@ class RunConfig:
       max_objects: objects per random plan (1 to ``max_objects``, random classes); the simulator
         runs ``200 x max_objects`` observation steps (:func:`sim_config`), enough for every object's
         fetch-and-place.
-      uci_data: folder of the UCI data set (``None``: :func:`default_uci_dir`); skipped if absent.
+      uci_data: folder of the UCI data set (``None``: :func:`default_uci_dir`, the study is skipped
+        if that is absent); a folder given here must exist.
       scenarios: reproduce the paper's scenarios and Table 2.
     """
 
@@ -171,11 +184,15 @@ METHOD_TITLES = {
 
 def evaluate(traces: Traces, cases: Cases, spec: Spec, params: dict[str, HHMMParams], theta: float,
              seed: int) -> tuple[dict[str, Any], list[dict]]:
-    """All methods on the held-out cases: ``(metrics per method, one record per case and method)``."""
+    """All methods on the held-out cases: ``(metrics per method, one record per case and method)``.
+
+    ``params`` maps ``"hand"``, ``"em"`` and optionally ``"counted"`` to parameters; a method whose
+    parameter set (:data:`METHOD_PARAMS`) is not given is left out.
+    """
     type_names = np.asarray(list(spec.failure_type_names) + ["-"])
     fault_type = type_names[np.where(cases.model_mask, cases.model_type, -1)]
     out, records = {}, []
-    for name in METHOD_PARAMS:
+    for name in (n for n, which in METHOD_PARAMS.items() if which in params):
         fn = METHODS["exact" if name == "exact_counted" else name]
         res = fn(traces, cases, spec, params[METHOD_PARAMS[name]])
         iso = None
@@ -213,6 +230,8 @@ def summary_rows(metrics: dict[str, Any]) -> list[dict]:
 def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False, resume: bool = False,
                  log=print) -> Path:
     """Run the whole job into ``out``; returns the report's path."""
+    if config.uci_data is not None:
+        check_uci_dir(config.uci_data, "uci_data")
     run = RunFolder(out, dataclasses.asdict(config), overwrite=overwrite, resume=resume)
     spec = paper_spec()
     n_train, n_held, n_lab, _, em_iters = config.sizes

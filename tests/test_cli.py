@@ -3,23 +3,35 @@
 import json
 import shutil
 
+import numpy as np
 import pytest
 
 from experiments.cli import build_parser, main
+from hhmm_jax.params import default_params, load_params, save_params
+from hhmm_jax.sampling import sample
+from hhmm_jax.spec import paper_spec
+from hhmm_jax.traces import Labels, Traces, load_traces, save_traces
 
 MISSING = "/nonexistent/uci"
+TINY = ["run", "--scale", "tiny", "--source", "model", "--no-scenarios"]
 
 
 def _run(args):
     return main([str(a) for a in args])
 
 
+@pytest.fixture(autouse=True)
+def _no_default_uci_data(monkeypatch):
+    """The default UCI folder is missing (the run skips the study); an explicit missing one is an error."""
+    monkeypatch.setenv("HHMM_UCI_DATA", MISSING)
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "r"
-    rc = _run(["run", "--scale", "tiny", "--source", "model", "--no-scenarios", "--uci-data", MISSING,
-               "--out", out])
-    assert rc == 0
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("HHMM_UCI_DATA", MISSING)
+        assert _run(TINY + ["--out", out]) == 0
     return out
 
 
@@ -39,8 +51,7 @@ def test_pipeline_outputs(tiny_run):
 
 def test_same_seed_same_numbers(tiny_run, tmp_path):
     out = tmp_path / "again"
-    assert _run(["run", "--scale", "tiny", "--source", "model", "--no-scenarios", "--uci-data", MISSING,
-                 "--out", out]) == 0
+    assert _run(TINY + ["--out", out]) == 0
     a = json.loads((tiny_run / "metrics.json").read_text())["summary"]
     b = json.loads((out / "metrics.json").read_text())["summary"]
     assert a == b
@@ -49,7 +60,7 @@ def test_same_seed_same_numbers(tiny_run, tmp_path):
 def test_existing_folder_refused_then_resumed(tiny_run, tmp_path):
     out = tmp_path / "copy"
     shutil.copytree(tiny_run, out)
-    args = ["run", "--scale", "tiny", "--source", "model", "--no-scenarios", "--uci-data", MISSING, "--out", out]
+    args = TINY + ["--out", out]
     assert _run(args) == 2                                   # exists: refused
     # an interrupted run: the last steps never finished
     manifest = json.loads((out / "manifest.json").read_text())
@@ -62,17 +73,16 @@ def test_existing_folder_refused_then_resumed(tiny_run, tmp_path):
     assert json.loads((out / "manifest.json").read_text())["complete"] is True
     assert (out / "report.html").exists()
     # another configuration in the same folder is refused
-    assert _run(["run", "--scale", "tiny", "--source", "model", "--seed", "3", "--no-scenarios",
-                 "--uci-data", MISSING, "--out", out, "--resume"]) == 2
+    assert _run(TINY + ["--seed", "3", "--out", out, "--resume"]) == 2
 
 
-def test_learn_isolate_evaluate_subcommands(tiny_run, tmp_path):
+def test_learn_isolate_evaluate_subcommands(tiny_run, tmp_path, capsys):
     traces = tiny_run / "traces_train.npz"
     params = tmp_path / "p.json"
     assert _run(["learn", "--traces", traces, "--method", "count", "--out", params]) == 0
     assert json.loads(params.read_text())["provenance"]["method"] == "count"
-    with pytest.raises(SystemExit, match="exists"):
-        _run(["learn", "--traces", traces, "--method", "count", "--out", params])
+    assert _run(["learn", "--traces", traces, "--method", "count", "--out", params]) == 2
+    assert "exists; pass --overwrite" in capsys.readouterr().err
     iso = tmp_path / "iso.json"
     assert _run(["isolate", "--traces", traces, "--params", params, "--out", iso]) == 0
     doc = json.loads(iso.read_text())
@@ -129,3 +139,96 @@ def test_simulate_warp_without_warp_lang_is_a_clear_error(tmp_path, capsys, monk
     assert _run(["simulate", "--impl", "warp", "--robots", "2", "--out", tmp_path / "t.npz"]) == 2
     assert "needs the warp-lang package" in capsys.readouterr().err
     assert not (tmp_path / "t.npz").exists()
+
+
+def _np_traces(tr):
+    return Traces(type(tr.batch)(*map(np.asarray, tr.batch)), Labels(*map(np.asarray, tr.labels)),
+                  {k: np.asarray(v) for k, v in tr.extras.items()})
+
+
+@pytest.fixture(scope="module")
+def small_traces(tmp_path_factory):
+    path = tmp_path_factory.mktemp("small") / "t.npz"
+    assert _run(["simulate", "--source", "model", "--robots", 12, "--out", path]) == 0
+    return path
+
+
+@pytest.mark.parametrize("method", ["em", "count", "gradient"])
+def test_learn_each_method_from_the_command_line(small_traces, tmp_path, method):
+    out = tmp_path / "p.json"
+    assert _run(["learn", "--traces", small_traces, "--method", method, "--max-iter", 2, "--out", out]) == 0
+    params, spec, prov = load_params(out)
+    assert prov["method"] == method and prov["data"] == str(small_traces)
+    if method == "gradient":
+        assert prov["epochs"] == 2
+    else:
+        assert not np.allclose(params.emission, default_params(spec).emission)      # the data moved it
+
+
+def test_learn_warns_and_keeps_the_initial_cpts_of_unobserved_groups(tmp_path, capsys):
+    import jax
+
+    from learning.stats import CPT_FIELDS
+    spec = paper_spec(vision_by_class=True)
+    traces = tmp_path / "t.npz"
+    save_traces(traces, _np_traces(sample(jax.random.key(1), spec, default_params(spec), 6, max_objects=1)), spec)
+    g = spec.groups.index("vision:beach_ball")                  # seed 1: no beach ball in any plan
+    init = default_params(spec)
+    init = init._replace(pi_up=np.tile([0.8, 0.2], (len(spec.groups), 1)))
+    save_params(tmp_path / "init.json", init, spec)
+    for method in ("count", "em"):
+        out = tmp_path / f"{method}.json"
+        assert _run(["learn", "--traces", traces, "--init", tmp_path / "init.json", "--method", method,
+                     "--max-iter", 3, "--out", out]) == 0
+        warnings = [x for x in capsys.readouterr().err.splitlines() if x.startswith("warning:")]
+        assert len(warnings) == 1 and "vision:beach_ball" in warnings[0] and "--init" in warnings[0], warnings
+        learned = load_params(out)[0]
+        for f in CPT_FIELDS:
+            np.testing.assert_array_equal(getattr(learned, f)[g], getattr(init, f)[g], err_msg=f"{method} {f}")
+
+
+def test_evaluate_refuses_unlabelled_traces(tiny_run, tmp_path, capsys):
+    tr, spec, _ = load_traces(tiny_run / "traces_heldout.npz")
+    unlabelled = tmp_path / "u.npz"
+    save_traces(unlabelled, Traces(tr.batch, Labels(*(np.full_like(x, -1) for x in tr.labels)), tr.extras), spec)
+    assert _run(["evaluate", "--traces", unlabelled, "--out", tmp_path / "ev"]) == 2
+    err = capsys.readouterr().err
+    assert "needs ground-truth labels" in err and "hhmm-fi isolate" in err and err.count("\n") == 1
+    assert not (tmp_path / "ev").exists()
+
+
+def test_evaluate_shows_counted_cpts_only_from_counted_params(tiny_run, tmp_path):
+    held = tiny_run / "traces_heldout.npz"
+    assert _run(["evaluate", "--traces", held, "--params", tiny_run / "params_em.json", "--out", tmp_path / "a"]) == 0
+    plain = json.loads((tmp_path / "a" / "metrics.json").read_text())["methods"]
+    assert "exact_counted" not in plain and "exact" in plain
+    assert _run(["evaluate", "--traces", held, "--params", tiny_run / "params_em.json", "--counted-params",
+                 tiny_run / "params_counted.json", "--out", tmp_path / "b"]) == 0
+    both = json.loads((tmp_path / "b" / "metrics.json").read_text())["methods"]
+    run = json.loads((tiny_run / "metrics.json").read_text())["methods"]
+    assert both["exact_counted"]["topk"] == run["exact_counted"]["topk"]       # the run's own reference row
+    assert both["exact"]["topk"] == run["exact"]["topk"]
+
+
+def test_uci_refuses_existing_outputs_and_missing_data(tmp_path, capsys):
+    out = tmp_path / "u"
+    out.mkdir()
+    (out / "summary.json").write_text("{}")
+    assert _run(["uci", "--data", tmp_path, "--out", out]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert (out / "summary.json").read_text() == "{}"
+    assert _run(["uci", "--data", tmp_path / "none", "--out", tmp_path / "v"]) == 2
+    err = capsys.readouterr().err
+    assert f"--data {tmp_path / 'none'}: no such folder" in err and "--uci-data" not in err
+    assert _run(["uci", "--out", tmp_path / "w"]) == 2                         # default folder missing too
+    assert "pass --data DIR or set $HHMM_UCI_DATA" in capsys.readouterr().err
+
+
+def test_run_with_a_missing_uci_data_folder_is_an_error(tmp_path, capsys):
+    from experiments.pipeline import RunConfig, run_pipeline
+    from experiments.uci import UCIDataError
+    assert _run(TINY + ["--uci-data", MISSING, "--out", tmp_path / "r"]) == 2
+    assert f"--uci-data {MISSING}: no such folder" in capsys.readouterr().err
+    with pytest.raises(UCIDataError, match="uci_data"):
+        run_pipeline(RunConfig(scale="tiny", source="model", uci_data=MISSING, scenarios=False), tmp_path / "r")
+    assert not (tmp_path / "r").exists()                                     # refused before any work
