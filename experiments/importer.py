@@ -672,10 +672,10 @@ def add_import(sub) -> None:
 
 def cmd_import(a) -> int:
     """``hhmm-fi import``: convert, save, print a one-paragraph summary."""
+    from experiments.cli import check_output_path
     from hhmm_jax.spec_file import load_spec_file
     from hhmm_jax.traces import save_traces
-    if a.out.exists() and not a.overwrite:
-        raise SystemExit(f"error: {a.out} exists; pass --overwrite to replace it")
+    check_output_path(a.out, a.overwrite)
     spec = load_spec_file(a.spec)
     imp = import_log(read_table(a.log, a.format), spec)
     b = imp.traces.batch

@@ -420,13 +420,13 @@ def test_isolate_json_records_the_writer(tmp_path):
     assert json.loads((tmp_path / "iso.json").read_text())["written_by"] == provenance.environment_info()
 
 
-def test_a_tiny_run_lists_every_file_it_wrote_and_can_be_replaced(tmp_path):
+def test_a_tiny_run_lists_every_file_it_wrote_and_can_be_replaced(tmp_path, monkeypatch):
     """End to end (generative source, ~10 s): every pipeline write is recorded, so --overwrite works."""
     from experiments.cli import main
     from hhmm_jax import provenance
     out = tmp_path / "r"
-    args = ["run", "--scale", "tiny", "--source", "model", "--no-scenarios", "--uci-data", "/nonexistent",
-            "--out", str(out)]
+    monkeypatch.setenv("HHMM_UCI_DATA", str(tmp_path / "no-uci-data"))   # the default folder, missing: skipped
+    args = ["run", "--scale", "tiny", "--source", "model", "--no-scenarios", "--out", str(out)]
     assert main(args) == 0
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["complete"] and set(manifest["files"]) == _tree(out) - {".lock", "manifest.json"}

@@ -201,10 +201,11 @@ def test_unlabelled_log_and_ignored_columns(tmp_path, capsys):
     assert "unlabelled; ignored columns: ['notes']" in capsys.readouterr().out
     tr = load_traces(out)[0]
     assert (np.asarray(tr.labels.u) == -1).all() and (np.asarray(tr.labels.u_action) == -1).all()
-    with pytest.raises(SystemExit, match="no ground truth"):
-        main(["evaluate", "--traces", str(out), "--out", str(tmp_path / "ev")])
-    with pytest.raises(SystemExit, match="exists"):
-        main(["import", "--spec", str(SPEC), "--log", str(log), "--out", str(out)])
+    capsys.readouterr()
+    assert main(["evaluate", "--traces", str(out), "--out", str(tmp_path / "ev")]) == 2
+    assert "ground-truth labels" in capsys.readouterr().err
+    assert main(["import", "--spec", str(SPEC), "--log", str(log), "--out", str(out)]) == 2
+    assert "exists" in capsys.readouterr().err
 
 
 def _edit(rows, line, column, value):
@@ -436,8 +437,9 @@ def test_run_traces_parts_and_refusals(tmp_path, capsys):
         imported_parts(str(unlabelled), None, seed=0)
     assert main(["run", "--traces", str(unlabelled), "--out", str(tmp_path / "run")]) == 2
     assert "no ground truth" in capsys.readouterr().err and not (tmp_path / "run").exists()
-    with pytest.raises(SystemExit, match="needs --traces"):
-        main(["run", "--heldout-traces", str(path), "--out", str(tmp_path / "run")])
+    capsys.readouterr()
+    assert main(["run", "--heldout-traces", str(path), "--out", str(tmp_path / "run")]) == 2
+    assert "needs --traces" in capsys.readouterr().err
 
 
 def test_import_has_help(capsys):
