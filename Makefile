@@ -2,12 +2,13 @@
 #   make run    -- create .venv, install, run the main job on its built-in defaults
 #   make test   -- create .venv, install, run the whole test suite, then a fast subset on the lowest
 #                  versions pyproject.toml claims (tools/check-min-versions, in .venv-min)
+#   make docs   -- the reference site into site/, warnings as errors (tools/build-docs)
 PYTHON ?= $(shell tools/find-python)
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run test install clean
+.PHONY: run test install docs clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,6 +24,9 @@ run: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)
 	tools/check-min-versions
+
+docs: $(STAMP)
+	tools/build-docs $(VENV)
 
 clean:
 	rm -rf $(VENV) .venv-min .cache

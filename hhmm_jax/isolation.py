@@ -236,8 +236,11 @@ class SubsetPosterior(NamedTuple):
     """Output of :func:`noisy_or_posterior` (``B`` rows, ``M`` models).
 
     Attributes:
-      marginal ``[B, M]``, map_set ``[B, M]`` bool, map_probability ``[B]``,
-      evidence_probability ``[B]``, evidence_impossible ``[B]`` bool.
+      marginal: ``[B, M]``.
+      map_set: ``[B, M]`` bool.
+      map_probability: ``[B]``.
+      evidence_probability: ``[B]``.
+      evidence_impossible: ``[B]`` bool.
     """
 
     marginal: Any

@@ -122,8 +122,11 @@ class ModelTables(NamedTuple):
     """Parameters gathered per model of each plan (``params`` rows of ``model_group``).
 
     Attributes:
-      pi_up ``[B, M, 2]``, A_up ``[B, M, 2, 2]``, pi_low ``[B, M, 2, 2]``,
-      A_low ``[B, M, 2, 2, 2]``, emission ``[B, M, C, 2, V]``.
+      pi_up: ``[B, M, 2]``.
+      A_up: ``[B, M, 2, 2]``.
+      pi_low: ``[B, M, 2, 2]``.
+      A_low: ``[B, M, 2, 2, 2]``.
+      emission: ``[B, M, C, 2, V]``.
     """
 
     pi_up: Any
