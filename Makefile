@@ -1,8 +1,12 @@
 # Two commands do everything on a fresh machine:
 #   make run    -- create .venv, install, run the main job on its built-in defaults
-#   make test   -- create .venv, install, run the whole test suite, then a fast subset on the lowest
-#                  versions pyproject.toml claims (tools/check-min-versions, in .venv-min)
-#   make docs   -- the reference site into site/, warnings as errors (tools/build-docs)
+#   make test   -- create .venv, install, and check everything CI checks: the reference site builds with no
+#                  warning (tools/build-docs), the wheel installs and runs outside the repository
+#                  (tools/check-wheel), a fast subset passes on the lowest versions pyproject.toml claims
+#                  (tools/check-min-versions, in .venv-min), then the whole test suite (last, so that its
+#                  summary closes the output); a headless Chromium is installed first where possible
+#                  (tools/ensure-chromium) for the report's browser test
+#   make docs   -- the reference site into site/ alone
 PYTHON ?= $(shell tools/find-python)
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -22,8 +26,11 @@ run: $(STAMP)
 	$(VENV)/bin/hhmm-fi run $(ARGS)
 
 test: $(STAMP)
-	$(PY) -m pytest $(PYTEST_ARGS)
+	tools/ensure-chromium
+	tools/build-docs $(VENV)
+	tools/check-wheel
 	tools/check-min-versions
+	$(PY) -m pytest $(PYTEST_ARGS)
 
 docs: $(STAMP)
 	tools/build-docs $(VENV)
