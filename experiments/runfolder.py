@@ -2,7 +2,7 @@
 
 Each step writes its files atomically and then records itself as done in
 ``manifest.json`` (with the configuration that produced it and ``written_by``).
-Every file the run writes (through :mod:`hhmm_jax.fileio`) is listed in the
+Every file the run writes (through ``hhmm_jax.fileio``) is listed in the
 manifest's ``files`` before it lands, so even a killed run's files are known.
 A re-run with ``resume=True`` skips finished steps of the same configuration; a folder that exists is refused unless
 ``overwrite`` or ``resume`` is given; a step interrupted half-way is simply run
