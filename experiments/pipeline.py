@@ -339,7 +339,7 @@ def _evaluation_plots(run: RunFolder, metrics: dict[str, Any], theta: float) -> 
     val = [[metrics[n]["topk"][k]["accuracy"] for k in ks] for n in names]
     lo = [[metrics[n]["topk"][k]["ci_low"] for k in ks] for n in names]
     hi = [[metrics[n]["topk"][k]["ci_high"] for k in ks] for n in names]
-    plots.plot_accuracy_bars(val, lo, hi, names, ks, run.file("accuracy.png"))
+    plots.save_png(plots.plot_accuracy_bars(val, lo, hi, names, ks), run.file("accuracy.png"))
     types = sorted({t for n in names for t in metrics[n].get("topk_by_fault_type", {}).get("top-1", {})})
     if types:
         tk = [[metrics[n]["topk_by_fault_type"]["top-1"].get(t, {}).get("accuracy", np.nan) for n in names]
@@ -348,18 +348,19 @@ def _evaluation_plots(run: RunFolder, metrics: dict[str, Any], theta: float) -> 
               for t in types]
         th = [[metrics[n]["topk_by_fault_type"]["top-1"].get(t, {}).get("ci_high", np.nan) for n in names]
               for t in types]
-        plots.plot_accuracy_bars(tk, tl, th, types, names, run.file("accuracy_by_fault_type.png"),
-                                 title="Top-1 accuracy per true fault type (95% Wilson interval)")
+        plots.save_png(plots.plot_accuracy_bars(tk, tl, th, types, names,
+                                                title="Top-1 accuracy per true fault type (95% Wilson interval)"),
+                       run.file("accuracy_by_fault_type.png"))
     thetas = metrics[names[0]]["threshold_curve"]["thetas"]
-    plots.plot_threshold_curves(thetas, {n: metrics[n]["threshold_curve"]["accuracy"] for n in names},
-                                run.file("threshold.png"), marked_theta=theta)
-    plots.plot_reliability_diagram({n: metrics[n]["calibration"] for n in names if metrics[n].get("calibration")},
-                                   run.file("reliability.png"))
+    plots.save_png(plots.plot_threshold_curves(thetas, {n: metrics[n]["threshold_curve"]["accuracy"] for n in names},
+                                               marked_theta=theta), run.file("threshold.png"))
+    plots.save_png(plots.plot_reliability_diagram(
+        {n: metrics[n]["calibration"] for n in names if metrics[n].get("calibration")}), run.file("reliability.png"))
     for n in names:
         if "confusion" in metrics[n]:
             c = metrics[n]["confusion"]
-            plots.plot_confusion_matrix(c["matrix"], c["labels"], run.file(f"confusion_{n}.png"),
-                                        title=f"Confusion: {METHOD_TITLES[n]}")
+            plots.save_png(plots.plot_confusion_matrix(c["matrix"], c["labels"], title=f"Confusion: {METHOD_TITLES[n]}"),
+                           run.file(f"confusion_{n}.png"))
 
 
 __all__ = ["RunConfig", "run_pipeline", "simulate_traces", "learn_em", "learn_counts", "evaluate", "SCALES"]

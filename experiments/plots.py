@@ -1,8 +1,10 @@
-"""Plots for the evaluation report (matplotlib, Agg backend, PNG files).
+"""Plots for the evaluation report and the notebooks (matplotlib).
 
-Every function takes arrays (plus labels) and an output path, writes one PNG
-and returns the path as a :class:`pathlib.Path`.  Nothing is shown on
-screen; each figure is closed after saving.  Inputs are plain arrays so the
+Every function takes arrays (plus labels) and an optional ``ax``, draws on
+``ax`` (or on a new :class:`matplotlib.figure.Figure` when ``ax`` is None)
+and returns the figure.  No pyplot state is touched and no backend is
+selected, so the figures display inline in a notebook and save anywhere;
+:func:`save_png` writes one atomically.  Inputs are plain arrays so the
 functions also work on results read back from JSON.
 """
 
@@ -11,34 +13,37 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from hhmm_jax.fileio import atomic_save_figure  # noqa: E402
+from hhmm_jax.fileio import atomic_save_figure
 
 DPI = 110
 
 
-def _save(fig, out_path) -> Path:
+def _figure_axes(ax: Axes | None, figsize: tuple[float, float]) -> tuple[Figure, Axes]:
+    """``(figure, ax)``: ``ax``'s figure, or a new tight-layout figure of ``figsize`` inches and its axes."""
+    if ax is not None:
+        return ax.figure.figure, ax  # .figure of a SubFigure is its root Figure
+    fig = Figure(figsize=figsize, layout="tight")
+    return fig, fig.add_subplot()
+
+
+def save_png(fig: Figure, out_path) -> Path:
+    """Write ``fig`` as a PNG at :data:`DPI` to ``out_path`` (atomically, parent folders made)."""
     path = Path(out_path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    try:
-        atomic_save_figure(fig, path, dpi=DPI, format="png")
-    finally:
-        plt.close(fig)
-    return path
+    return atomic_save_figure(fig, path, dpi=DPI, format="png")
 
 
 def plot_reliability_diagram(
     bins_by_method: Mapping[str, Mapping[str, Sequence[float]]],
-    out_path,
     *,
     title: str = "Reliability of P(model faulty)",
-) -> Path:
+    ax: Axes | None = None,
+    count_ax: Axes | None = None,
+) -> Figure:
     """Reliability diagram, one line per method, with a bin-count panel.
 
     Args:
@@ -46,10 +51,14 @@ def plot_reliability_diagram(
         [B]``, ``fraction_positive [B]`` (NaN / None for empty bins),
         ``count [B]`` and optionally ``bin_edges [B+1]`` and ``ece`` (as from
         ``metrics.reliability_bins``).
-      out_path: PNG path.
+      ax, count_ax: axes for the diagram and the bin counts; with ``ax`` None a
+        new figure holds both, with ``ax`` given the counts are drawn only on a
+        given ``count_ax``.
     """
-    fig, (ax, ax_count) = plt.subplots(2, 1, figsize=(6.0, 6.4), sharex=True,
-                                       gridspec_kw={"height_ratios": [3, 1]})
+    if ax is None:
+        fig = Figure(figsize=(6.0, 6.4), layout="tight")
+        ax, count_ax = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [3, 1]})
+    fig = ax.figure.figure
     ax.plot([0, 1], [0, 1], color="0.6", linestyle="--", linewidth=1, label="perfectly calibrated")
     n_methods = max(len(bins_by_method), 1)
     for i, (method, bins) in enumerate(bins_by_method.items()):
@@ -61,38 +70,43 @@ def plot_reliability_diagram(
         label = method if ece is None else f"{method} (ECE {float(ece):.3f})"
         ok = np.isfinite(conf) & np.isfinite(freq)
         ax.plot(conf[ok], freq[ok], marker="o", markersize=4, linewidth=1.5, label=label)
-        width = np.diff(edges) / n_methods
-        ax_count.bar(edges[:-1] + i * width, count, width=width, align="edge", label=method)
+        if count_ax is not None:
+            width = np.diff(edges) / n_methods
+            count_ax.bar(edges[:-1] + i * width, count, width=width, align="edge", label=method)
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
     ax.set_ylabel("observed fraction faulty")
     ax.set_title(title)
     ax.legend(fontsize=8, loc="upper left")
     ax.grid(alpha=0.3)
-    ax_count.set_yscale("symlog", linthresh=1)
-    ax_count.set_xlabel("predicted probability (bin mean)")
-    ax_count.set_ylabel("pairs per bin")
-    ax_count.grid(alpha=0.3)
-    return _save(fig, out_path)
+    if count_ax is None:
+        ax.set_xlabel("predicted probability (bin mean)")
+        return fig
+    count_ax.set_yscale("symlog", linthresh=1)
+    count_ax.set_xlabel("predicted probability (bin mean)")
+    count_ax.set_ylabel("pairs per bin")
+    count_ax.grid(alpha=0.3)
+    return fig
 
 
 def plot_threshold_curves(
     thetas: Sequence[float],
     curves: Mapping[str, Sequence[float]],
-    out_path,
     *,
     ylabel: str = "exact-match accuracy of the isolated set",
     title: str = "Accuracy against the threshold theta",
     marked_theta: float | None = None,
-) -> Path:
+    ax: Axes | None = None,
+) -> Figure:
     """One line per method of a metric against the threshold.
 
     Args:
       thetas: ``[K]`` thresholds.
       curves: ``{method: [K] values}`` (NaN gaps allowed).
       marked_theta: draws a vertical line at the threshold the report uses.
+      ax: the axes to draw on (None: a new figure).
     """
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, ax = _figure_axes(ax, (6.4, 4.2))
     x = np.asarray(thetas, dtype=float)
     for method, values in curves.items():
         ax.plot(x, np.array(values, dtype=float), linewidth=1.6, label=method)
@@ -105,21 +119,22 @@ def plot_threshold_curves(
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    return _save(fig, out_path)
+    return fig
 
 
 def plot_confusion_matrix(
     matrix,
     labels: Sequence[str],
-    out_path,
     *,
     title: str = "True fault type x top-ranked fault type",
     normalise_rows: bool = True,
-) -> Path:
+    ax: Axes | None = None,
+) -> Figure:
     """Heatmap of a confusion matrix ``[L, L]`` (rows true, columns predicted).
 
     Colours show row fractions when ``normalise_rows`` (each true type sums
-    to 1); the cells are annotated with the raw counts.
+    to 1); the cells are annotated with the raw counts.  ``ax``: the axes to
+    draw on (None: a new figure); the colour bar takes room from it.
     """
     counts = np.asarray(matrix, dtype=float)
     if counts.shape != (len(labels), len(labels)):
@@ -129,7 +144,7 @@ def plot_confusion_matrix(
         totals = counts.sum(axis=1, keepdims=True)
         shown = np.divide(counts, totals, out=np.zeros_like(counts), where=totals > 0)
     size = 1.6 + 0.75 * len(labels)
-    fig, ax = plt.subplots(figsize=(size + 1.2, size))
+    fig, ax = _figure_axes(ax, (size + 1.2, size))
     image = ax.imshow(shown, cmap="Blues", vmin=0, vmax=1 if normalise_rows else None)
     fig.colorbar(image, ax=ax, fraction=0.046, pad=0.04,
                  label="fraction of the row" if normalise_rows else "cases")
@@ -143,7 +158,7 @@ def plot_confusion_matrix(
         for j in range(counts.shape[1]):
             ax.text(j, i, f"{int(counts[i, j])}", ha="center", va="center", fontsize=8,
                     color="white" if shown[i, j] > threshold else "black")
-    return _save(fig, out_path)
+    return fig
 
 
 def plot_accuracy_bars(
@@ -152,11 +167,11 @@ def plot_accuracy_bars(
     ci_high,
     group_labels: Sequence[str],
     series_labels: Sequence[str],
-    out_path,
     *,
     ylabel: str = "accuracy",
     title: str = "Top-1 / top-k accuracy (95% Wilson interval)",
-) -> Path:
+    ax: Axes | None = None,
+) -> Figure:
     """Grouped bars with confidence-interval error bars.
 
     Args:
@@ -165,6 +180,7 @@ def plot_accuracy_bars(
         "top-3"; or groups = fault types and series = methods.
       group_labels: ``[G]`` names on the x axis.
       series_labels: ``[S]`` legend entries.
+      ax: the axes to draw on (None: a new figure).
     """
     est = np.array(values, dtype=float)
     low = np.array(ci_low, dtype=float)
@@ -172,7 +188,7 @@ def plot_accuracy_bars(
     G, S = est.shape
     if low.shape != est.shape or high.shape != est.shape or len(group_labels) != G or len(series_labels) != S:
         raise ValueError("values, ci_low, ci_high must be [G, S] matching the labels")
-    fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * G * max(S, 1) * 0.55 + 2.5), 4.2))
+    fig, ax = _figure_axes(ax, (max(5.0, 1.1 * G * max(S, 1) * 0.55 + 2.5), 4.2))
     width = 0.8 / max(S, 1)
     x = np.arange(G)
     for s in range(S):
@@ -190,7 +206,7 @@ def plot_accuracy_bars(
     ax.set_title(title)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8, ncol=min(S, 4), loc="upper center")
-    return _save(fig, out_path)
+    return fig
 
 
 def plot_posterior_timeline(
@@ -199,11 +215,11 @@ def plot_posterior_timeline(
     action_starts: Sequence[int],
     action_labels: Sequence[str],
     action_status: Sequence[str],
-    out_path,
     *,
     theta: float | None = None,
     title: str = "Posterior P(u = faulty) against observation step",
-) -> Path:
+    ax: Axes | None = None,
+) -> Figure:
     """The paper's Figure 3: each failure model's P(u = faulty) over the steps.
 
     Args:
@@ -214,6 +230,7 @@ def plot_posterior_timeline(
       action_status: ``[A]`` "s" (succeeded) or "f" (failed); drawn as
         "pick_up(B) f" above each action, failed actions shaded.
       theta: optional isolation threshold, drawn as a dashed line.
+      ax: the axes to draw on (None: a new figure).
     """
     p = np.asarray(probs, dtype=float)
     if p.ndim != 2 or p.shape[1] != len(model_names):
@@ -222,7 +239,7 @@ def plot_posterior_timeline(
         raise ValueError("action_starts, action_labels and action_status must have equal lengths")
     T = p.shape[0]
     steps = np.arange(T)
-    fig, ax = plt.subplots(figsize=(max(7.0, min(16.0, 0.12 * T + 5)), 4.4))
+    fig, ax = _figure_axes(ax, (max(7.0, min(16.0, 0.12 * T + 5)), 4.4))
     for j, name in enumerate(model_names):
         ax.plot(steps, p[:, j], linewidth=1.6, label=str(name))
     ends = list(action_starts[1:]) + [T]
@@ -242,32 +259,33 @@ def plot_posterior_timeline(
     ax.set_title(title, pad=28)
     ax.grid(alpha=0.25)
     ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))
-    return _save(fig, out_path)
+    return fig
 
 
 def plot_state_counts(
     labels: Sequence[str],
     with_relations: Sequence[float],
     without_relations: Sequence[float],
-    out_path,
     *,
     ylabel: str = "number of joint hidden states",
     title: str = "Joint states with and without the relation table (cf. Table 2)",
     log_scale: bool = True,
-) -> Path:
+    ax: Axes | None = None,
+) -> Figure:
     """Table-2-like grouped bars: state counts with / without relations.
 
     Args:
       labels: ``[G]`` scenarios (e.g. actions or plan sizes).
       with_relations, without_relations: ``[G]`` counts.
       log_scale: counts grow exponentially without relations, so log y.
+      ax: the axes to draw on (None: a new figure).
     """
     with_r = np.asarray(with_relations, dtype=float)
     without_r = np.asarray(without_relations, dtype=float)
     G = len(labels)
     if with_r.shape != (G,) or without_r.shape != (G,):
         raise ValueError("with_relations and without_relations must have len(labels) entries")
-    fig, ax = plt.subplots(figsize=(max(5.5, 0.9 * G + 2.5), 4.2))
+    fig, ax = _figure_axes(ax, (max(5.5, 0.9 * G + 2.5), 4.2))
     x = np.arange(G)
     bars_w = ax.bar(x - 0.2, with_r, width=0.4, label="with relations")
     bars_wo = ax.bar(x + 0.2, without_r, width=0.4, label="without relations")
@@ -281,4 +299,4 @@ def plot_state_counts(
     ax.set_title(title)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8)
-    return _save(fig, out_path)
+    return fig

@@ -87,8 +87,9 @@ def reproduce_paper(out_dir: str | Path, spec: Spec, learned: HHMMParams, seed: 
         labels, starts, status = _action_labels(spec, traces, b, [n for n, _ in plan.objects])
         for mode, probs in (("paper", np.asarray(paper.upper_faulty)), ("exact", np.asarray(exact.p_up))):
             path = out_dir / f"scenario_{name}_{mode}.png"
-            plots.plot_posterior_timeline(probs[b, :T, :n_models], names, starts, labels, status, path,
-                                          title=f"Scenario {name} ({mode} mode): {DESCRIPTIONS[name]}")
+            plots.save_png(plots.plot_posterior_timeline(
+                probs[b, :T, :n_models], names, starts, labels, status,
+                title=f"Scenario {name} ({mode} mode): {DESCRIPTIONS[name]}"), path)
             figures[f"{name}_{mode}"] = path.name
         rows.append({"scenario": name, "description": DESCRIPTIONS[name], "steps": T,
                      "actions": " ".join(f"{a}:{s}" for a, s in zip(labels, status)),
@@ -96,8 +97,8 @@ def reproduce_paper(out_dir: str | Path, spec: Spec, learned: HHMMParams, seed: 
                      "final_paper": dict(zip(names, np.round(np.asarray(paper.upper_faulty)[b, T - 1, :n_models], 3).tolist())),
                      "final_exact": dict(zip(names, np.round(np.asarray(exact.p_up)[b, T - 1, :n_models], 3).tolist()))})
     table2 = _table2(counts, rows)
-    plots.plot_state_counts([r["scenario"] for r in table2], [r["ours_with"] for r in table2],
-                            [r["ours_without"] for r in table2], out_dir / "table2.png")
+    plots.save_png(plots.plot_state_counts([r["scenario"] for r in table2], [r["ours_with"] for r in table2],
+                                           [r["ours_without"] for r in table2]), out_dir / "table2.png")
     return {"scenarios": rows, "table2": table2, "figures": figures}
 
 

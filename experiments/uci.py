@@ -585,12 +585,11 @@ def run_problem(data: UCIData, cfg: StudyConfig, coarse_map: Mapping[str, str] |
 
 
 def _plot_confusion(rep: dict, title: str, path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot, no backend switch: importers keep theirs
     cm = np.asarray(rep["confusion"])
     k = len(rep["classes"])
-    fig, ax = plt.subplots(figsize=(1.2 * k + 2.5, 1.1 * k + 2))
+    fig = Figure(figsize=(1.2 * k + 2.5, 1.1 * k + 2))
+    ax = fig.add_subplot()
     ax.imshow(cm, cmap="Blues")
     ax.set_xticks(range(k), rep["classes"], rotation=45, ha="right")
     ax.set_yticks(range(k), rep["classes"])
@@ -605,7 +604,6 @@ def _plot_confusion(rep: dict, title: str, path: Path) -> None:
     fig.tight_layout()
     from hhmm_jax.fileio import atomic_save_figure
     atomic_save_figure(fig, path, dpi=110)
-    plt.close(fig)
 
 
 def _brief(rep: dict) -> dict:

@@ -238,7 +238,7 @@ FULL_DISK = """
     writers = {
         "metrics.csv": lambda p: metrics.write_csv(p, [{"a": "x" * 100, "b": i} for i in range(200)]),
         "report.html": lambda p: report.write_html_report(p, "t", [report.Section("h", "y" * 20000, [])]),
-        "threshold.png": lambda p: plots.plot_threshold_curves([0.1, 0.5, 0.9], {"m": [0.2, 0.5, 0.7]}, p),
+        "threshold.png": lambda p: plots.save_png(plots.plot_threshold_curves([0.1, 0.5, 0.9], {"m": [0.2, 0.5, 0.7]}), p),
         "per_class.csv": lambda p: fileio.atomic_write_csv(p, [{"a": "z" * 100}] * 200, ["a"]),
         "summary.json": lambda p: fileio.atomic_write_text(p, json.dumps({"a": "w" * 20000})),
     }
@@ -294,7 +294,7 @@ def test_written_files_follow_the_umask(tmp_path, umask):
         paths = [atomic_write_json(tmp_path / "a.json", {}), _write_text(tmp_path / "b.txt", "b"),
                  metrics.write_csv(tmp_path / "c.csv", [{"a": 1}]),
                  report.write_html_report(tmp_path / "d.html", "t", []),
-                 plots.plot_threshold_curves([0.2, 0.5], {"m": [0.4, 0.5]}, tmp_path / "e.png")]
+                 plots.save_png(plots.plot_threshold_curves([0.2, 0.5], {"m": [0.4, 0.5]}), tmp_path / "e.png")]
     finally:
         os.umask(old)
     for p in paths:
@@ -403,7 +403,7 @@ def test_params_traces_manifest_report_and_png_record_the_writer(tmp_path):
     assert json.loads((tmp_path / "run" / "manifest.json").read_text())["written_by"] == info
     html = report.write_html_report(tmp_path / "r.html", "t", [], footer="mine").read_text()
     assert "<p>mine</p>" in html and f"Written by {provenance.environment_line()}." in html
-    png = plots.plot_threshold_curves([0.2, 0.5], {"m": [0.4, 0.5]}, tmp_path / "f.png")
+    png = plots.save_png(plots.plot_threshold_curves([0.2, 0.5], {"m": [0.4, 0.5]}), tmp_path / "f.png")
     assert Image.open(png).text["Software"] == provenance.environment_line()
 
 

@@ -1,8 +1,13 @@
-"""Plots (experiments/plots.py) write PNGs; the HTML report (experiments/report.py)
-is self-contained and escapes its text."""
+"""Plots (experiments/plots.py) draw on a given or new figure and return it (saving is
+the caller's, as PNG); the HTML report (experiments/report.py) is self-contained and
+escapes its text."""
 
 import base64
+import os
 import re
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,11 +19,13 @@ from experiments import report as r
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def _assert_png(path):
+def _assert_png(fig_or_path, tmp_path=None, name="figure.png"):
+    """The PNG written from a figure (saved under ``tmp_path``) or a path: a real, non-empty image."""
+    path = fig_or_path if isinstance(fig_or_path, Path) else plots.save_png(fig_or_path, tmp_path / name)
     data = path.read_bytes()
     assert data[:8] == PNG_SIGNATURE
     assert len(data) > 5000  # a real figure, not an empty canvas
-    return data
+    return path
 
 
 @pytest.fixture(scope="module")
@@ -36,25 +43,24 @@ def results():
 
 
 def test_reliability_diagram(tmp_path, results):
-    out = plots.plot_reliability_diagram({k: v["calibration"] for k, v in results.items()},
-                                         tmp_path / "rel.png")
-    assert out == tmp_path / "rel.png"
-    _assert_png(out)
+    fig = plots.plot_reliability_diagram({k: v["calibration"] for k, v in results.items()})
+    assert len(fig.axes) == 2                                  # the diagram and the bin counts
+    assert plots.save_png(fig, tmp_path / "rel.png") == tmp_path / "rel.png"
+    _assert_png(tmp_path / "rel.png")
 
 
 def test_threshold_curves(tmp_path, results):
     curve = results["exact"]["threshold_curve"]
-    out = plots.plot_threshold_curves(curve["thetas"], {k: v["threshold_curve"]["accuracy"]
-                                                        for k, v in results.items()},
-                                      tmp_path / "thr.png", marked_theta=0.5)
-    _assert_png(out)
+    fig = plots.plot_threshold_curves(curve["thetas"], {k: v["threshold_curve"]["accuracy"]
+                                                        for k, v in results.items()}, marked_theta=0.5)
+    _assert_png(fig, tmp_path)
 
 
 def test_confusion_heatmap(tmp_path, results):
     conf = results["exact"]["confusion"]
-    _assert_png(plots.plot_confusion_matrix(conf["matrix"], conf["labels"], tmp_path / "conf.png"))
+    _assert_png(plots.plot_confusion_matrix(conf["matrix"], conf["labels"]), tmp_path)
     with pytest.raises(ValueError):
-        plots.plot_confusion_matrix(np.zeros((2, 2)), ["a"], tmp_path / "bad.png")
+        plots.plot_confusion_matrix(np.zeros((2, 2)), ["a"])
 
 
 def test_accuracy_bars(tmp_path, results):
@@ -63,38 +69,36 @@ def test_accuracy_bars(tmp_path, results):
     vals = np.array([[results[mm]["topk"][k]["accuracy"] for k in keys] for mm in methods])
     low = np.array([[results[mm]["topk"][k]["ci_low"] for k in keys] for mm in methods])
     high = np.array([[results[mm]["topk"][k]["ci_high"] for k in keys] for mm in methods])
-    _assert_png(plots.plot_accuracy_bars(vals, low, high, methods, keys, tmp_path / "bars.png"))
+    _assert_png(plots.plot_accuracy_bars(vals, low, high, methods, keys), tmp_path)
     by_type = results["exact"]["topk_by_fault_type"]["top-1"]
     types = list(by_type)  # includes "none" with NaN accuracy: no bar, no crash
     col = lambda key: np.array([[by_type[t][key]] for t in types])  # noqa: E731
     _assert_png(plots.plot_accuracy_bars(col("accuracy"), col("ci_low"), col("ci_high"), types,
-                                         ["exact"], tmp_path / "bars_type.png"))
+                                         ["exact"]), tmp_path)
 
 
 def test_posterior_timeline(tmp_path):
     T = 30
     steps = np.arange(T)
     probs = np.stack([1 / (1 + np.exp(-(steps - 20) / 2.0)), np.full(T, 0.1), 0.05 + 0.01 * steps / T], 1)
-    out = plots.plot_posterior_timeline(
+    fig = plots.plot_posterior_timeline(
         probs, ["gripper slip", "camera noise", "arm drift"], [0, 8, 16, 24],
-        ["move(A)", "pick_up(A)", "move(B)", "pick_up(B)"], ["s", "s", "s", "f"],
-        tmp_path / "fig3.png", theta=0.5)
-    _assert_png(out)
+        ["move(A)", "pick_up(A)", "move(B)", "pick_up(B)"], ["s", "s", "s", "f"], theta=0.5)
+    _assert_png(fig, tmp_path)
     with pytest.raises(ValueError):
-        plots.plot_posterior_timeline(probs, ["one"], [0], ["a"], ["s"], tmp_path / "bad.png")
+        plots.plot_posterior_timeline(probs, ["one"], [0], ["a"], ["s"])
 
 
 def test_state_counts(tmp_path):
-    out = plots.plot_state_counts(["1 action", "2 actions", "3 actions"], [4, 8, 16], [16, 256, 4096],
-                                  tmp_path / "table2.png")
-    _assert_png(out)
+    fig = plots.plot_state_counts(["1 action", "2 actions", "3 actions"], [4, 8, 16], [16, 256, 4096])
+    _assert_png(fig, tmp_path)
 
 
 # ------------------------------------------------------------------ report
 
 
 def _tiny_png(tmp_path):
-    return plots.plot_state_counts(["a"], [1], [2], tmp_path / "tiny.png")
+    return plots.save_png(plots.plot_state_counts(["a"], [1], [2]), tmp_path / "tiny.png")
 
 
 def test_report_contains_sections_tables_and_embedded_images(tmp_path):
@@ -158,7 +162,86 @@ def test_summary_table_and_bar_arrays_feed_the_plots_and_report(tmp_path, result
     assert bars["values"].shape == (2, 2)
     by_type = m.accuracy_bar_arrays(results, fault_type_key="top-1")
     assert by_type["series_labels"] == ["exact", "paper"] and "none" not in by_type["group_labels"]
-    png = plots.plot_accuracy_bars(by_type["values"], by_type["ci_low"], by_type["ci_high"],
-                                   by_type["group_labels"], by_type["series_labels"], tmp_path / "t.png")
+    png = plots.save_png(plots.plot_accuracy_bars(by_type["values"], by_type["ci_low"], by_type["ci_high"],
+                                                  by_type["group_labels"], by_type["series_labels"]),
+                         tmp_path / "t.png")
     page = r.build_html_report("t", [r.Section("Summary", blocks=[r.Table(rows), r.Image(png)])])
     assert "F1 micro (theta)" in page and "data:image/png;base64," in page
+
+
+# ------------------------------------------------- plots in notebooks (issue 18)
+
+
+def _plot_calls(results):
+    """One call per plot function, each as ``f(ax=..., **rest)``."""
+    conf = results["exact"]["confusion"]
+    steps = np.arange(10)
+    probs = np.stack([steps / 10, 1 - steps / 10], 1)
+    return {
+        "reliability": lambda ax: plots.plot_reliability_diagram(
+            {k: v["calibration"] for k, v in results.items()}, ax=ax),
+        "threshold": lambda ax: plots.plot_threshold_curves([0.2, 0.5, 0.8], {"m": [0.1, 0.4, 0.3]}, ax=ax),
+        "confusion": lambda ax: plots.plot_confusion_matrix(conf["matrix"], conf["labels"], ax=ax),
+        "bars": lambda ax: plots.plot_accuracy_bars([[0.5]], [[0.4]], [[0.6]], ["m"], ["top-1"], ax=ax),
+        "timeline": lambda ax: plots.plot_posterior_timeline(probs, ["a", "b"], [0, 5], ["x", "y"], ["s", "f"],
+                                                             ax=ax),
+        "state_counts": lambda ax: plots.plot_state_counts(["I"], [4], [16], ax=ax),
+    }
+
+
+@pytest.mark.parametrize("name", ["reliability", "threshold", "confusion", "bars", "timeline", "state_counts"])
+def test_plots_draw_on_a_given_axes_and_return_its_figure(name, results, tmp_path):
+    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
+
+    before = plt.get_fignums()
+    call = _plot_calls(results)[name]
+    fig = Figure()
+    ax = fig.add_subplot(1, 2, 2)
+    assert call(ax) is fig                       # drawn into the caller's figure, returned, not saved
+    assert ax.has_data() or ax.images or ax.lines
+    new = call(None)                             # no ax: a fresh figure of its own, not pyplot's
+    assert isinstance(new, Figure) and new is not fig and new.axes
+    assert plt.get_fignums() == before           # no pyplot figure was opened
+    assert list(tmp_path.iterdir()) == []        # nothing written: saving is the caller's choice
+
+
+def test_reliability_counts_panel_only_on_a_given_count_axes(results):
+    from matplotlib.figure import Figure
+
+    bins = {k: v["calibration"] for k, v in results.items()}
+    fig = Figure()
+    ax, count_ax = fig.subplots(1, 2)
+    plots.plot_reliability_diagram(bins, ax=ax)
+    assert not count_ax.patches                  # not asked for: not drawn
+    plots.plot_reliability_diagram(bins, ax=ax, count_ax=count_ax)
+    assert count_ax.patches                      # the bin-count bars
+
+
+IMPORT_ALL = """
+import importlib, pkgutil, sys
+import matplotlib
+before = matplotlib.get_backend()
+names = []
+for pkg_name in ("hhmm_jax", "learning", "mjx_env", "experiments"):
+    pkg = importlib.import_module(pkg_name)
+    names.append(pkg_name)
+    for info in pkgutil.walk_packages(pkg.__path__, pkg_name + "."):
+        importlib.import_module(info.name)
+        names.append(info.name)
+print(len(names), before, matplotlib.get_backend())
+"""
+
+
+def test_importing_any_module_keeps_the_matplotlib_backend():
+    """A library must not pick the backend: importing every module of the four packages leaves a
+    notebook's (here ``svg``, set by ``MPLBACKEND``) in place."""
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "MPLBACKEND": "svg", "JAX_PLATFORMS": "cpu",
+           "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run([sys.executable, "-c", IMPORT_ALL], env=env, cwd=root, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    n, before, after = proc.stdout.split()[-3:]
+    assert int(n) > 20 and before == "svg"
+    assert after == "svg", f"importing the packages switched the matplotlib backend to {after}"
