@@ -23,10 +23,11 @@
 # Then we compare each learned CPT with the truth and save the EM result with its provenance in
 # the engine's parameter file format (to a temporary directory), and load it back.
 #
-# `HHMM_FI_NB_SMALL=1` (the tests) uses few plans and iterations.
+# `HHMM_FI_NB_SMALL=1` (the tests) uses few plans and iterations. JAX's persistent compilation
+# cache (`~/.cache/hhmm-fi/jax`, or `$HHMM_FI_JAX_CACHE`) makes a second run start faster.
 
 # %%
-import io
+# %matplotlib inline
 import os
 import tempfile
 from pathlib import Path
@@ -34,7 +35,6 @@ from pathlib import Path
 import numpy as np
 import jax
 import matplotlib.pyplot as plt
-from IPython.display import Image, display
 
 from hhmm_jax.spec import paper_spec
 from hhmm_jax.params import HHMMParams, default_params, validate_params
@@ -44,6 +44,7 @@ from learning.counting import fit_supervised
 from learning.em import fit_em
 from learning.stats import structure_mask
 from learning.io import save_learned, load_learned
+from experiments.cli import enable_compilation_cache
 
 SMALL = os.environ.get("HHMM_FI_NB_SMALL", "0") == "1"
 N_PLANS = 96 if SMALL else 768
@@ -51,14 +52,7 @@ EM_ITERS = 12 if SMALL else 60
 SEED = 0
 OUT = Path(tempfile.mkdtemp(prefix="hhmm_learning_"))
 np.set_printoptions(precision=3, suppress=True)
-
-
-def show_figure(fig):
-    """Show a figure as a PNG whatever the matplotlib backend (experiments.plots selects Agg)."""
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    display(Image(data=buf.getvalue(), format="png"))
+enable_compilation_cache()
 print(f"small={SMALL}: {N_PLANS} plans, at most {EM_ITERS} EM iterations; output dir {OUT}")
 
 # %% [markdown]
@@ -145,7 +139,7 @@ ax.set_ylabel("log-likelihood of the traces")
 ax.set_title("EM log-likelihood history")
 ax.legend()
 fig.tight_layout()
-show_figure(fig)
+plt.show()
 
 # %% [markdown]
 # ## Error of the learned CPTs against the truth
@@ -184,7 +178,7 @@ for z, ax in enumerate(axes):
 axes[0].set_ylabel("probability")
 axes[1].legend(fontsize=7)
 fig.tight_layout()
-show_figure(fig)
+plt.show()
 
 # %% [markdown]
 # ## Saving the learned parameters with provenance, and loading them back

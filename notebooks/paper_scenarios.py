@@ -29,6 +29,8 @@
 # Learned CPTs: if `HHMM_FI_LEARNED` names a parameter file (e.g. a pipeline run's EM result),
 # it is used; otherwise a quick EM fit on traces sampled from the generative source's parameters
 # is made here (few plans; fewer with `HHMM_FI_NB_SMALL=1`). All files go to a temporary directory.
+# JAX's persistent compilation cache (`~/.cache/hhmm-fi/jax`, or `$HHMM_FI_JAX_CACHE`) makes a second
+# run skip the fleet rollout's compilation.
 
 # %%
 import os
@@ -45,6 +47,7 @@ from hhmm_jax.params import HHMMParams, default_params, load_params
 from hhmm_jax.sampling import sample
 from hhmm_jax.state_counts import count_states, format_table
 from learning.em import fit_em
+from experiments.cli import enable_compilation_cache
 from experiments.pipeline import model_truth_params
 from experiments.scenarios import SCENARIOS, reproduce_paper, simulate_scenarios
 
@@ -53,6 +56,7 @@ N_LEARN = 64 if SMALL else 384        # sampled plans for the quick EM fit
 EM_ITERS = 8 if SMALL else 40
 SEED = 0
 OUT = Path(tempfile.mkdtemp(prefix="hhmm_scenarios_"))
+enable_compilation_cache()
 spec = paper_spec()
 print(f"small={SMALL}; output dir {OUT}")
 

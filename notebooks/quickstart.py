@@ -21,10 +21,11 @@
 # as a robot's monitor would run it.
 #
 # Set `HHMM_FI_NB_SMALL=1` for the small sizes the tests use (here it only shortens the actions).
-# Output files (plots) go to a temporary directory.
+# Output files (plots) go to a temporary directory. JAX's persistent compilation cache
+# (`~/.cache/hhmm-fi/jax`, or `$HHMM_FI_JAX_CACHE`) makes a second run start faster.
 
 # %%
-import io
+# %matplotlib inline
 import os
 import tempfile
 from pathlib import Path
@@ -33,7 +34,7 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 import matplotlib.pyplot as plt
-from IPython.display import Image, display
+from IPython.display import display
 
 from hhmm_jax.spec import paper_spec, instantiate_models
 from hhmm_jax.batch import Action, Plan, build_batch, model_names
@@ -42,20 +43,14 @@ from hhmm_jax.inference import (filter_exact, smooth_exact, viterbi_exact, init_
                                 filter_update)
 from hhmm_jax.paper import paper_posterior
 from hhmm_jax.isolation import rank_candidates, condition_on_action, isolation_records
-from experiments.plots import plot_posterior_timeline
+from experiments.cli import enable_compilation_cache
+from experiments.plots import plot_posterior_timeline, save_png
 
 SMALL = os.environ.get("HHMM_FI_NB_SMALL", "0") == "1"
 STEPS = 4 if SMALL else 8          # observation steps per action
 OUT = Path(tempfile.mkdtemp(prefix="hhmm_quickstart_"))
 np.set_printoptions(precision=3, suppress=True)
-
-
-def show_figure(fig):
-    """Show a figure as a PNG whatever the matplotlib backend (experiments.plots selects Agg)."""
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    display(Image(data=buf.getvalue(), format="png"))
+enable_compilation_cache()
 print("small:", SMALL, "| steps per action:", STEPS, "| output dir:", OUT)
 
 # %% [markdown]
@@ -199,10 +194,10 @@ labels = [f"{a.type}({a.target})" for a in actions]
 starts = [a.start for a in actions]
 status = ["f" if a.status == "failure" else "s" for a in actions]
 for mode, p in (("exact", filt.p_up), ("paper", paper.upper_faulty)):
-    path = plot_posterior_timeline(np.asarray(p)[0, :T, :M], names, starts, labels, status,
-                                   OUT / f"quickstart_{mode}.png", theta=theta,
-                                   title=f"Hand-written plan, {mode} mode")
-    display(Image(filename=str(path)))
+    fig = plot_posterior_timeline(np.asarray(p)[0, :T, :M], names, starts, labels, status, theta=theta,
+                                  title=f"Hand-written plan, {mode} mode")
+    display(fig)                                  # experiments.plots returns the figure; saving is ours
+    save_png(fig, OUT / f"quickstart_{mode}.png")
 
 # %% [markdown]
 # ## The online filter, one observation at a time
@@ -239,4 +234,4 @@ ax.set_ylabel("online P(z = faulty)")
 ax.set_title("Step-level symptom beliefs from the online filter")
 ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))
 fig.tight_layout()
-show_figure(fig)
+plt.show()

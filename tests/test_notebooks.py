@@ -3,7 +3,8 @@
 Each one is converted to ``.ipynb`` in a temporary directory and executed with
 nbclient in a kernel of *this* interpreter (a kernelspec written to a temporary
 ``JUPYTER_PATH``, so a system-wide ``python3`` kernel cannot be picked up), with
-``HHMM_FI_NB_SMALL=1`` (small sizes), ``MPLBACKEND=Agg`` and ``JAX_PLATFORMS=cpu``.
+``HHMM_FI_NB_SMALL=1`` (small sizes), no ``MPLBACKEND`` (the kernel's inline backend, as a
+user's) and ``JAX_PLATFORMS=cpu``.
 The working directory is the repository root, as for a user; the test checks that
 a notebook creates no files in the repository (they must use a temporary directory).
 """
@@ -56,7 +57,7 @@ def notebook_env(tmp_path, monkeypatch):
         "display_name": "Python 3 (test interpreter)", "language": "python"}))
     monkeypatch.setenv("JUPYTER_PATH", str(tmp_path / "jupyter"))
     monkeypatch.setenv("HHMM_FI_NB_SMALL", "1")
-    monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.delenv("MPLBACKEND", raising=False)
     monkeypatch.setenv("JAX_PLATFORMS", "cpu")
     monkeypatch.delenv("HHMM_FI_LEARNED", raising=False)
     return tmp_path
@@ -101,6 +102,11 @@ def test_notebooks_are_plain_percent_scripts():
         text = (NOTEBOOKS / f"{name}.py").read_text()
         assert "format_name: percent" in text and "# %%" in text, name
         assert '"outputs"' not in text and "image/png" not in text, f"{name} stores outputs"
+        # figures display the normal way (issue 18): no PNG-through-IPython.display workaround
+        assert "show_figure" not in text, name
+        if name != "paper_scenarios":            # that one shows the PNG files reproduce_paper writes
+            assert "# %matplotlib inline" in text, f"{name} draws figures but does not display them inline"
+        assert "enable_compilation_cache()" in text, f"{name} does not turn on the compilation cache"
 
 
 @pytest.mark.timeout(300)
