@@ -10,12 +10,14 @@ functions also work on results read back from JSON.
 
 from __future__ import annotations
 
+import io
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 from hhmm_jax.fileio import atomic_save_figure
 
@@ -35,6 +37,13 @@ def save_png(fig: Figure, out_path) -> Path:
     path = Path(out_path)
     path.parent.mkdir(parents=True, exist_ok=True)
     return atomic_save_figure(fig, path, dpi=DPI, format="png")
+
+
+def png_bytes(fig: Figure) -> bytes:
+    """``fig`` as PNG bytes at :data:`DPI` (for a report that embeds it without writing a file)."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=DPI)
+    return buf.getvalue()
 
 
 def plot_reliability_diagram(
@@ -299,4 +308,31 @@ def plot_state_counts(
     ax.set_title(title)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8)
+    return fig
+
+
+def plot_em_history(
+    log_likelihood: Sequence[float],
+    *,
+    title: str = "EM log-likelihood per iteration",
+    ax: Axes | None = None,
+) -> Figure:
+    """A small line chart of EM's log-likelihood ``[I]`` against the iteration (0 = the start).
+
+    Args:
+      log_likelihood: ``[I]`` total log-likelihood of the training traces after each iteration.
+      ax: the axes to draw on (None: a new, small figure).
+    """
+    ll = np.asarray(log_likelihood, dtype=float)
+    if ll.ndim != 1 or ll.size == 0:
+        raise ValueError("log_likelihood must be a non-empty [I] sequence")
+    fig, ax = _figure_axes(ax, (5.6, 2.6))
+    ax.plot(np.arange(ll.size), ll, marker="o", markersize=3, linewidth=1.4)
+    ax.set_xlabel("EM iteration")
+    ax.set_ylabel("log-likelihood")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    if ll.size > 1:
+        ax.set_xlim(0, ll.size - 1)
     return fig

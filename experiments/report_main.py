@@ -6,7 +6,9 @@ import json
 from pathlib import Path
 from typing import Any
 
-from experiments.report import Image, Section, Table, write_html_report
+from experiments import plots
+from experiments.report import Gallery, Image, Link, Section, Table, write_html_report
+from hhmm_jax.fileio import is_temp_file
 
 EXPLAIN = {
     "summary": (
@@ -50,29 +52,128 @@ EXPLAIN = {
 }
 
 
-def _img(run: Path, name: str, caption: str = "") -> list:
+REFERENCE_METHODS = {"exact_counted"}
+"""Methods that use the simulator's labels: a ceiling for the model class, not a contender in the verdict."""
+
+ALT = {
+    "accuracy.png": "Bar chart: top-1, top-2 and top-3 accuracy of each method, with 95% Wilson intervals.",
+    "accuracy_by_fault_type.png": "Bar chart: top-1 accuracy per true fault type, one bar per method.",
+    "reliability.png": ("Reliability diagram: observed fraction of faulty models against the predicted "
+                        "probability, one line per method, above the number of model-case pairs per bin."),
+    "threshold.png": "Line chart: exact-match accuracy of the isolated set against the threshold theta, per method.",
+    "table2.png": "Bar chart, log scale: joint hidden states per scenario with and without the relation table.",
+}
+
+FILE_NOTES = {
+    "report.html": "this report",
+    "manifest.json": "the run: configuration, steps, every file written, writer",
+    "metrics.json": "every metric of every method, with intervals",
+    "metrics.csv": "the headline table",
+    "cases.csv": "one row per evaluation case and method: scores, candidates, truth",
+    "params_em.json": "CPTs learned by EM (parameter file)",
+    "params_counted.json": "CPTs from supervised counting (parameter file)",
+    "params_hand.json": "the hand-set CPTs (parameter file)",
+    "traces_train.npz": "unlabelled training fleet (trace file)",
+    "traces_labelled.npz": "labelled training fleet (trace file)",
+    "traces_heldout.npz": "held-out evaluation fleet (trace file)",
+    "uci/summary.json": "the UCI study: every result",
+    "uci/per_class.csv": "the UCI study: precision, recall and F1 per class",
+    "uci/predictions.csv": "the UCI study: the prediction for every held-out trace",
+}
+
+
+def _img(run: Path, name: str, caption: str = "", alt: str = "") -> list:
     p = run / name
-    return [Image(p, caption=caption)] if p.exists() else []
+    return [Image(p, caption=caption, alt=alt or ALT.get(name, ""))] if p.exists() else []
 
 
 def _fmt_ci(lo, hi) -> str:
     return f"[{lo:.2f}, {hi:.2f}]" if lo == lo and hi == hi else "-"
 
 
-def write_main_report(run: Path, config, learned: dict, evaluation: dict, scen: dict | None,
-                      uci: dict | None) -> Path:
-    """Write ``run/report.html`` from the run folder's files and the steps' summaries."""
-    run = Path(run)
-    metrics = json.loads((run / "metrics.json").read_text())
-    methods = metrics["methods"]
-    sections = []
-    cfg = dict(metrics["config"])
-    sections.append(Section("Run", "What was run. Re-running with the same configuration gives the same numbers.", [
-        Table({**cfg, "held-out plans": metrics["n_heldout"], "evaluation cases": metrics["n_cases"]})]))
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and x == x
+
+
+def verdict(metrics: dict) -> str:
+    """The report's first paragraph: the best method by top-1 against the paper's, and how sure that is."""
+    rows = [r for r in metrics.get("summary", []) if r["method"] not in REFERENCE_METHODS and _finite(r["top1"])]
+    n_cases, n_plans = metrics.get("n_cases", 0), metrics.get("n_heldout", 0)
+    if not rows:
+        return f"Verdict: no evaluation case ({n_cases} cases from {n_plans} held-out plans): nothing to compare."
+    best = max(r["top1"] for r in rows)
+    leaders = [r for r in rows if r["top1"] >= best - 1e-12]
+    lead = leaders[0]
+    n_eval = lead["cases"]
+    who = lead["description"] + (f" (tied with {len(leaders) - 1} other method{'s' * (len(leaders) > 2)})"
+                                 if len(leaders) > 1 else "")
+    cases = f"{n_eval} evaluation cases from {n_plans} held-out plans" + (
+        f" ({n_cases - n_eval} more had no modelled cause among the candidates)" if n_cases > n_eval else "")
+    text = f"Verdict: on {cases}, the best top-1 accuracy is {best:.2f} {_fmt_ci(*lead['top1_ci'])}, by {who}."
+    paper = next((r for r in rows if r["method"] == "paper_mode"), None)
+    if paper is not None and paper not in leaders:
+        lo, hi = lead["top1_ci"]
+        plo, phi = paper["top1_ci"]
+        overlap = lo <= phi and plo <= hi
+        text += (f" The paper's method ({paper['description']}) reaches {paper['top1']:.2f} {_fmt_ci(plo, phi)}; "
+                 + ("the 95% intervals overlap, so this run does not tell the two apart."
+                    if overlap else "the 95% intervals do not overlap."))
+    elif paper is not None:
+        text += " The paper's method is among the best."
+    if n_eval < 30:
+        text += f" With only {n_eval} cases every interval is wide: more held-out plans (the cpu or gpu scale) narrow them."
+    return text
+
+
+def _headline(metrics: dict) -> Table:
     rows = [{"method": r["method"], "what": r["description"], "cases": r["cases"],
              "top-1": r["top1"], "95% CI": _fmt_ci(*r["top1_ci"]), "top-2": r["top2"],
              "F1 (micro)": r["f1_micro"], "ECE": r["ece"]} for r in metrics["summary"]]
-    sections.append(Section("Isolation accuracy", EXPLAIN["summary"], [Table(rows)]))
+    return Table(rows, caption="Isolation accuracy per method (top-1 with its 95% Wilson interval)",
+                 anchor="headline")
+
+
+def _em_blocks(em: dict) -> list:
+    history = [float(x) for x in em.get("history", [])]
+    blocks: list[Any] = [Table({"EM iterations": em.get("iterations"), "EM converged": em.get("converged"),
+                                "final log-likelihood": em.get("final_log_likelihood")})]
+    if history:
+        fig = plots.plot_em_history(history)
+        blocks.append(Image(plots.png_bytes(fig), caption="EM log-likelihood per iteration (never decreases)",
+                            alt=f"Line chart: EM log-likelihood of the training traces against the iteration, "
+                                f"from {history[0]:.6g} at iteration 0 to {history[-1]:.6g} at {len(history) - 1}."))
+    return blocks
+
+
+def _files_table(run: Path) -> Table:
+    """Every file of the run folder (subfolders too), as links relative to the report."""
+    rows = []
+    for p in sorted(run.rglob("*")):
+        rel = p.relative_to(run)
+        if not p.is_file() or any(part.startswith(".") for part in rel.parts) or is_temp_file(p):
+            continue  # no lock or temporary file
+        note = FILE_NOTES.get(rel.as_posix(), "figure in this report" if p.suffix == ".png" else "")
+        rows.append({"file": Link(rel.as_posix()), "size": _size(p.stat().st_size), "what": note})
+    return Table(rows, caption="Files of this run (links open them; formats in the project README)")
+
+
+def _size(n: int) -> str:
+    if n < 1024:
+        return f"{n} B"
+    return f"{n / 1024:.1f} KiB" if n < 1024**2 else f"{n / 1024**2:.1f} MiB"
+
+
+def write_main_report(run: Path, config, learned: dict, evaluation: dict, scen: dict | None,
+                      uci: dict | None) -> Path:
+    """Write ``run/report.html`` from the run folder's files and the steps' summaries.
+
+    The verdict and the headline table come first; the sections follow in the order a reader digs in.
+    """
+    run = Path(run)
+    metrics = json.loads((run / "metrics.json").read_text())
+    methods = metrics["methods"]
+    cfg = dict(metrics["config"])
+    sections = []
     sections.append(Section("Top-k accuracy", EXPLAIN["accuracy"],
                             _img(run, "accuracy.png") + _img(run, "accuracy_by_fault_type.png")))
     set_rows = []
@@ -102,32 +203,36 @@ def write_main_report(run: Path, config, learned: dict, evaluation: dict, scen: 
             delay_rows.append({"method": name, **{k: v for k, v in d.items() if not isinstance(v, (list, dict))}})
     sections.append(Section("Steps from fault onset to isolation", EXPLAIN["delay"], [Table(delay_rows)]))
     conf_blocks = []
+    titles = {r["method"]: r["description"] for r in metrics["summary"]}
     for name in methods:
-        conf_blocks += _img(run, f"confusion_{name}.png")
-    sections.append(Section("Confusion matrices", EXPLAIN["confusion"], conf_blocks))
+        title = titles.get(name, name)
+        conf_blocks += _img(run, f"confusion_{name}.png", alt=f"Confusion matrix of {title}: true fault type "
+                            "(rows) against the fault type of the top-ranked candidate (columns), with counts.")
+    sections.append(Section("Confusion matrices", EXPLAIN["confusion"], [Gallery(conf_blocks)] if conf_blocks else []))
     em = learned.get("em", {})
-    sections.append(Section("Learning", EXPLAIN["learning"], [
-        Table({"EM iterations": em.get("iterations"), "EM converged": em.get("converged"),
-               "final log-likelihood": em.get("final_log_likelihood"),
-               "counting: models per group": learned.get("counting", {}).get("models_per_group")}),
-        Table({"iteration": list(range(len(em.get("history", [])))), "log-likelihood": em.get("history", [])},
-              caption="EM log-likelihood per iteration (never decreases)")]))
+    sections.append(Section("Learning", EXPLAIN["learning"], _em_blocks(em) + [
+        Table({"counting: models per group": learned.get("counting", {}).get("models_per_group")})]))
     if scen:
         blocks = []
         for r in scen["scenarios"]:
             blocks.append(f"Scenario {r['scenario']}: {r['description']}. Actions: {r['actions']}.")
-            blocks += _img(run, scen["figures"][f"{r['scenario']}_paper"], "paper mode, hand-set CPTs")
-            blocks += _img(run, scen["figures"][f"{r['scenario']}_exact"], "exact mode, EM-learned CPTs")
+            for mode, caption in (("paper", "paper mode, hand-set CPTs"), ("exact", "exact mode, EM-learned CPTs")):
+                blocks += _img(run, scen["figures"][f"{r['scenario']}_{mode}"], caption,
+                               alt=f"Scenario {r['scenario']}, {caption}: P(u = faulty) of each failure model "
+                                   "against the observation step, actions marked s (success) or f (failure).")
         sections.append(Section("The paper's scenarios", EXPLAIN["scenarios"], blocks))
         sections.append(Section("Table 2: states with and without relations", EXPLAIN["table2"],
                                 [Table(scen["table2"])] + _img(run, "table2.png")))
     if uci:
         sections.append(Section("Real data: UCI robot execution failures", EXPLAIN["uci"], _uci_blocks(run, uci)))
-    files = sorted(p.name for p in run.iterdir() if p.is_file() and not p.name.startswith("."))  # no lock/temp
+    sections.append(Section("Run", "What was run. Re-running with the same configuration gives the same numbers.", [
+        Table({**cfg, "held-out plans": metrics["n_heldout"], "evaluation cases": metrics["n_cases"]})]))
     sections.append(Section("Files", "Everything in this run folder (formats in the project README).",
-                            [Table({"file": files})]))
+                            [_files_table(run)]))
+    subtitle = (f"hhmm-fi main job: scale {cfg.get('scale', '?')}, source {cfg.get('source', '?')}, "
+                f"seed {cfg.get('seed', '?')}, theta {cfg.get('theta', '?')}")
     return write_html_report(run / "report.html", "Failure isolation: evaluation report", sections,
-                             subtitle="hhmm-fi main job")
+                             subtitle=subtitle, lead=[verdict(metrics), _headline(metrics), EXPLAIN["summary"]])
 
 
 def _uci_blocks(run: Path, uci: dict) -> list:

@@ -165,7 +165,7 @@ def test_summary_table_and_bar_arrays_feed_the_plots_and_report(tmp_path, result
     png = plots.save_png(plots.plot_accuracy_bars(by_type["values"], by_type["ci_low"], by_type["ci_high"],
                                                   by_type["group_labels"], by_type["series_labels"]),
                          tmp_path / "t.png")
-    page = r.build_html_report("t", [r.Section("Summary", blocks=[r.Table(rows), r.Image(png)])])
+    page = r.build_html_report("t", [r.Section("Summary", blocks=[r.Table(rows), r.Image(png, alt="top-1 per fault type")])])
     assert "F1 micro (theta)" in page and "data:image/png;base64," in page
 
 
@@ -245,3 +245,106 @@ def test_importing_any_module_keeps_the_matplotlib_backend():
     n, before, after = proc.stdout.split()[-3:]
     assert int(n) > 20 and before == "svg"
     assert after == "svg", f"importing the packages switched the matplotlib backend to {after}"
+
+
+# ------------------------------------------------- the report as a web page (issue 18)
+
+
+def test_tables_scroll_in_their_box_and_images_shrink_to_the_screen(tmp_path):
+    page = r.build_html_report("t", [r.Section("s", blocks=[
+        r.Table([{"a": 1, "b": "x"}], caption="wide one"), r.Image(_tiny_png(tmp_path), alt="tiny")])])
+    css = page[page.index("<style>"):page.index("</style>")]
+    assert re.search(r"\.table-wrap \{[^}]*overflow-x: auto", css)
+    assert re.search(r"(^|\n)img \{[^}]*max-width: 100%", css)
+    # every table sits in a scrolling box, its caption outside the box so that it wraps
+    assert page.count("<table>") == page.count('<div class="table-wrap"') == 1
+    assert page.index("<figcaption>wide one") < page.index('<div class="table-wrap"') < page.index("<table>")
+    # the image's pixel size is given (no layout shift) and it is embedded, not linked
+    assert re.search(r'<img src="data:image/png;base64,[^"]+" alt="tiny" width="\d+" height="\d+">', page)
+
+
+def test_an_image_without_alt_text_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="alt="):
+        r.Image(_tiny_png(tmp_path))
+    with pytest.raises(ValueError, match="alt="):
+        r.Image(_tiny_png(tmp_path), alt="  ")
+    assert 'alt="State counts"' in r.render_image(r.Image(_tiny_png(tmp_path), caption="State counts"))
+
+
+def test_links_are_relative_and_quoted():
+    assert r.render_link(r.Link("uci/summary.json")) == '<a href="uci/summary.json">uci/summary.json</a>'
+    assert r.render_link(r.Link("a b&c.txt", "notes")) == '<a href="a%20b%26c.txt">notes</a>'
+    page = r.build_html_report("t", [r.Section("Files", blocks=[r.Table({"file": [r.Link("m.json")]})])])
+    assert '<td class="text"><a href="m.json">m.json</a></td>' in page
+    for bad in ("https://example.org/x.png", "/etc/passwd", "javascript:alert(1)", "//host/x", ""):
+        with pytest.raises(ValueError, match="relative path"):
+            r.Link(bad)
+
+
+def test_the_lead_comes_before_the_contents_and_the_sections(tmp_path):
+    page = r.build_html_report("t", [r.Section("One", blocks=["x"]), r.Section("Two", blocks=["y"])],
+                               lead=["Verdict: fine.", r.Table([{"m": 1}], anchor="headline")])
+    order = [page.index(s) for s in ("<h1>", "Verdict: fine.", 'id="headline"', '<nav class="toc"',
+                                     'id="one"', 'id="two"')]
+    assert order == sorted(order)
+    assert '<a href="#summary">Summary</a>' in page and '<header id="summary">' in page
+    assert '<a href="#one">One</a>' in page and '<a href="#two">Two</a>' in page
+
+
+def test_a_gallery_takes_images_only(tmp_path):
+    png = _tiny_png(tmp_path)
+    html_ = r.render_block(r.Gallery([r.Image(png, alt="a"), r.Image(png, alt="b")]), 2, set())
+    assert html_.startswith('<div class="gallery"') and html_.count("<figure>") == 2
+    with pytest.raises(TypeError):
+        r.Gallery(["not an image"])
+    with pytest.raises(ValueError, match="CSS length"):
+        r.Gallery([], min_width="20rem; background: url(x)")
+
+
+def _summary_row(method, top1, lo, hi, cases=40):
+    return {"method": method, "description": f"{method} method", "cases": cases, "top1": top1,
+            "top1_ci": [lo, hi], "top2": top1, "f1_micro": 0.5, "ece": 0.1}
+
+
+def test_the_verdict_names_the_best_method_and_whether_the_intervals_separate_it():
+    from experiments.report_main import verdict
+
+    rows = [_summary_row("paper_mode", 0.5, 0.35, 0.65), _summary_row("exact", 0.9, 0.77, 0.96),
+            _summary_row("exact_counted", 0.99, 0.9, 1.0)]            # the labelled reference is not a contender
+    text = verdict({"summary": rows, "n_cases": 40, "n_heldout": 50})
+    assert "best top-1 accuracy is 0.90 [0.77, 0.96], by exact method." in text
+    assert "reaches 0.50 [0.35, 0.65]; the 95% intervals do not overlap." in text
+    assert "only" not in text                                        # 40 cases: no small-sample warning
+    rows[0] = _summary_row("paper_mode", 0.8, 0.65, 0.9)
+    assert "the 95% intervals overlap" in verdict({"summary": rows, "n_cases": 40, "n_heldout": 50})
+    tied = verdict({"summary": [_summary_row("paper_mode", 1.0, 0.3, 1.0, 3), _summary_row("exact", 1.0, 0.3, 1.0, 3)],
+                    "n_cases": 5, "n_heldout": 8})
+    assert "(tied with 1 other method)" in tied and "The paper's method is among the best." in tied
+    assert "3 evaluation cases from 8 held-out plans (2 more had no modelled cause" in tied
+    assert "With only 3 cases every interval is wide" in tied
+    assert "nothing to compare" in verdict({"summary": [], "n_cases": 0, "n_heldout": 0})
+
+
+def test_the_main_report_opens_with_the_verdict_and_links_every_file(tmp_path):
+    from urllib.parse import unquote
+
+    from experiments.report_main import write_main_report
+    from tests.report_fixtures import LEARNED, write_run_folder
+
+    run = write_run_folder(tmp_path / "run")
+    page = write_main_report(run, None, LEARNED, {}, None, {"skipped": "no UCI data here"}).read_text()
+    body = page[page.index("<body>"):]
+    assert body.index("Verdict: on ") < body.index('id="headline"') < body.index('<nav class="toc"') \
+        < body.index("<section")
+    assert 'alt="figure"' not in page and 'alt=""' not in page
+    assert page.count("<img ") == 1 + 3 + 3       # EM history, accuracy/threshold/reliability, 3 confusions
+    # EM progress is drawn, not tabulated per iteration
+    assert "EM log-likelihood per iteration" in page
+    assert "<th class=\"text\">iteration</th>" not in page
+    # every file of the folder (subfolders too) is a relative link that resolves
+    files = body[body.index('id="files"'):]
+    hrefs = re.findall(r'<a href="([^"#]+)">', files)
+    listed = {p.relative_to(run).as_posix() for p in run.rglob("*") if p.is_file() and p.name != "report.html"}
+    assert set(map(unquote, hrefs)) == listed and "uci/summary.json" in listed
+    assert all((run / unquote(h)).is_file() for h in hrefs)
+    assert "http://" not in page and "https://" not in page and "<script" not in page
