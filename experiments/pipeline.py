@@ -359,7 +359,8 @@ def _evaluation_plots(run: RunFolder, metrics: dict[str, Any], theta: float) -> 
     for n in names:
         if "confusion" in metrics[n]:
             c = metrics[n]["confusion"]
-            plots.save_png(plots.plot_confusion_matrix(c["matrix"], c["labels"], title=f"Confusion: {METHOD_TITLES[n]}"),
+            plots.save_png(plots.plot_confusion_matrix(c["matrix"], c["labels"],
+                                                       title=f"Confusion: {METHOD_TITLES[n]}"),
                            run.file(f"confusion_{n}.png"))
 
 

@@ -121,7 +121,8 @@ def verdict(metrics: dict) -> str:
     elif paper is not None:
         text += " The paper's method is among the best."
     if n_eval < 30:
-        text += f" With only {n_eval} cases every interval is wide: more held-out plans (the cpu or gpu scale) narrow them."
+        text += (f" With only {n_eval} cases every interval is wide: more held-out plans (the cpu or gpu scale) "
+                 "narrow them.")
     return text
 
 

@@ -165,7 +165,8 @@ def test_summary_table_and_bar_arrays_feed_the_plots_and_report(tmp_path, result
     png = plots.save_png(plots.plot_accuracy_bars(by_type["values"], by_type["ci_low"], by_type["ci_high"],
                                                   by_type["group_labels"], by_type["series_labels"]),
                          tmp_path / "t.png")
-    page = r.build_html_report("t", [r.Section("Summary", blocks=[r.Table(rows), r.Image(png, alt="top-1 per fault type")])])
+    page = r.build_html_report("t", [r.Section("Summary", blocks=[r.Table(rows),
+                                                                   r.Image(png, alt="top-1 per fault type")])])
     assert "F1 micro (theta)" in page and "data:image/png;base64," in page
 
 
