@@ -8,6 +8,7 @@ or set ``$CHROMIUM``).  The report is built from a small synthetic run folder
 from __future__ import annotations
 
 import importlib.util
+import os
 import subprocess
 import sys
 from importlib.machinery import SourceFileLoader
@@ -27,6 +28,10 @@ def _tool():
 
 
 CHROMIUM = _tool().find_chromium()
+# In CI (make test installs Chromium first, tools/ensure-chromium) a missing browser is a failure, not a skip.
+if CHROMIUM is None and os.environ.get("CI") == "true":
+    raise RuntimeError("CI=true but no Chromium binary found: tools/ensure-chromium should have installed it "
+                       "(see /tmp/hhmm-fi-chromium.log)")
 pytestmark = [pytest.mark.skipif(CHROMIUM is None, reason="no Chromium binary found (apt-get install chromium, "
                                                           "or set CHROMIUM=/path/to/chrome)"),
               pytest.mark.timeout(120)]
