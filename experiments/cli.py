@@ -78,6 +78,20 @@ def _tolerance(text: str) -> float:
     return v
 
 
+def _prior(text: str) -> float:
+    v = _float(text)
+    if not (v >= 0.0 and v != float("inf")):
+        raise argparse.ArgumentTypeError(f"a pseudo-count must be a finite number >= 0, got {text}")
+    return v
+
+
+def _seed_list(text: str) -> tuple[int, ...]:
+    seeds = tuple(_seed(part.strip()) for part in text.split(","))
+    if len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"{text!r} repeats a seed; give each seed once")
+    return seeds
+
+
 def _unit_float(text: str) -> float:
     v = _float(text)
     if not 0.0 <= v <= 1.0:
@@ -154,17 +168,36 @@ def _has_labels(traces) -> bool:
     return bool((np.asarray(traces.labels.u) >= 0).any() or (np.asarray(traces.labels.z) >= 0).any())
 
 
+def _add_learning_settings(p, max_iter_default, max_iter_help):
+    """``--prior``, ``--tol`` and ``--max-iter``: the same learning settings for ``run`` and ``learn``."""
+    p.add_argument("--prior", type=_prior, default=1.0,
+                   help="Dirichlet pseudo-count added to every allowed CPT entry by EM and counting "
+                        "(default 1; 0 = maximum likelihood)")
+    p.add_argument("--tol", type=_tolerance, default=1e-5,
+                   help="EM relative log-likelihood tolerance, in [0, 1) (default 1e-5)")
+    p.add_argument("--max-iter", type=_positive_int, default=max_iter_default, help=max_iter_help)
+
+
 def _add_run(sub):
     p = sub.add_parser("run", help="the whole pipeline on built-in defaults",
                        description="Simulate a training, a held-out and a labelled fleet; learn CPTs by EM and "
-                                   "by counting; isolate every held-out failure with five methods; evaluate; "
-                                   "reproduce the paper's scenarios and Table 2; study the UCI data; write "
+                                   "by counting; isolate every held-out failure with every method of the registry "
+                                   "(experiments.methods.METHODS); evaluate (metrics.json: summary and paired "
+                                   "differences); reproduce the paper's scenarios and Table 2; study the UCI data; write "
                                    "report.html in the run folder.")
     p.add_argument("--out", type=Path, default=Path("runs/main"), help="run folder (default: runs/main)")
-    p.add_argument("--seed", type=_seed, default=0, help="master seed (default 0); same seed, same numbers")
+    p.add_argument("--seed", type=_seed, default=None, help="master seed (default 0); same seed, same numbers")
+    p.add_argument("--seeds", type=_seed_list, default=None, metavar="S1,S2,...",
+                   help="run one replicate per seed (fleets simulated, learned from and evaluated per seed) "
+                        "and pool their cases for the metrics; each seed's figures are kept too; the first "
+                        "seed also seeds the bootstrap (not with --seed or --traces)")
     p.add_argument("--scale", choices=["cpu", "gpu", "tiny"], default="cpu",
                    help="fleet sizes: cpu (a few minutes on 2 cores, default), gpu (thousands of robots), "
                         "tiny (smoke test)")
+    for fleet, what in (("train", "training"), ("heldout", "held-out"), ("labelled", "labelled")):
+        p.add_argument(f"--{fleet}", type=_positive_int, default=None, metavar="N",
+                       help=f"robots in the {what} fleet (default: the scale's preset)")
+    _add_learning_settings(p, None, "EM iterations at most (default: the scale's preset)")
     p.add_argument("--gpu", action="store_true", help="shorthand for --scale gpu")
     p.add_argument("--source", choices=["mjx", "model"], default="mjx",
                    help="traces from the MJX robot fleet (default) or from the HHMM's generative model")
@@ -192,21 +225,48 @@ def _cmd_run(a) -> int:
     from experiments.pipeline import RunConfig, check_uci_dir, run_pipeline
     if a.heldout_traces and not a.traces:
         raise CLIError("--heldout-traces needs --traces (the training plans)")
+    if a.seeds is not None and a.seed is not None:
+        raise CLIError("--seed and --seeds: give one of them (with --seeds the first seed also seeds the bootstrap)")
+    if a.traces is not None:
+        given = [f"--{f}" for f in ("train", "heldout", "labelled", "seeds") if getattr(a, f) is not None]
+        if given:
+            raise CLIError(f"{given[0]} does not go with --traces (the trace file's plans are split by --seed); "
+                           f"leave {given[0]} out")
     check_output_path(a.out, True, "folder")      # where only: RunFolder refuses or resumes an existing run
     if a.uci_data is not None:
         check_uci_dir(a.uci_data, "--uci-data")
-    cfg = RunConfig(seed=a.seed, scale="gpu" if a.gpu else a.scale, source=a.source, theta=a.theta, at=a.at,
+    seed = a.seeds[0] if a.seeds else (a.seed or 0)
+    cfg = RunConfig(seed=seed, scale="gpu" if a.gpu else a.scale, source=a.source, theta=a.theta, at=a.at,
                     max_objects=a.max_objects, uci_data=str(a.uci_data) if a.uci_data else None,
                     scenarios=not a.no_scenarios and a.traces is None,
                     traces=str(a.traces) if a.traces else None,
-                    heldout_traces=str(a.heldout_traces) if a.heldout_traces else None)
+                    heldout_traces=str(a.heldout_traces) if a.heldout_traces else None,
+                    prior=a.prior, tol=a.tol, max_iter=a.max_iter, train=a.train, heldout=a.heldout,
+                    labelled=a.labelled, seeds=a.seeds if a.seeds and len(a.seeds) > 1 else None)
     report = run_pipeline(cfg, a.out, overwrite=a.overwrite, resume=a.resume)
-    summary = json.loads((a.out / "metrics.json").read_text())["summary"]
-    print(f"\nIsolation on {summary[0]['cases'] if summary else 0} held-out failures (top-1 accuracy, 95% CI):")
+    doc = json.loads((a.out / "metrics.json").read_text())
+    summary = doc["summary"]
+    pooled = f" of {len(cfg.replicates)} seeds, pooled" if len(cfg.replicates) > 1 else ""
+    print(f"\nIsolation on {summary[0]['cases'] if summary else 0} held-out failures{pooled} "
+          "(top-1 accuracy, 95% CI):")
     for r in summary:
-        print(f"  {r['method']:<16} {r['top1']:.3f}  [{r['top1_ci'][0]:.3f}, {r['top1_ci'][1]:.3f}]  {r['description']}")
+        print(f"  {r['method']:<16} {_num(r['top1'])}  {_ci(r['top1_ci'])}  {r['description']}")
+    if doc.get("paired"):
+        print("\nTop-1 difference, paired on the same cases (95% bootstrap CI):")
+        for r in doc["paired"]:
+            print(f"  {r['method_a']} - {r['method_b']:<16} {_num(r['difference'], '+.3f')}  {_ci(r['ci'])}  "
+                  f"({r['cases']} cases)")
     print(f"\nreport: {report}")
     return 0
+
+
+def _num(v, fmt: str = ".3f") -> str:
+    """A figure of ``metrics.json`` (``None`` where undefined) for the terminal."""
+    return "-" if v is None else format(v, fmt)
+
+
+def _ci(ci) -> str:
+    return "[-]" if None in ci else f"[{ci[0]:.3f}, {ci[1]:.3f}]"
 
 
 def _add_simulate(sub):
@@ -262,19 +322,15 @@ def _add_learn(sub):
     p.add_argument("--out", type=Path, required=True, help="parameter file to write (.json)")
     p.add_argument("--method", choices=["em", "count", "gradient"], default="em", help="learning method (default em)")
     p.add_argument("--init", type=Path, default=None, help="starting/prior parameters (default: hand-set CPTs)")
-    p.add_argument("--max-iter", type=_positive_int, default=50,
-                   help="EM iterations / gradient epochs (default 50)")
-    p.add_argument("--tol", type=_tolerance, default=1e-5,
-                   help="EM relative log-likelihood tolerance, in [0, 1) (default 1e-5)")
+    _add_learning_settings(p, 50, "EM iterations / gradient epochs (default 50)")
     p.add_argument("--seed", type=_seed, default=0, help="seed of gradient minibatches (default 0)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing parameter file")
 
 
 def _cmd_learn(a) -> int:
-    import jax
     import numpy as np
 
-    from hhmm_jax.params import HHMMParams, save_params
+    from experiments.pipeline import learn
     from learning.stats import observations_per_group
     check_output_path(a.out, a.overwrite)
     traces, spec, _ = _load_traces(a.traces)
@@ -289,22 +345,8 @@ def _cmd_learn(a) -> int:
     if empty:
         print(f"warning: no observations of group(s) {', '.join(empty)} in {a.traces}: their CPTs keep the "
               f"initial values ({'--init ' + str(a.init) if a.init else 'hand-set'})", file=sys.stderr)
-    prov = {"method": a.method, "data": str(a.traces), "seed": a.seed}
-    if a.method == "em":
-        from learning.em import fit_em
-        res = fit_em(init, traces.batch, spec, max_iter=a.max_iter, tol=a.tol, prior=1.0)
-        params = res.params
-        prov.update(iterations=int(res.n_iter), final_log_likelihood=float(res.final_log_likelihood))
-    elif a.method == "count":
-        from learning.counting import fit_supervised
-        params = fit_supervised(traces, spec, init, prior=1.0, noisy_or=True).params
-    else:
-        from learning.gradient import fit_gradient
-        res = fit_gradient(init, traces.batch, spec, jax.random.PRNGKey(a.seed), max_epochs=a.max_iter)
-        params = res.params
-        prov.update(epochs=int(res.n_epochs), best_epoch=int(res.best_epoch))
-    params = HHMMParams(*(np.asarray(x, np.float64) for x in params))
-    save_params(a.out, params, spec, provenance=prov)
+    learn(a.method, traces, spec, init, prior=a.prior, tol=a.tol, max_iter=a.max_iter, seed=a.seed, out=a.out,
+          data=str(a.traces))
     print(f"wrote {a.out} ({a.method})")
     return 0
 
@@ -327,6 +369,7 @@ def _cmd_isolate(a) -> int:
 
     from hhmm_jax.fileio import atomic_write_json
     from hhmm_jax.inference import filter_exact
+    from experiments.methods import model_display_names
     from hhmm_jax.isolation import condition_on_action, isolation_records, rank_candidates
     from hhmm_jax.paper import paper_posterior
     if a.out:
@@ -340,7 +383,7 @@ def _cmd_isolate(a) -> int:
     posterior = None
     if a.mode == "exact" and a.at != "every":
         posterior = condition_on_action(probs, b, params, at=a.at)
-    names, objects = _model_names(spec, b, traces.object_names)
+    names, objects = model_display_names(spec, b, traces.object_names)
     records = isolation_records(ranking, names=names, objects=objects, posterior=posterior)
     from hhmm_jax.provenance import environment_info
     real = np.asarray(b.action_mask).any(1)            # padded plans (no actions) are not plans
@@ -359,33 +402,6 @@ def _cmd_isolate(a) -> int:
     return 0
 
 
-def _model_names(spec, batch, object_names=None):
-    """Display names and object labels of each plan's models, from the batch (as :func:`instantiate_models`).
-
-    ``object_names`` ``[B][O_b]`` (a traces file's) names the objects; default ``A, B, ...``.
-    """
-    import numpy as np
-
-    from hhmm_jax.spec import default_object_name
-    mt, mo, mm = (np.asarray(x) for x in (batch.model_type, batch.model_object, batch.model_mask))
-    names, objects = [], []
-    for b in range(mt.shape[0]):
-        n, o = [], []
-        for m in range(mt.shape[1]):
-            if not mm[b, m]:
-                n.append("")
-                o.append("")
-                continue
-            ft = spec.failure_types[mt[b, m]].name
-            obj = "" if mo[b, m] < 0 else (object_names[b][mo[b, m]] if object_names is not None
-                                           else default_object_name(int(mo[b, m])))
-            n.append(f"{ft}({obj})" if obj else ft)
-            o.append(obj)
-        names.append(n)
-        objects.append(o)
-    return names, objects
-
-
 def _add_evaluate(sub):
     p = sub.add_parser("evaluate", help="metrics of the isolation methods on a trace file",
                        description="Runs every method on the failed plans of a labelled trace file and writes "
@@ -394,8 +410,8 @@ def _add_evaluate(sub):
     p.add_argument("--params", type=Path, default=None,
                    help="learned parameters for the exact methods (default: hand-set CPTs)")
     p.add_argument("--counted-params", type=Path, default=None,
-                   help="parameters learned by counting (learn --method count) for the reference row "
-                        "exact_counted (default: that row is left out)")
+                   help="parameters learned by counting (learn --method count) for the methods that use "
+                        "counted CPTs, e.g. the reference row exact_counted (default: those are left out)")
     p.add_argument("--theta", type=_unit_float, default=0.5, help="threshold (default 0.5)")
     p.add_argument("--at", choices=["first", "last"], default="first", help="which failed action (default first)")
     p.add_argument("--seed", type=_seed, default=0, help="bootstrap seed (default 0)")
@@ -406,17 +422,15 @@ def _add_evaluate(sub):
 def _cmd_evaluate(a) -> int:
     import numpy as np
 
-    from experiments import metrics as M
     from experiments.methods import evaluation_cases
-    from experiments.pipeline import evaluate, summary_rows
-    from hhmm_jax.fileio import atomic_write_json
+    from experiments.pipeline import evaluate, write_evaluation
     from hhmm_jax.params import default_params
     check_output_path(a.out, a.overwrite, "folder")
     traces, spec, _ = _load_traces(a.traces)
     params = {"hand": default_params(spec), "em": _params_or_default(a.params, spec, "--params")}
     if a.counted_params is not None:
         params["counted"] = _params_or_default(a.counted_params, spec, "--counted-params")
-    cases = evaluation_cases(traces, at=a.at)
+    cases = evaluation_cases(traces, spec, at=a.at)
     if len(cases.plan) == 0:
         raise CLIError(f"--traces {a.traces}: no plan has a failed action, so there is nothing to evaluate")
     unknown = cases.candidates & (np.asarray(traces.labels.u_action)[cases.plan, cases.action] < 0)
@@ -424,16 +438,11 @@ def _cmd_evaluate(a) -> int:
         raise CLIError(f"--traces {a.traces}: evaluate needs ground-truth labels (the truly faulty models), and "
                        f"{int(unknown.any(1).sum())} of {len(cases.plan)} failed plans have none; to rank the "
                        "causes of unlabelled traces use 'hhmm-fi isolate'")
-    metrics, records = evaluate(traces, cases, spec, params, a.theta, a.seed)
+    ev, records = evaluate(traces, cases, spec, params, a.theta, a.seed)
     a.out.mkdir(parents=True, exist_ok=True)
-    rows = summary_rows(metrics)
-    from hhmm_jax.provenance import environment_info
-    atomic_write_json(a.out / "metrics.json", M.to_jsonable({"methods": metrics, "summary": rows,
-                                                             "written_by": environment_info()}))
-    M.write_csv(a.out / "cases.csv", records)
-    M.write_csv(a.out / "metrics.csv", [{**r, "top1_ci": str(r["top1_ci"])} for r in rows])
-    for r in rows:
-        print(f"{r['method']:<16} top-1 {r['top1']:.3f}  F1 {r['f1_micro']:.3f}")
+    write_evaluation(a.out, ev, records)
+    for r in ev.summary:
+        print(f"{r['method']:<16} top-1 {_num(r['top1'])}  F1 {_num(r['f1_micro'])}")
     return 0
 
 

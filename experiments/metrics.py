@@ -26,7 +26,7 @@ models (padded; the candidate mask says which models count):
     noisy-OR detection model.
 ``onset_step [n, M] int`` / ``isolation_step [n, M] int``
     Step at which the fault became active and the first step at which the
-    model's filtered probability exceeded ``theta`` (-1 = unknown / never);
+    model's filtered probability reached ``theta`` (-1 = unknown / never);
     see :func:`first_crossing_step`.
 
 Decisions (written down because the data admits several readings)
@@ -46,7 +46,10 @@ Decisions (written down because the data admits several readings)
   fractional credit), ``"optimistic"`` / ``"pessimistic"`` the best / worst
   tie-break.  Functions that must pick one model (confusion matrix, case
   records) take the lowest model index among tied scores.
-* **Isolated set over theta**: candidates with ``score > theta`` (strict).
+* **Isolated set over theta**: candidates with ``score >= theta``, the
+  paper's rule, as :func:`hhmm_jax.isolation.rank_candidates` lists them
+  (``p == theta`` is isolated); the confusion matrix's ``theta`` and
+  :func:`first_crossing_step` use the same ``>=``.
 * **Per-case precision/recall** with an empty denominator: an empty
   prediction has precision 1 if the true set is also empty, else 0; an empty
   true set has recall 1 if the prediction is also empty, else 0; F1 is
@@ -57,8 +60,11 @@ Decisions (written down because the data admits several readings)
   forecast ``p`` of the event "this model is faulty"; equal-width bins on
   [0, 1], the last bin closed on the right.
 * **Confidence intervals**: Wilson score interval for proportions (also for
-  fractional hit counts from ties); percentile bootstrap over *cases*, with
-  an explicit seed, for F1 and ECE.
+  fractional hit counts from ties; ``(nan, nan)`` when there are no cases:
+  no data, no interval, never a vacuous ``(0, 1)``); percentile bootstrap
+  over *cases*, with an explicit seed, for F1 and ECE; a *paired* bootstrap
+  (the same resampled cases for both methods) for the difference of two
+  methods' top-1 accuracy (:func:`paired_top1_difference`).
 """
 
 from __future__ import annotations
@@ -166,7 +172,8 @@ def wilson_interval(successes: float, n: float, confidence: float = 0.95) -> tup
 
     ``(p + z²/2n ± z sqrt(p(1-p)/n + z²/4n²)) / (1 + z²/n)``.  ``successes``
     may be fractional (expected hits under random tie-breaking).  Returns
-    ``(nan, nan)`` when ``n == 0``.  Example: 8/10 at 95% -> (0.490, 0.943).
+    ``(nan, nan)`` when ``n == 0`` (``None`` in JSON): the project's one
+    definition, used by every study.  Example: 8/10 at 95% -> (0.490, 0.943).
     """
     if n <= 0:
         return (math.nan, math.nan)
@@ -220,12 +227,39 @@ def bootstrap_interval(
     return out
 
 
+def paired_bootstrap(x, y, *, n_resamples: int = 2000, confidence: float = 0.95,
+                     seed: int = 0) -> dict[str, Any]:
+    """Percentile-bootstrap interval of ``mean(x - y)`` over paired cases.
+
+    Args:
+      x, y: ``[n]`` float, two methods' per-case values on the *same* cases
+        (e.g. top-1 hits); each replicate resamples case indices with
+        replacement (:func:`bootstrap_interval`) and takes the mean paired
+        difference, so what the cases share cancels.
+      n_resamples, confidence, seed: as in :func:`bootstrap_interval`.
+
+    Returns:
+      ``{difference, low, high, confidence, n_cases, n_resamples, seed}``;
+      ``difference = mean(x - y)``; all NaN when ``n == 0``.
+    """
+    x, y = (np.asarray(v, dtype=np.float64) for v in (x, y))
+    if x.ndim != 1 or x.shape != y.shape:
+        raise ValueError(f"x and y must be [n] of the same cases, got shapes {x.shape} and {y.shape}")
+    d = x - y
+    if not np.isfinite(d).all():
+        raise ValueError("x and y must be finite (one value per case and method)")
+    boot = bootstrap_interval(lambda idx: float(d[idx].mean()), d.size, n_resamples=n_resamples,
+                              confidence=confidence, seed=seed)
+    return {"difference": boot["estimate"], "low": boot["low"], "high": boot["high"], "confidence": confidence,
+            "n_cases": int(d.size), "n_resamples": n_resamples, "seed": seed}
+
+
 # --------------------------------------------------------------------------
 # Ranking: top-1 / top-k
 # --------------------------------------------------------------------------
 
 
-def rank_candidates(scores, candidates=None) -> np.ndarray:
+def order_by_score(scores, candidates=None) -> np.ndarray:
     """Model indices ordered by decreasing score, ``[n, M]`` int.
 
     Non-candidates come last; ties keep the lower model index first (stable).
@@ -238,7 +272,7 @@ def rank_candidates(scores, candidates=None) -> np.ndarray:
 def top_candidate(scores, candidates=None) -> np.ndarray:
     """Index of the top-ranked candidate per case, ``[n]`` int (-1 if none)."""
     values, cand = prepare_scores(scores, candidates)
-    top = rank_candidates(values, cand)[:, 0]
+    top = order_by_score(values, cand)[:, 0]
     return np.where(cand.any(axis=1), top, -1)
 
 
@@ -333,6 +367,31 @@ def topk_accuracy(
     }
 
 
+def paired_top1_difference(scores_a, candidates_a, scores_b, candidates_b, truth, *,
+                           tie_policy: str = "expected", n_resamples: int = 2000,
+                           confidence: float = 0.95, seed: int = 0) -> dict[str, Any]:
+    """Top-1 accuracy of method A minus method B on the same cases, with a paired bootstrap interval.
+
+    Both methods are scored on the cases evaluable for both (a true cause
+    among A's candidates and among B's), by :func:`topk_hits` (``k = 1``).
+    Returns :func:`paired_bootstrap`'s dict plus ``top1_a`` and ``top1_b``
+    on those cases.
+    """
+    hits, evaluable = [], []
+    for scores, cand in ((scores_a, candidates_a), (scores_b, candidates_b)):
+        values, c, true, _ = _prepare(scores, cand, truth)
+        hits.append(topk_hits(values, c, true, 1, tie_policy))
+        evaluable.append(true.any(axis=1))
+    if hits[0].shape != hits[1].shape:
+        raise ValueError(f"the two methods have {hits[0].size} and {hits[1].size} cases; give the same cases")
+    common = evaluable[0] & evaluable[1]
+    a, b = hits[0][common], hits[1][common]
+    out = paired_bootstrap(a, b, n_resamples=n_resamples, confidence=confidence, seed=seed)
+    out["top1_a"] = float(a.mean()) if a.size else math.nan
+    out["top1_b"] = float(b.mean()) if b.size else math.nan
+    return out
+
+
 def case_fault_type_groups(candidates, truth, fault_type) -> dict[str, np.ndarray]:
     """Cases grouped by the fault type of their true causes.
 
@@ -372,10 +431,10 @@ def topk_accuracy_by_fault_type(
 
 
 def threshold_isolated_set(scores, candidates, theta: float) -> np.ndarray:
-    """``[n, M]`` bool: the candidates with ``score > theta`` (strict)."""
+    """``[n, M]`` bool: the candidates with ``score >= theta`` (the paper's rule)."""
     values, cand = prepare_scores(scores, candidates)
     with np.errstate(invalid="ignore"):
-        return cand & (values > theta)
+        return cand & (values >= theta)
 
 
 def set_counts(predicted, truth, candidates=None) -> dict[str, np.ndarray]:
@@ -473,7 +532,7 @@ def no_cause_summary(scores, candidates, truth, theta: float, confidence: float 
     """The cases with candidates but no true cause among them.
 
     ``false_alarm_rate`` is the fraction of them where some candidate is
-    isolated (``score > theta``), with its Wilson interval.
+    isolated (``score >= theta``), with its Wilson interval.
     """
     values, cand, true, _ = _prepare(scores, candidates, truth)
     mask = cand.any(axis=1) & ~true.any(axis=1)
@@ -593,7 +652,7 @@ def bootstrap_f1_interval(predicted, truth, candidates=None, *, average: str = "
 
 
 def threshold_curve(scores, candidates, truth, thetas=None) -> dict[str, np.ndarray]:
-    """Set metrics of the isolated set ``score > theta`` as theta varies.
+    """Set metrics of the isolated set ``score >= theta`` as theta varies.
 
     Args:
       thetas: ``[K]`` thresholds (default 0, 0.01, ..., 1).
@@ -636,18 +695,18 @@ def threshold_curve(scores, candidates, truth, thetas=None) -> dict[str, np.ndar
 
 
 def first_crossing_step(probs_over_time, onset_step, theta: float, step_valid=None) -> np.ndarray:
-    """First step at or after onset at which ``P(u = faulty)`` exceeds theta.
+    """First step at or after onset at which ``P(u = faulty)`` reaches theta.
 
     Args:
       probs_over_time: ``[n, T, M]`` filtered probability per case, step and
         model.
       onset_step: ``[n, M]`` (or ``[n]``, shared by all models) int step at
         which the fault became active; negative = no fault / unknown.
-      theta: threshold (strict ``>``).
+      theta: threshold (``p >= theta``, as the isolated set).
       step_valid: optional ``[n, T]`` bool, False on padded steps.
 
     Returns:
-      ``[n, M]`` int: the first step ``t >= onset`` with ``p[t] > theta``,
+      ``[n, M]`` int: the first step ``t >= onset`` with ``p[t] >= theta``,
       -1 when it never happens or the onset is negative.
     """
     probs = np.asarray(probs_over_time, dtype=np.float64)
@@ -660,7 +719,7 @@ def first_crossing_step(probs_over_time, onset_step, theta: float, step_valid=No
     if onset.shape != (n, M):
         raise ValueError(f"onset_step has shape {onset.shape}, expected {(n, M)} or {(n,)}")
     steps = np.arange(T)[None, :, None]
-    crossed = (probs > theta) & (steps >= onset[:, None, :]) & (onset[:, None, :] >= 0)
+    crossed = (probs >= theta) & (steps >= onset[:, None, :]) & (onset[:, None, :] >= 0)
     if step_valid is not None:
         valid = np.asarray(step_valid, dtype=bool)
         if valid.shape != (n, T):
@@ -717,7 +776,7 @@ def confusion_matrix(scores, candidates, truth, fault_type, *, theta: float | No
     candidates (so a top-1 hit lands on the diagonal in multi-fault cases),
     "none" when there is none.  Column (predicted): the type of the
     top-ranked candidate, "none" when there is no candidate or, with
-    ``theta``, when the top score is not over ``theta``.  Ties: lowest model
+    ``theta``, when the top score is below ``theta``.  Ties: lowest model
     index.  Returns ``{labels, matrix [L, L] int, rows: "true", columns:
     "predicted"}``.
     """
@@ -725,11 +784,11 @@ def confusion_matrix(scores, candidates, truth, fault_type, *, theta: float | No
     types = fault_type_labels(fault_type, values.shape)
     n = values.shape[0]
     rows = np.arange(n)
-    order = rank_candidates(values, cand)
+    order = order_by_score(values, cand)
     top = order[:, 0]
     top_ok = cand.any(axis=1)
     if theta is not None:
-        top_ok &= values[rows, top] > theta
+        top_ok &= values[rows, top] >= theta
     predicted = np.where(top_ok, types[rows, top], NONE_LABEL)
     true_ranked = np.take_along_axis(true, order, axis=1)
     first_true = order[rows, np.argmax(true_ranked, axis=1)]
@@ -776,7 +835,7 @@ def evaluate_method(
 
     Returns a dict (pass through :func:`to_jsonable` before ``json.dump``):
     ``topk`` ({"top-k": topk_accuracy}), ``topk_by_fault_type``,
-    ``threshold_set`` (set P/R/F1 of ``score > theta`` with bootstrap F1
+    ``threshold_set`` (set P/R/F1 of ``score >= theta`` with bootstrap F1
     interval), ``predicted_set`` (same for the given set, when given),
     ``no_cause`` (false alarms), ``calibration`` (reliability bins + ECE
     bootstrap interval; None with a reason when the scores are not
@@ -861,10 +920,11 @@ def case_records(
     *,
     method: str,
     theta: float = 0.5,
-    model_names: Sequence[str] | None = None,
+    model_names=None,
     fault_type=None,
     predicted_set=None,
     case_ids: Sequence[Any] | None = None,
+    extra: Mapping[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """One record (dict) per case, for :func:`write_csv`.
 
@@ -872,13 +932,16 @@ def case_records(
     top_fault_type`` (with fault types), ``top1_hit`` (expected hit, ties
     fractional), ``isolated`` (candidates over theta), ``true_causes``,
     ``predicted_set`` (when given); sets are ``;``-joined model names
-    (``model_names [M]``, default the indices).
+    (``model_names [M]`` shared by all cases or ``[n, M]`` per case, default
+    the indices). ``extra`` fields (e.g. ``{"seed": 7}``) lead every record.
     """
     values, cand, true, _ = _prepare(scores, candidates, truth)
     n, M = values.shape
-    names = [str(m) for m in (model_names if model_names is not None else range(M))]
-    if len(names) != M:
-        raise ValueError("model_names must have M entries")
+    names = np.asarray(model_names if model_names is not None else np.arange(M)).astype(str)
+    if names.ndim == 1:
+        names = np.broadcast_to(names, (n, M)) if names.shape == (M,) else names
+    if names.shape != (n, M):
+        raise ValueError(f"model_names has shape {names.shape}, expected ({M},) or ({n}, {M})")
     types = fault_type_labels(fault_type, values.shape) if fault_type is not None else None
     ids = list(case_ids) if case_ids is not None else list(range(n))
     top = top_candidate(values, cand)
@@ -887,26 +950,27 @@ def case_records(
     isolated = threshold_isolated_set(values, cand, theta)
     pred = _as_2d_bool(predicted_set, "predicted_set", values.shape) & cand if predicted_set is not None else None
 
-    def joined(row):
-        return ";".join(names[j] for j in np.flatnonzero(row))
+    def joined(i, row):
+        return ";".join(names[i, j] for j in np.flatnonzero(row))
 
     records = []
     for i in range(n):
         record = {
+            **(extra or {}),
             "case": ids[i],
             "method": method,
             "n_candidates": int(cand[i].sum()),
             "n_true": int(true[i].sum()),
-            "top_model": names[top[i]] if top[i] >= 0 else "",
+            "top_model": names[i, top[i]] if top[i] >= 0 else "",
             "top_score": float(values[i, top[i]]) if top[i] >= 0 else math.nan,
         }
         if types is not None:
             record["top_fault_type"] = str(types[i, top[i]]) if top[i] >= 0 else NONE_LABEL
         record["top1_hit"] = float(hits[i]) if evaluable[i] else math.nan
-        record["isolated"] = joined(isolated[i])
-        record["true_causes"] = joined(true[i])
+        record["isolated"] = joined(i, isolated[i])
+        record["true_causes"] = joined(i, true[i])
         if pred is not None:
-            record["predicted_set"] = joined(pred[i])
+            record["predicted_set"] = joined(i, pred[i])
         records.append(record)
     return records
 
@@ -938,8 +1002,38 @@ def write_csv(path: str | Path, records: Sequence[Mapping[str, Any]],
 # --------------------------------------------------------------------------
 
 
+SUMMARY_FIELDS = ("method", "description", "cases", "top1", "top1_ci", "top2", "f1_micro", "ece")
+"""The columns of :func:`summary_rows` (``metrics.json`` ``summary``; a stable schema)."""
+
+
+def summary_rows(results_by_method: Mapping[str, Mapping[str, Any]],
+                 titles: Mapping[str, str] | None = None) -> list[dict[str, Any]]:
+    """The headline figures, one row per method of :func:`evaluate_method` results (in their order).
+
+    Each row has :data:`SUMMARY_FIELDS`: ``method``, ``description``
+    (``titles[method]``, default the name), ``cases`` (the top-1
+    denominator: cases with a true cause among the candidates), ``top1``
+    with its Wilson interval ``top1_ci = [low, high]``, ``top2``,
+    ``f1_micro`` (the set over theta, micro-averaged) and ``ece`` (``None``
+    when the scores are not probabilities).
+    """
+    rows = []
+    for name, res in results_by_method.items():
+        t1, t2 = res["topk"]["top-1"], res["topk"].get("top-2", {})
+        calib = res.get("calibration") or {}
+        rows.append({
+            "method": name, "description": (titles or {}).get(name, name),
+            "cases": t1.get("n_evaluable", res["n_cases"]),
+            "top1": t1["accuracy"], "top1_ci": [t1["ci_low"], t1["ci_high"]],
+            "top2": t2.get("accuracy"),
+            "f1_micro": res["threshold_set"]["micro"]["f1"],
+            "ece": calib.get("ece"),
+        })
+    return rows
+
+
 def summary_table(results_by_method: Mapping[str, Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """One row per method from :func:`evaluate_method` results, for a report table.
+    """A longer report table than :func:`summary_rows` (whose figures it shows), one row per method.
 
     Columns: method, n_evaluable, top-k accuracy with its Wilson interval
     (``top-1``, ``top-1 CI``, ...), threshold-set micro / per-case F1 with
@@ -952,22 +1046,20 @@ def summary_table(results_by_method: Mapping[str, Mapping[str, Any]]) -> list[di
         return "" if low is None or not np.isfinite([low, high]).all() else f"[{low:.3f}, {high:.3f}]"
 
     rows = []
-    for method, res in results_by_method.items():
-        row: dict[str, Any] = {"method": method}
-        first = next(iter(res["topk"].values()), None)
-        row["n_evaluable"] = first["n_evaluable"] if first else 0
-        row["n_no_true_cause"] = first["n_no_true_cause"] if first else 0
+    for head, res in zip(summary_rows(results_by_method), results_by_method.values()):
+        row: dict[str, Any] = {"method": head["method"], "n_evaluable": head["cases"],
+                               "n_no_true_cause": res["topk"]["top-1"]["n_no_true_cause"]}
         for key, acc in res["topk"].items():
             row[key] = acc["accuracy"]
             row[f"{key} CI"] = ci(acc["ci_low"], acc["ci_high"])
         block = res["threshold_set"]
-        row["F1 micro (theta)"] = block["micro"]["f1"]
+        row["F1 micro (theta)"] = head["f1_micro"]
         row["F1 micro CI"] = ci(block["f1_micro_ci"]["low"], block["f1_micro_ci"]["high"])
         row["F1 per case (theta)"] = block["macro_case"]["f1"]
         if "predicted_set" in res:
             row["F1 micro (predicted set)"] = res["predicted_set"]["micro"]["f1"]
         calib = res.get("calibration")
-        row["ECE"] = calib["ece"] if calib else math.nan
+        row["ECE"] = math.nan if head["ece"] is None else head["ece"]
         row["ECE CI"] = ci(calib["ece_ci"]["low"], calib["ece_ci"]["high"]) if calib else ""
         row["false-alarm rate"] = res["no_cause"]["false_alarm_rate"]
         if "isolation_delay" in res:

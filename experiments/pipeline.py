@@ -5,17 +5,23 @@
 1. simulate a training fleet, a held-out fleet and a labelled fleet (different seeds);
 2. learn CPTs by EM on the unlabelled training traces, and by supervised
    counting on the labelled fleet (a reference for the model class);
-3. isolate every held-out failure with five methods (paper mode with the
-   hand-set CPTs, exact mode with EM-learned CPTs, exact mode with detection
-   conditioning, a model without the relation table, symptom counting) and,
-   for reference, exact mode with counted CPTs;
-4. compute metrics per method and per fault type, with confidence intervals;
+3. isolate every held-out failure with the methods of
+   :data:`experiments.methods.METHODS` (paper mode with the hand-set CPTs,
+   exact mode with EM-learned CPTs, exact mode with detection conditioning,
+   a model without the relation table, symptom counting and, for reference,
+   exact mode with counted CPTs);
+4. compute metrics per method and per fault type, with confidence intervals,
+   and the main method's top-1 accuracy against each other's (paired bootstrap);
 5. reproduce the paper's scenarios (Figure 3) and Table 2;
 6. run the real-data study on the UCI robot execution failures (skipped if the
    default folder is missing; a ``uci_data`` folder given but missing is an error);
 7. write ``report.html`` (self-contained), ``metrics.json``, CSVs and PNGs.
 
-The same configuration and seed give the same numbers.
+The same configuration and seed give the same numbers. With
+``RunConfig(seeds=(7, 11, 23))`` (``hhmm-fi run --seeds 7,11,23``) steps 1-3
+run once per seed (files under ``seed_<s>/``), the cases of all seeds are
+pooled for the metrics, and each seed's own figures are kept in
+``metrics.json`` (``per_seed``).
 
 With ``RunConfig(traces=FILE)`` (``hhmm-fi run --traces FILE``) step 1 takes
 a trace file instead (an imported robot log, see :mod:`experiments.importer`,
@@ -34,16 +40,19 @@ from typing import Any
 import jax
 import numpy as np
 
+import math
+from typing import NamedTuple
+
 from experiments import metrics as M
 from experiments import plots
-from experiments.methods import METHODS, Cases, evaluation_cases
+from experiments.methods import MAIN_METHOD, METHODS, Cases, evaluation_cases
 from experiments.runfolder import RunFolder
 from hhmm_jax.params import HHMMParams, default_params, load_params, save_params
 from hhmm_jax.spec import Spec, paper_spec
 from hhmm_jax.traces import Traces, load_traces, save_traces
 
 SCALES = {
-    # name: (train, held-out, labelled robots, chunk size, EM iterations)
+    # name: (train, held-out, labelled robots, chunk size, EM iterations); RunConfig overrides each
     "cpu": (64, 96, 96, 32, 40),
     "gpu": (4096, 4096, 8192, 1024, 60),
     "tiny": (8, 8, 8, 8, 3),
@@ -86,6 +95,15 @@ class RunConfig:
       traces: a trace file to learn and evaluate on instead of simulated fleets
         (``None``: simulate); split into training and held-out plans by ``seed``.
       heldout_traces: with ``traces``: the held-out plans (then ``traces`` is all training).
+      prior: Dirichlet pseudo-count added to every allowed CPT entry by EM and by supervised
+        counting (``0``: maximum likelihood; rows without data keep the hand-set CPTs either way).
+      tol: EM's relative log-likelihood tolerance, in ``[0, 1)``.
+      max_iter: EM's most iterations (``None``: the scale's preset).
+      train, heldout, labelled: robots in the training, held-out and labelled fleets (``None``:
+        the scale's preset); not with ``traces`` (the file's plans are split instead).
+      seeds: run one replicate per seed (each seed's fleets simulated, learned from and
+        evaluated) and pool their cases; ``seed`` must then be ``seeds[0]`` (it seeds the
+        bootstrap intervals). ``None``: one replicate with ``seed``. Not with ``traces``.
     """
 
     seed: int = 0
@@ -98,6 +116,13 @@ class RunConfig:
     scenarios: bool = True
     traces: str | None = None
     heldout_traces: str | None = None
+    prior: float = 1.0
+    tol: float = 1e-5
+    max_iter: int | None = None
+    train: int | None = None
+    heldout: int | None = None
+    labelled: int | None = None
+    seeds: tuple[int, ...] | None = None
 
     def __post_init__(self):
         if self.scale not in SCALES:
@@ -110,18 +135,57 @@ class RunConfig:
             raise ValueError(f"at: {self.at!r} is not 'first' or 'last'")
         if self.heldout_traces is not None and self.traces is None:
             raise ValueError("heldout_traces: give traces (the training plans) too")
+        if isinstance(self.prior, bool) or not isinstance(self.prior, (int, float)) or not (
+                math.isfinite(self.prior) and self.prior >= 0):
+            raise ValueError(f"prior: {self.prior!r} is not a finite number >= 0 (a Dirichlet pseudo-count; "
+                             "0 is maximum likelihood)")
+        if isinstance(self.tol, bool) or not isinstance(self.tol, (int, float)) or not 0.0 <= self.tol < 1.0:
+            raise ValueError(f"tol: {self.tol!r} is outside [0, 1) (EM's relative log-likelihood tolerance)")
+        for field in ("max_iter", "train", "heldout", "labelled"):
+            v = getattr(self, field)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+                raise ValueError(f"{field}: {v!r} is not an integer >= 1 (or None for the scale's preset)")
+        if self.traces is not None:
+            given = [f for f in ("train", "heldout", "labelled", "seeds") if getattr(self, f) is not None]
+            if given:
+                raise ValueError(f"{given[0]}: not with traces (the trace file's plans are split by seed); "
+                                 f"leave {given[0]} out")
+        if self.seeds is not None:
+            if not isinstance(self.seeds, tuple) or not self.seeds:
+                raise ValueError(f"seeds: {self.seeds!r} is not a non-empty tuple of seeds (or None)")
+            bad = [x for x in self.seeds if isinstance(x, bool) or not isinstance(x, int) or not 0 <= x < 2**32]
+            if bad:
+                raise ValueError(f"seeds: {bad[0]!r} is not an integer in [0, 2**32 - 1]")
+            if len(set(self.seeds)) != len(self.seeds):
+                raise ValueError(f"seeds: {list(self.seeds)} repeats a seed; give each seed once")
+            if self.seed != self.seeds[0]:
+                raise ValueError(f"seed: {self.seed} is not seeds[0] = {self.seeds[0]}; with seeds, seed is the "
+                                 "first of them (it seeds the bootstrap intervals)")
 
     @property
     def sizes(self) -> tuple[int, int, int, int, int]:
-        return SCALES[self.scale]
+        """``(train, held-out, labelled robots, chunk size, EM iterations)``: the preset, overridden."""
+        train, held, lab, chunk, iters = SCALES[self.scale]
+        return (self.train or train, self.heldout or held, self.labelled or lab, chunk, self.max_iter or iters)
+
+    @property
+    def replicates(self) -> tuple[int, ...]:
+        """The seeds of the replicates: ``seeds``, or ``(seed,)``."""
+        return self.seeds or (self.seed,)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The configuration as JSON values (the run folder's and ``metrics.json``'s ``config``)."""
+        return M.to_jsonable(dataclasses.asdict(self))
 
 
 # ---- simulation ------------------------------------------------------------------------------
 
-def simulate_traces(config: RunConfig, which: str, n: int, spec: Spec, chunk_dir: Path | None = None) -> Traces:
-    """One fleet of ``n`` robots; ``which`` in train / heldout / labelled picks a distinct seed."""
+def simulate_traces(config: RunConfig, which: str, n: int, spec: Spec, chunk_dir: Path | None = None,
+                    seed: int | None = None) -> Traces:
+    """One fleet of ``n`` robots; ``which`` in train / heldout / labelled picks a distinct sub-seed of
+    ``seed`` (default ``config.seed``)."""
     offset = {"train": 1, "heldout": 2, "labelled": 3}[which]
-    key = jax.random.fold_in(jax.random.PRNGKey(config.seed), offset)
+    key = jax.random.fold_in(jax.random.PRNGKey(config.seed if seed is None else seed), offset)
     if config.source == "model":
         from hhmm_jax.sampling import sample
         truth = model_truth_params(spec)
@@ -161,82 +225,204 @@ def model_truth_params(spec: Spec) -> HHMMParams:
 
 # ---- learning --------------------------------------------------------------------------------
 
-def learn_em(traces: Traces, spec: Spec, init: HHMMParams, max_iter: int) -> tuple[HHMMParams, dict]:
-    """EM on unlabelled traces from ``init``; returns NumPy params and a summary."""
-    from learning.em import fit_em
-    res = fit_em(init, traces.batch, spec, max_iter=max_iter, tol=1e-5, prior=1.0)
-    n = int(res.n_iter)
+LEARN_METHODS = ("em", "count", "gradient")
+"""What :func:`learn` fits: EM (unlabelled), supervised counting (labelled), gradient fitting."""
+
+
+def learn(method: str, traces: Traces, spec: Spec, init: HHMMParams, *, prior: float = 1.0, tol: float = 1e-5,
+          max_iter: int = 50, seed: int = 0, out: str | Path | None = None, data: str = ""
+          ) -> tuple[HHMMParams, dict]:
+    """Fit CPTs by ``method`` (:data:`LEARN_METHODS`) from ``init``; the main job and ``hhmm-fi learn``.
+
+    ``prior`` is EM's and counting's Dirichlet pseudo-count, ``tol`` and ``max_iter`` EM's stopping
+    rule (``max_iter``: gradient epochs), ``seed`` the gradient's minibatch seed. Counting also
+    estimates the noisy-OR. With ``out``, writes the parameters with their provenance through
+    :func:`learning.io.save_learned` (``data`` says which traces). Returns NumPy float64 params
+    and a JSON-able summary.
+    """
+    if method not in LEARN_METHODS:
+        raise ValueError(f"method: {method!r} is not one of {list(LEARN_METHODS)}")
+    iterations = final_ll = None
+    if method == "em":
+        from learning.em import fit_em
+        res = fit_em(init, traces.batch, spec, max_iter=max_iter, tol=tol, prior=prior)
+        iterations, final_ll = int(res.n_iter), float(res.final_log_likelihood)
+        info = {"iterations": iterations, "converged": bool(res.converged), "final_log_likelihood": final_ll,
+                "prior": prior, "tol": tol, "max_iter": max_iter,
+                "history": [float(x) for x in np.asarray(res.log_likelihood)[:iterations]]}
+    elif method == "count":
+        from learning.counting import fit_supervised
+        res = fit_supervised(traces, spec, init, prior=prior, noisy_or=True)
+        info = {"prior": prior, "models_per_group": dict(zip(spec.groups, map(int, res.n_models)))}
+    else:
+        from learning.gradient import fit_gradient
+        res = fit_gradient(init, traces.batch, spec, jax.random.PRNGKey(seed), max_epochs=max_iter)
+        iterations = int(res.n_epochs)
+        info = {"epochs": iterations, "best_epoch": int(res.best_epoch)}
     params = HHMMParams(*(np.asarray(x, np.float64) for x in res.params))
-    hist = [float(x) for x in np.asarray(res.log_likelihood)[:n]]
-    return params, {"iterations": n, "converged": bool(res.converged),
-                    "final_log_likelihood": float(res.final_log_likelihood), "history": hist}
-
-
-def learn_counts(traces: Traces, spec: Spec, init: HHMMParams) -> tuple[HHMMParams, dict]:
-    """Supervised counting (Dirichlet-MAP, 1 pseudo-count) on labelled traces, noisy-OR included."""
-    from learning.counting import fit_supervised
-    fit = fit_supervised(traces, spec, init, prior=1.0, noisy_or=True)
-    params = HHMMParams(*(np.asarray(x, np.float64) for x in fit.params))
-    return params, {"models_per_group": dict(zip(spec.groups, map(int, fit.n_models)))}
+    if out is not None:
+        from learning.io import save_learned
+        save_learned(out, params, spec, method=method, data=data, seed=seed, iterations=iterations,
+                     final_log_likelihood=final_ll, extra={k: v for k, v in info.items()
+                            if k not in ("history", "iterations", "final_log_likelihood")})
+    return params, info
 
 
 # ---- evaluation ------------------------------------------------------------------------------
 
-METHOD_PARAMS = {"paper_mode": "hand", "exact": "em", "exact_detection": "em", "no_relations": "em",
-                 "symptom_count": "hand", "exact_counted": "counted"}
-"""Which parameter set each evaluated method uses."""
+PAIRED_RESAMPLES = 2000
+"""Bootstrap resamples of the paired comparisons (``metrics.json`` ``paired``)."""
 
-METHOD_TITLES = {
-    "paper_mode": "paper mode, hand-set CPTs",
-    "exact": "exact, EM-learned CPTs",
-    "exact_detection": "exact + detection (noisy-OR), EM",
-    "no_relations": "exact without relations, EM",
-    "symptom_count": "symptom counting heuristic",
-    "exact_counted": "exact, counted CPTs (reference)",
-}
+
+class MethodResult(NamedTuple):
+    """One method's verdict on the cases, ready for the metrics (NumPy).
+
+    Attributes:
+      scores: ``[n, M]`` belief per model (0 off the candidates).
+      candidates: ``[n, M]`` bool the models it ranks (its candidate rule).
+      predicted_set: ``[n, M]`` bool its own proposed set, or None.
+      isolation_step: ``[n, M]`` int first step at or after a true fault's onset with belief
+        ``>= theta`` (-1 never), or None without a per-step belief.
+    """
+
+    scores: np.ndarray
+    candidates: np.ndarray
+    predicted_set: np.ndarray | None
+    isolation_step: np.ndarray | None
+
+
+class Evaluation(NamedTuple):
+    """Metrics of a set of cases: ``methods`` (name -> :func:`~experiments.metrics.evaluate_method`),
+    ``summary`` (:func:`~experiments.metrics.summary_rows`) and ``paired`` (:func:`paired_rows`)."""
+
+    methods: dict[str, Any]
+    summary: list[dict]
+    paired: list[dict]
+
+
+def _true_onsets(cases: Cases) -> np.ndarray:
+    return np.where(cases.truth, cases.onset, -1)
+
+
+def run_methods(traces: Traces, cases: Cases, spec: Spec, params: dict[str, HHMMParams],
+                theta: float) -> dict[str, MethodResult]:
+    """Every method of :data:`~experiments.methods.METHODS` whose parameter set is in ``params``
+    (``"hand"``, ``"em"``, optionally ``"counted"``), in registry order."""
+    out = {}
+    for name, method in METHODS.items():
+        if method.params not in params:
+            continue
+        res = method.apply(traces, cases, spec, params[method.params])
+        iso = None if res.per_step is None else M.first_crossing_step(res.per_step, _true_onsets(cases), theta)
+        out[name] = MethodResult(res.scores, res.candidates, res.predicted_set, iso)
+    return out
+
+
+def _fault_types(cases: Cases, spec: Spec) -> np.ndarray:
+    type_names = np.asarray(list(spec.failure_type_names) + ["-"])
+    return type_names[np.where(cases.model_mask, cases.model_type, -1)]
+
+
+def assess(cases: Cases, results: dict[str, MethodResult], spec: Spec, theta: float, seed: int) -> Evaluation:
+    """The metrics of each method's results on ``cases``, the summary rows and the paired comparisons."""
+    fault_type = _fault_types(cases, spec)
+    methods = {}
+    for name, r in results.items():
+        methods[name] = M.evaluate_method(r.scores, r.candidates, cases.truth & r.candidates,
+                                          fault_type=fault_type, theta=theta, predicted_set=r.predicted_set,
+                                          onset_step=_true_onsets(cases), isolation_step=r.isolation_step,
+                                          seed=seed, n_bootstrap=500)
+    summary = M.summary_rows(methods, {n: METHODS[n].title for n in methods})
+    return Evaluation(methods, summary, paired_rows(cases, results, seed))
+
+
+def paired_rows(cases: Cases, results: dict[str, MethodResult], seed: int,
+                n_resamples: int = PAIRED_RESAMPLES) -> list[dict]:
+    """:data:`~experiments.methods.MAIN_METHOD` against each other method: the difference of top-1
+    accuracy on the cases evaluable for both, with its 95% paired-bootstrap interval."""
+    if MAIN_METHOD not in results:
+        return []
+    a = results[MAIN_METHOD]
+    rows = []
+    for name, b in results.items():
+        if name == MAIN_METHOD:
+            continue
+        d = M.paired_top1_difference(a.scores, a.candidates, b.scores, b.candidates, cases.truth,
+                                     n_resamples=n_resamples, seed=seed)
+        rows.append({"method_a": MAIN_METHOD, "method_b": name, "cases": d["n_cases"], "top1_a": d["top1_a"],
+                     "top1_b": d["top1_b"], "difference": d["difference"], "ci": [d["low"], d["high"]],
+                     "confidence": d["confidence"], "n_resamples": n_resamples, "seed": seed})
+    return rows
+
+
+def case_table(cases: Cases, results: dict[str, MethodResult], spec: Spec, theta: float,
+               extra: dict | None = None) -> list[dict]:
+    """One record per case and method (``cases.csv``), models by their display names."""
+    fault_type = _fault_types(cases, spec)
+    records = []
+    for name, r in results.items():
+        records += M.case_records(r.scores, r.candidates, cases.truth, method=name, theta=theta,
+                                  model_names=cases.names, fault_type=fault_type, predicted_set=r.predicted_set,
+                                  case_ids=[int(p) for p in cases.plan], extra=extra)
+    return records
+
+
+def _pad_models(x: np.ndarray, M_: int, fill) -> np.ndarray:
+    """``x`` (``[n]`` or ``[n, M]``) with its model axis padded to ``M_`` with ``fill``."""
+    if x.ndim < 2 or x.shape[1] == M_:
+        return x
+    return np.concatenate([x, np.full((x.shape[0], M_ - x.shape[1]), fill, x.dtype)], axis=1)
+
+
+_CASE_FILL = {"candidates": False, "truth": False, "model_type": -1, "model_mask": False, "onset": -1, "names": ""}
+_RESULT_FILL = {"scores": 0.0, "candidates": False, "predicted_set": False, "isolation_step": -1}
+
+
+def pool_cases(parts: list[tuple[Cases, dict[str, MethodResult]]]) -> tuple[Cases, dict[str, MethodResult]]:
+    """The cases of several replicates as one set (models padded to the widest); the methods of all."""
+    width = max(c.candidates.shape[1] for c, _ in parts)
+
+    def cat(arrays, fill):
+        return np.concatenate([_pad_models(np.asarray(a), width, fill) for a in arrays])
+
+    cases = Cases(*(cat([getattr(c, f) for c, _ in parts], _CASE_FILL.get(f, -1)) for f in Cases._fields))
+    names = [n for n in parts[0][1] if all(n in r for _, r in parts)]
+    results = {n: MethodResult(*(None if getattr(parts[0][1][n], f) is None else
+                                 cat([getattr(r[n], f) for _, r in parts], _RESULT_FILL[f])
+                                 for f in MethodResult._fields)) for n in names}
+    return cases, results
 
 
 def evaluate(traces: Traces, cases: Cases, spec: Spec, params: dict[str, HHMMParams], theta: float,
-             seed: int) -> tuple[dict[str, Any], list[dict]]:
-    """All methods on the held-out cases: ``(metrics per method, one record per case and method)``.
+             seed: int) -> tuple[Evaluation, list[dict]]:
+    """All methods on the held-out cases: ``(metrics, one record per case and method)``.
 
     ``params`` maps ``"hand"``, ``"em"`` and optionally ``"counted"`` to parameters; a method whose
-    parameter set (:data:`METHOD_PARAMS`) is not given is left out.
+    parameter set (:attr:`~experiments.methods.Method.params`) is not given is left out.
     """
-    type_names = np.asarray(list(spec.failure_type_names) + ["-"])
-    fault_type = type_names[np.where(cases.model_mask, cases.model_type, -1)]
-    out, records = {}, []
-    for name in (n for n, which in METHOD_PARAMS.items() if which in params):
-        fn = METHODS["exact" if name == "exact_counted" else name]
-        res = fn(traces, cases, spec, params[METHOD_PARAMS[name]])
-        iso = None
-        if res.per_step is not None:
-            iso = M.first_crossing_step(res.per_step, np.where(cases.truth, cases.onset, -1), theta)
-        out[name] = M.evaluate_method(res.scores, res.candidates, cases.truth & res.candidates
-                                      if name != "no_relations" else cases.truth,
-                                      fault_type=fault_type, theta=theta, predicted_set=res.predicted_set,
-                                      onset_step=np.where(cases.truth, cases.onset, -1),
-                                      isolation_step=iso, seed=seed, n_bootstrap=500)
-        records += M.case_records(res.scores, res.candidates, cases.truth, method=name, theta=theta,
-                                  fault_type=fault_type, predicted_set=res.predicted_set,
-                                  case_ids=[int(p) for p in cases.plan])
-    return out, records
+    results = run_methods(traces, cases, spec, params, theta)
+    return assess(cases, results, spec, theta, seed), case_table(cases, results, spec, theta)
 
 
-def summary_rows(metrics: dict[str, Any]) -> list[dict]:
-    """One row per method: the headline figures with their intervals."""
-    rows = []
-    for name, m in metrics.items():
-        t1, t2 = m["topk"]["top-1"], m["topk"]["top-2"]
-        cal = m.get("calibration") or {}
-        rows.append({
-            "method": name, "description": METHOD_TITLES[name], "cases": t1.get("n_evaluable", m["n_cases"]),
-            "top1": t1["accuracy"], "top1_ci": [t1["ci_low"], t1["ci_high"]],
-            "top2": t2["accuracy"],
-            "f1_micro": m["threshold_set"]["micro"]["f1"],
-            "ece": cal.get("ece"),
-        })
-    return rows
+def write_evaluation(folder: Path, ev: Evaluation, records: list[dict], header: dict | None = None,
+                     extra: dict | None = None) -> None:
+    """``cases.csv``, ``metrics.csv`` (one row per method) and ``metrics.json`` in ``folder``.
+
+    ``metrics.json`` holds ``header``'s keys, ``methods``, ``summary``, ``paired``, ``extra``'s keys and
+    ``written_by`` (schema in the README, "Formats").
+    """
+    from hhmm_jax.fileio import atomic_write_json
+    from hhmm_jax.provenance import environment_info
+    M.write_csv(folder / "cases.csv", records)
+    M.write_csv(folder / "metrics.csv", [{**r, "top1_ci": _interval_text(r["top1_ci"])} for r in ev.summary])
+    atomic_write_json(folder / "metrics.json", M.to_jsonable({
+        **(header or {}), "methods": ev.methods, "summary": ev.summary, "paired": ev.paired, **(extra or {}),
+        "written_by": environment_info()}))
+
+
+def _interval_text(ci) -> str:
+    lo, hi = ci
+    return "" if lo is None or hi is None or not (math.isfinite(lo) and math.isfinite(hi)) else f"{lo:.3f}-{hi:.3f}"
 
 
 # ---- the job ---------------------------------------------------------------------------------
@@ -252,8 +438,16 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
         spec, parts = imported_parts(config.traces, config.heldout_traces, config.seed)
     else:
         spec = paper_spec()
-    run = RunFolder(out, dataclasses.asdict(config), overwrite=overwrite, resume=resume)
+    run = RunFolder(out, config.to_dict(), overwrite=overwrite, resume=resume)
     n_train, n_held, n_lab, _, em_iters = config.sizes
+    seeds = config.replicates
+    multi = len(seeds) > 1
+
+    def name(seed: int, file: str) -> str:         # one replicate: the files at the top of the run folder
+        return f"seed_{seed}/{file}" if multi else file
+
+    def step(seed: int, label: str) -> str:
+        return f"{label}_seed{seed}" if multi else label
 
     if parts is not None:
         def split():
@@ -266,65 +460,71 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
                     for which, (tr, _) in parts.items()}
         run.step("split_traces", split, log)
     fleets = () if parts is not None else (("train", n_train), ("heldout", n_held), ("labelled", n_lab))
-    for which, n in fleets:
-        def sim(which=which, n=n):
-            tr = simulate_traces(config, which, n, spec, chunk_dir=run.file(f"chunks_{which}"))
-            save_traces(run.file(f"traces_{which}.npz"), tr, spec,
-                        provenance={"source": config.source, "which": which, "seed": config.seed})
-            return {"robots": n, "plans_with_failure": int((np.asarray(tr.batch.action_status) == 1).any(1).sum())}
-        run.step(f"simulate_{which}", sim, log)
+    for seed in seeds:
+        for which, n in fleets:
+            def sim(which=which, n=n, seed=seed):
+                tr = simulate_traces(config, which, n, spec, chunk_dir=run.file(name(seed, f"chunks_{which}")),
+                                     seed=seed)
+                save_traces(run.file(name(seed, f"traces_{which}.npz")), tr, spec,
+                            provenance={"source": config.source, "which": which, "seed": seed})
+                return {"robots": n,
+                        "plans_with_failure": int((np.asarray(tr.batch.action_status) == 1).any(1).sum())}
+            run.step(step(seed, f"simulate_{which}"), sim, log)
 
-    def load(which):
-        return load_traces(run.file(f"traces_{which}.npz"), spec)[0]
+    def load(seed, which):
+        return load_traces(run.file(name(seed, f"traces_{which}.npz")), spec)[0]
 
     hand = default_params(spec)
+    settings = {"prior": config.prior, "tol": config.tol, "max_iter": em_iters}
 
-    def learn():
-        em, em_info = learn_em(load("train"), spec, hand, em_iters)
-        save_params(run.file("params_em.json"), em, spec,
-                    provenance={"method": "em", "data": "traces_train.npz", "seed": config.seed, **{
-                        k: v for k, v in em_info.items() if k != "history"}})
+    def learn_step(seed):
+        _, em_info = learn("em", load(seed, "train"), spec, hand, **settings, seed=seed,
+                           out=run.file(name(seed, "params_em.json")), data=name(seed, "traces_train.npz"))
         labelled = "train" if parts is not None else "labelled"
-        lab = load(labelled)
+        lab = load(seed, labelled)
         from experiments.importer import countable
         if parts is None or countable(lab):
-            counted, c_info = learn_counts(lab, spec, hand)
-            save_params(run.file("params_counted.json"), counted, spec,
-                        provenance={"method": "supervised counting", "data": f"traces_{labelled}.npz",
-                                    "seed": config.seed})
+            _, c_info = learn("count", lab, spec, hand, prior=config.prior, seed=seed,
+                              out=run.file(name(seed, "params_counted.json")),
+                              data=name(seed, f"traces_{labelled}.npz"))
         else:
             c_info = {"skipped": "supervised counting needs lower-state (z) labels on every related action; "
                                  "these traces do not have them (imported logs label only u)"}
-        save_params(run.file("params_hand.json"), hand, spec, provenance={"method": "hand-set defaults"})
+        save_params(run.file(name(seed, "params_hand.json")), hand, spec, provenance={"method": "hand-set defaults"})
         return {"em": em_info, "counting": c_info}
-    learned = run.step("learn", learn, log)
+    learned = [run.step(step(seed, "learn"), lambda seed=seed: learn_step(seed), log) for seed in seeds][0]
 
     def evaluate_step():
-        held = load("heldout")
-        cases = evaluation_cases(held, at=config.at)
-        params = {name: load_params(run.file(f"params_{name}.json"), spec)[0] for name in ("hand", "em", "counted")
-                  if run.file(f"params_{name}.json").exists()}
-        metrics, records = evaluate(held, cases, spec, params, config.theta, config.seed)
-        M.write_csv(run.file("cases.csv"), records)
-        rows = summary_rows(metrics)
-        M.write_csv(run.file("metrics.csv"), [{**r, "top1_ci": f"{r['top1_ci'][0]:.3f}-{r['top1_ci'][1]:.3f}"}
-                                               for r in rows])
-        from hhmm_jax.fileio import atomic_write_json
-        from hhmm_jax.provenance import environment_info
-        atomic_write_json(run.file("metrics.json"), M.to_jsonable(
-            {"config": dataclasses.asdict(config), "n_cases": int(len(cases.plan)),
-             "n_heldout": int(np.asarray(held.batch.action_mask).any(1).sum()), "methods": metrics,
-             "summary": rows,
-             "written_by": environment_info()}))
-        _evaluation_plots(run, metrics, config.theta)
-        return {"n_cases": int(len(cases.plan)), "summary": M.to_jsonable(rows)}
+        replicas, per_seed, records, n_heldout = [], [], [], 0
+        for seed in seeds:
+            held = load(seed, "heldout")
+            cases = evaluation_cases(held, spec, at=config.at)
+            params = {p: load_params(run.file(name(seed, f"params_{p}.json")), spec)[0]
+                      for p in ("hand", "em", "counted") if run.file(name(seed, f"params_{p}.json")).exists()}
+            results = run_methods(held, cases, spec, params, config.theta)
+            replicas.append((cases, results))
+            records += case_table(cases, results, spec, config.theta, extra={"seed": seed} if multi else None)
+            n_held_seed = int(np.asarray(held.batch.action_mask).any(1).sum())
+            n_heldout += n_held_seed
+            if multi:
+                own = assess(cases, results, spec, config.theta, config.seed)
+                per_seed.append({"seed": seed, "n_cases": int(len(cases.plan)), "n_heldout": n_held_seed,
+                                 "summary": own.summary, "paired": own.paired})
+        cases, results = pool_cases(replicas) if multi else replicas[0]
+        ev = assess(cases, results, spec, config.theta, config.seed)
+        write_evaluation(run.path, ev, records,
+                         header={"config": config.to_dict(), "n_cases": int(len(cases.plan)), "n_heldout": n_heldout},
+                         extra={"seeds": list(seeds), "per_seed": per_seed} if multi else None)
+        _evaluation_plots(run, ev.methods, config.theta)
+        return {"n_cases": int(len(cases.plan)), "summary": M.to_jsonable(ev.summary),
+                "paired": M.to_jsonable(ev.paired)}
     evaluation = run.step("evaluate", evaluate_step, log)
 
     scen = None
     if config.scenarios and parts is None:
         def scenarios_step():
             from experiments.scenarios import reproduce_paper
-            return reproduce_paper(run.path, spec, load_params(run.file("params_em.json"), spec)[0],
+            return reproduce_paper(run.path, spec, load_params(run.file(name(seeds[0], "params_em.json")), spec)[0],
                                    seed=config.seed, source=config.source)
         scen = run.step("paper_scenarios", scenarios_step, log)
 
@@ -349,20 +549,13 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
 
 def _evaluation_plots(run: RunFolder, metrics: dict[str, Any], theta: float) -> None:
     names = list(metrics)
-    ks = ("top-1", "top-2", "top-3")
-    val = [[metrics[n]["topk"][k]["accuracy"] for k in ks] for n in names]
-    lo = [[metrics[n]["topk"][k]["ci_low"] for k in ks] for n in names]
-    hi = [[metrics[n]["topk"][k]["ci_high"] for k in ks] for n in names]
-    plots.plot_accuracy_bars(val, lo, hi, names, ks, run.file("accuracy.png"))
-    types = sorted({t for n in names for t in metrics[n].get("topk_by_fault_type", {}).get("top-1", {})})
-    if types:
-        tk = [[metrics[n]["topk_by_fault_type"]["top-1"].get(t, {}).get("accuracy", np.nan) for n in names]
-              for t in types]
-        tl = [[metrics[n]["topk_by_fault_type"]["top-1"].get(t, {}).get("ci_low", np.nan) for n in names]
-              for t in types]
-        th = [[metrics[n]["topk_by_fault_type"]["top-1"].get(t, {}).get("ci_high", np.nan) for n in names]
-              for t in types]
-        plots.plot_accuracy_bars(tk, tl, th, types, names, run.file("accuracy_by_fault_type.png"),
+    bars = M.accuracy_bar_arrays(metrics, ("top-1", "top-2", "top-3"))
+    plots.plot_accuracy_bars(bars["values"], bars["ci_low"], bars["ci_high"], bars["group_labels"],
+                             bars["series_labels"], run.file("accuracy.png"))
+    by_type = M.accuracy_bar_arrays(metrics, fault_type_key="top-1")
+    if by_type["group_labels"]:
+        plots.plot_accuracy_bars(by_type["values"], by_type["ci_low"], by_type["ci_high"], by_type["group_labels"],
+                                 by_type["series_labels"], run.file("accuracy_by_fault_type.png"),
                                  title="Top-1 accuracy per true fault type (95% Wilson interval)")
     thetas = metrics[names[0]]["threshold_curve"]["thetas"]
     plots.plot_threshold_curves(thetas, {n: metrics[n]["threshold_curve"]["accuracy"] for n in names},
@@ -373,7 +566,8 @@ def _evaluation_plots(run: RunFolder, metrics: dict[str, Any], theta: float) -> 
         if "confusion" in metrics[n]:
             c = metrics[n]["confusion"]
             plots.plot_confusion_matrix(c["matrix"], c["labels"], run.file(f"confusion_{n}.png"),
-                                        title=f"Confusion: {METHOD_TITLES[n]}")
+                                        title=f"Confusion: {METHODS[n].title}")
 
 
-__all__ = ["RunConfig", "run_pipeline", "simulate_traces", "learn_em", "learn_counts", "evaluate", "SCALES"]
+__all__ = ["RunConfig", "run_pipeline", "simulate_traces", "learn", "LEARN_METHODS", "run_methods", "assess",
+           "evaluate", "pool_cases", "paired_rows", "write_evaluation", "Evaluation", "MethodResult", "SCALES"]

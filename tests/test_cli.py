@@ -232,3 +232,62 @@ def test_run_with_a_missing_uci_data_folder_is_an_error(tmp_path, capsys):
     with pytest.raises(UCIDataError, match="uci_data"):
         run_pipeline(RunConfig(scale="tiny", source="model", uci_data=MISSING, scenarios=False), tmp_path / "r")
     assert not (tmp_path / "r").exists()                                     # refused before any work
+
+
+def test_metrics_json_has_the_documented_summary_and_paired_schema(tiny_run):
+    from experiments.methods import MAIN_METHOD, METHODS
+    from experiments.metrics import SUMMARY_FIELDS
+    doc = json.loads((tiny_run / "metrics.json").read_text())
+    assert [r["method"] for r in doc["summary"]] == list(METHODS)
+    assert all(tuple(r) == SUMMARY_FIELDS for r in doc["summary"])
+    assert [(p["method_a"], p["method_b"]) for p in doc["paired"]] == [(MAIN_METHOD, n) for n in METHODS
+                                                                       if n != MAIN_METHOD]
+    for p in doc["paired"]:
+        assert set(p) == {"method_a", "method_b", "cases", "top1_a", "top1_b", "difference", "ci", "confidence",
+                          "n_resamples", "seed"}
+        assert p["n_resamples"] == 2000 and p["confidence"] == 0.95 and len(p["ci"]) == 2
+    cases = (tiny_run / "cases.csv").read_text().splitlines()
+    assert any("vision(" in line or "gripper" in line for line in cases[1:])     # models by display name
+
+
+def test_run_pools_seeds_with_sizes_and_learning_settings_from_the_command_line(tmp_path):
+    from experiments.metrics import SUMMARY_FIELDS
+    out = tmp_path / "seeds"
+    assert _run(TINY + ["--seeds", "1,2", "--train", 4, "--heldout", 6, "--labelled", 4, "--max-iter", 2,
+                        "--prior", 0.5, "--out", out]) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["seeds"] == [1, 2] and [s["seed"] for s in doc["per_seed"]] == [1, 2]
+    assert doc["n_cases"] == sum(s["n_cases"] for s in doc["per_seed"]) and doc["n_heldout"] == 12
+    for s in doc["per_seed"]:
+        assert all(tuple(r) == SUMMARY_FIELDS for r in s["summary"]) and s["paired"]
+    for i, row in enumerate(doc["summary"]):                       # pooled: the seeds' cases together
+        assert row["cases"] == sum(s["summary"][i]["cases"] for s in doc["per_seed"])
+    for seed in (1, 2):
+        tr, _, prov = load_traces(out / f"seed_{seed}" / "traces_heldout.npz")
+        assert tr.batch.symbols.shape[0] >= 6 and np.asarray(tr.batch.action_mask).any(1).sum() == 6
+        assert prov["seed"] == seed
+        assert np.asarray(load_traces(out / f"seed_{seed}" / "traces_train.npz")[0].batch.action_mask).any(1).sum() == 4
+        _, _, em = load_params(out / f"seed_{seed}" / "params_em.json")
+        assert (em["prior"], em["max_iter"], em["seed"]) == (0.5, 2, seed) and em["iterations"] <= 2
+    header = (out / "cases.csv").read_text().splitlines()[0].split(",")
+    assert header[0] == "seed"
+    a = load_traces(out / "seed_1" / "traces_heldout.npz")[0].batch.symbols
+    b = load_traces(out / "seed_2" / "traces_heldout.npz")[0].batch.symbols
+    assert a.shape != b.shape or not np.array_equal(a, b)          # distinct replicates
+
+
+@pytest.mark.parametrize("extra, says", [
+    (["--seeds", "1,1"], "repeats a seed"), (["--seed", "1", "--seeds", "1,2"], "--seed and --seeds"),
+    (["--prior", "-1"], "--prior"), (["--prior", "inf"], "--prior"), (["--train", "0"], "--train"),
+    (["--tol", "1"], "--tol"), (["--max-iter", "0"], "--max-iter"), (["--seeds", "1,x"], "--seeds"),
+    (["--traces", "t.npz", "--heldout", "4"], "--heldout does not go with --traces"),
+])
+def test_run_refuses_bad_sizes_seeds_and_learning_settings(tmp_path, capsys, extra, says):
+    try:
+        code = _run(TINY + extra + ["--out", tmp_path / "r"])
+    except SystemExit as e:                                         # argparse: exit 2, one line
+        code = e.code
+    assert code == 2
+    err = capsys.readouterr().err
+    assert says in err and err.startswith("error:") and err.count("\n") == 1
+    assert not (tmp_path / "r").exists()

@@ -81,7 +81,7 @@ def test_ties_follow_the_policy():
 
 
 def test_set_precision_recall_f1_by_hand():
-    predicted = m.threshold_isolated_set(SCORES, CANDIDATES, 0.5)  # strict >
+    predicted = m.threshold_isolated_set(SCORES, CANDIDATES, 0.55)  # 0.5 itself would be isolated (>=)
     np.testing.assert_array_equal(predicted, [[1, 0, 0], [1, 0, 0], [1, 0, 1], [1, 0, 0]])
     result = m.set_precision_recall_f1(predicted, TRUTH, CANDIDATES, TYPES)
     micro = result["micro"]
@@ -185,7 +185,7 @@ def test_bootstrap_is_reproducible_and_brackets_the_estimate():
 
 
 def test_threshold_curve_ends():
-    curve = m.threshold_curve(SCORES, CANDIDATES, TRUTH, thetas=[0.5, 1.0])
+    curve = m.threshold_curve(SCORES, CANDIDATES, TRUTH, thetas=[0.55, 1.0])
     assert curve["accuracy"][0] == pytest.approx(0.25)
     assert curve["f1"][0] == pytest.approx(4 / 9)
     # nothing isolated at theta = 1: only the no-cause case is right
@@ -193,6 +193,29 @@ def test_threshold_curve_ends():
     assert curve["hit_rate"][1] == 0.0 and curve["false_alarm_rate"][1] == 0.0
     assert curve["false_alarm_rate"][0] == 1.0
     assert curve["mean_set_size"][1] == 0.0
+
+
+def test_a_score_equal_to_theta_is_isolated_everywhere():
+    """theta is the paper's ``p >= theta`` (as hhmm_jax.isolation.rank_candidates) in every metric."""
+    scores = np.array([[0.5, 0.2], [0.4, 0.1]])
+    cand = np.ones((2, 2), bool)
+    truth = np.array([[1, 0], [0, 0]], bool)
+    np.testing.assert_array_equal(m.threshold_isolated_set(scores, cand, 0.5), [[1, 0], [0, 0]])
+    curve = m.threshold_curve(scores, cand, truth, thetas=[0.0, 0.5])
+    assert curve["mean_set_size"][0] == 2.0                    # p >= 0: every candidate
+    assert curve["hit_rate"][1] == 1.0 and curve["accuracy"][1] == 1.0
+    assert m.no_cause_summary(scores, cand, truth, 0.4)["n_false_alarms"] == 1
+    conf = m.confusion_matrix(scores, cand, truth, np.array(["arm", "gripper"]), theta=0.5)
+    assert conf["matrix"][conf["labels"].index("arm"), conf["labels"].index("arm")] == 1
+    probs = np.array([[[0.2], [0.5], [0.9]]])                 # reaches 0.5 exactly at step 1
+    np.testing.assert_array_equal(m.first_crossing_step(probs, np.array([[0]]), 0.5), [[1]])
+    block = m.evaluate_method(scores, cand, truth, theta=0.5, n_bootstrap=0)
+    assert block["threshold_set"]["micro"]["tp"] == 1
+
+
+def test_order_by_score_sorts_candidates_first_stably():
+    order = m.order_by_score(np.array([[0.2, 0.9, 0.2, 0.5]]), np.array([[1, 1, 1, 0]], bool))
+    np.testing.assert_array_equal(order, [[1, 0, 2, 3]])
 
 
 def test_first_crossing_and_delay_by_hand():
@@ -252,14 +275,14 @@ def test_evaluate_method_is_json_serialisable_and_csv_round_trips(tmp_path):
     onset = np.where(TRUTH, 0, -1)
     iso = np.where(TRUTH, 2, -1)
     result = m.evaluate_method(SCORES, CANDIDATES, TRUTH, fault_type=TYPES, predicted_set=TRUTH,
-                               onset_step=onset, isolation_step=iso, n_bootstrap=50, ks=(1, 2))
+                               onset_step=onset, isolation_step=iso, n_bootstrap=50, ks=(1, 2), theta=0.55)
     text = json.dumps(m.to_jsonable(result), allow_nan=False)
     back = json.loads(text)
     assert back["topk"]["top-1"]["accuracy"] == pytest.approx(1 / 3)
     assert back["predicted_set"]["micro"]["f1"] == 1.0
     assert back["isolation_delay"]["median"] == 2.0
     assert back["threshold_set"]["by_fault_type"]["gripper"]["precision"] is None
-    records = m.case_records(SCORES, CANDIDATES, TRUTH, method="paper", theta=0.5,
+    records = m.case_records(SCORES, CANDIDATES, TRUTH, method="paper", theta=0.55,
                              model_names=["a", "b", "c"], fault_type=TYPES)
     path = m.write_csv(tmp_path / "cases.csv", records)
     with path.open(newline="") as handle:
@@ -379,3 +402,94 @@ def test_wilson_interval_contains_the_proportion(successes, n, confidence):
     assert 0.0 <= lo <= successes / n + 1e-12 <= hi + 2e-12 <= 1.0 + 2e-12
     wider = m.wilson_interval(successes, n, min(confidence + 0.005, 0.995))
     assert wider[0] <= lo + 1e-12 and wider[1] >= hi - 1e-12
+
+
+# --------------------------------------------------------------------------
+# Paired bootstrap of a top-1 difference
+# --------------------------------------------------------------------------
+
+
+def _paired_oracle(x, y, n_resamples, confidence, seed):
+    """The percentile bootstrap of mean(x - y), written out in NumPy."""
+    d = np.asarray(x, float) - np.asarray(y, float)
+    rng = np.random.default_rng(seed)
+    reps = np.array([d[rng.integers(0, d.size, size=d.size)].mean() for _ in range(n_resamples)])
+    alpha = (1 - confidence) / 2
+    return d.mean(), *np.quantile(reps, [alpha, 1 - alpha])
+
+
+def test_paired_bootstrap_matches_the_numpy_oracle():
+    rng = np.random.default_rng(3)
+    x, y = rng.random(37) < 0.8, rng.random(37) < 0.6
+    got = m.paired_bootstrap(x, y, n_resamples=300, seed=11)
+    assert (got["difference"], got["low"], got["high"]) == pytest.approx(_paired_oracle(x, y, 300, 0.95, 11))
+    assert got["n_cases"] == 37 and got["n_resamples"] == 300 and got["seed"] == 11
+    assert m.paired_bootstrap(x, y, n_resamples=300, seed=11) == got              # seeded
+
+
+def test_paired_bootstrap_agrees_with_the_normal_approximation():
+    """For many cases the percentile interval is close to mean +- z sd(d) / sqrt(n)."""
+    rng = np.random.default_rng(0)
+    x = (rng.random(2000) < 0.85).astype(float)
+    y = np.where(rng.random(2000) < 0.7, x, 1 - x)                      # correlated with x
+    got = m.paired_bootstrap(x, y, n_resamples=2000, seed=0)
+    d = x - y
+    half = 1.959964 * d.std(ddof=1) / math.sqrt(d.size)
+    assert got["low"] == pytest.approx(d.mean() - half, abs=0.006)
+    assert got["high"] == pytest.approx(d.mean() + half, abs=0.006)
+
+
+def test_paired_bootstrap_edge_cases():
+    same = np.array([1.0, 0.0, 1.0, 0.5])
+    got = m.paired_bootstrap(same, same, n_resamples=50)
+    assert (got["difference"], got["low"], got["high"]) == (0.0, 0.0, 0.0)
+    ones, zeros = np.ones(5), np.zeros(5)
+    got = m.paired_bootstrap(ones, zeros, n_resamples=50)
+    assert (got["difference"], got["low"], got["high"]) == (1.0, 1.0, 1.0)
+    empty = m.paired_bootstrap([], [], n_resamples=50)
+    assert all(math.isnan(empty[k]) for k in ("difference", "low", "high")) and empty["n_cases"] == 0
+    with pytest.raises(ValueError, match="same cases"):
+        m.paired_bootstrap(ones, np.ones(4))
+    with pytest.raises(ValueError, match="finite"):
+        m.paired_bootstrap([1.0, np.nan], [0.0, 0.0])
+
+
+def test_paired_top1_difference_uses_the_cases_evaluable_for_both():
+    # method B ranks every model; method A only models 0 and 1 (so case 1, whose cause is model 2,
+    # is evaluable for B alone and left out)
+    truth = np.array([[1, 0, 0], [0, 0, 1], [0, 1, 0], [0, 0, 0]], bool)
+    cand_a = np.array([[1, 1, 0]] * 4, bool)
+    cand_b = np.ones((4, 3), bool)
+    scores_a = np.array([[0.9, 0.1, 0], [0.5, 0.4, 0], [0.2, 0.7, 0], [0.3, 0.3, 0]])
+    scores_b = np.array([[0.1, 0.8, 0.2], [0.1, 0.1, 0.9], [0.3, 0.9, 0.1], [0.3, 0.3, 0.3]])
+    got = m.paired_top1_difference(scores_a, cand_a, scores_b, cand_b, truth, n_resamples=100, seed=1)
+    assert got["n_cases"] == 2                                           # cases 0 and 2
+    assert (got["top1_a"], got["top1_b"]) == (1.0, 0.5)
+    assert got["difference"] == pytest.approx(0.5)
+    hits_a, hits_b = np.array([1.0, 1.0]), np.array([0.0, 1.0])
+    assert (got["low"], got["high"]) == pytest.approx(_paired_oracle(hits_a, hits_b, 100, 0.95, 1)[1:])
+
+
+def test_summary_rows_are_the_documented_schema_and_feed_summary_table():
+    res = {"exact": m.evaluate_method(SCORES, CANDIDATES, TRUTH, n_bootstrap=10)}
+    row, = m.summary_rows(res, {"exact": "exact, EM"})
+    assert tuple(row) == m.SUMMARY_FIELDS
+    top1 = res["exact"]["topk"]["top-1"]
+    assert row["description"] == "exact, EM" and row["cases"] == 3
+    assert row["top1"] == top1["accuracy"] and row["top1_ci"] == [top1["ci_low"], top1["ci_high"]]
+    assert row["top2"] == res["exact"]["topk"]["top-2"]["accuracy"]
+    assert row["f1_micro"] == res["exact"]["threshold_set"]["micro"]["f1"]
+    assert row["ece"] == res["exact"]["calibration"]["ece"]
+    table, = m.summary_table(res)
+    assert (table["n_evaluable"], table["top-1"], table["F1 micro (theta)"], table["ECE"]) == (
+        row["cases"], row["top1"], row["f1_micro"], row["ece"])
+
+
+def test_case_records_name_models_per_case():
+    names = np.array([["vision(A)", "gripper", "x"]] * 2 + [["vision(B)", "gripper", "x"]] * 2)
+    records = m.case_records(SCORES, CANDIDATES, TRUTH, method="exact", model_names=names,
+                             extra={"seed": 7})
+    assert records[0]["seed"] == 7 and list(records[0])[0] == "seed"
+    assert records[2]["true_causes"] == "vision(B);gripper" and records[0]["top_model"] == "vision(A)"
+    with pytest.raises(ValueError, match="model_names"):
+        m.case_records(SCORES, CANDIDATES, TRUTH, method="exact", model_names=["a"])
