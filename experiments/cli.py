@@ -367,9 +367,9 @@ def _add_isolate(sub):
 def _cmd_isolate(a) -> int:
     import numpy as np
 
+    from experiments.methods import model_display_names
     from hhmm_jax.fileio import atomic_write_json
     from hhmm_jax.inference import filter_exact
-    from experiments.methods import model_display_names
     from hhmm_jax.isolation import condition_on_action, isolation_records, rank_candidates
     from hhmm_jax.paper import paper_posterior
     if a.out:

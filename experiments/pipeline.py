@@ -34,14 +34,12 @@ and steps 5 and 6 (the simulator's scenarios, the UCI study) are skipped.
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
-
-import math
-from typing import NamedTuple
 
 from experiments import metrics as M
 from experiments import plots
@@ -492,7 +490,10 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
                                  "these traces do not have them (imported logs label only u)"}
         save_params(run.file(name(seed, "params_hand.json")), hand, spec, provenance={"method": "hand-set defaults"})
         return {"em": em_info, "counting": c_info}
-    learned = [run.step(step(seed, "learn"), lambda seed=seed: learn_step(seed), log) for seed in seeds][0]
+    learned = None                                 # the report shows the first seed's learning
+    for seed in seeds:
+        result = run.step(step(seed, "learn"), lambda seed=seed: learn_step(seed), log)
+        learned = result if learned is None else learned
 
     def evaluate_step():
         replicas, per_seed, records, n_heldout = [], [], [], 0

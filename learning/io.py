@@ -3,10 +3,16 @@
 The file is :func:`hhmm_jax.params.save_params`'s JSON document; its
 ``provenance`` object records how the parameters were learned::
 
-    {"method": "em" | "supervised" | "gradient:likelihood" | "gradient:isolation" | ...,
+    {"method": "em" | "count" | "gradient" | ...,
      "data": "<free text: which traces, how many plans>",
      "seed": <int or null>, "iterations": <int or null>,
      "final_log_likelihood": <float or null>, "learning": "learning package", ...extra}
+
+:func:`experiments.pipeline.learn` (the main job and ``hhmm-fi learn``) writes
+every learned file through :func:`save_learned`, with ``method`` one of
+``em``, ``count``, ``gradient`` and its settings as extra keys (``prior``,
+``tol``, ``max_iter``, ``converged``; ``models_per_group``; ``epochs``,
+``best_epoch``).
 """
 
 from __future__ import annotations

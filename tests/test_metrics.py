@@ -489,7 +489,7 @@ def test_case_records_name_models_per_case():
     names = np.array([["vision(A)", "gripper", "x"]] * 2 + [["vision(B)", "gripper", "x"]] * 2)
     records = m.case_records(SCORES, CANDIDATES, TRUTH, method="exact", model_names=names,
                              extra={"seed": 7})
-    assert records[0]["seed"] == 7 and list(records[0])[0] == "seed"
+    assert records[0]["seed"] == 7 and next(iter(records[0])) == "seed"
     assert records[2]["true_causes"] == "vision(B);gripper" and records[0]["top_model"] == "vision(A)"
     with pytest.raises(ValueError, match="model_names"):
         m.case_records(SCORES, CANDIDATES, TRUTH, method="exact", model_names=["a"])

@@ -8,10 +8,16 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import metrics as M
 from experiments import methods
+from experiments import metrics as M
 from experiments import pipeline as P
-from experiments.methods import METHODS, Method, MethodOutput, evaluation_cases, model_display_names
+from experiments.methods import (
+    METHODS,
+    Method,
+    MethodOutput,
+    evaluation_cases,
+    model_display_names,
+)
 from hhmm_jax.batch import model_names
 from hhmm_jax.inference import filter_exact
 from hhmm_jax.isolation import rank_candidates
@@ -191,7 +197,7 @@ def test_model_display_names_match_the_specs_and_use_object_names(held):
     assert named[1][len(expected[1]):] == ["", ""] and objects[0][:3] == ["cup", "jar", ""]   # padding; unbound
     default, _ = model_display_names(SPEC, batch)
     assert default[0][:2] == ["vision(A)", "vision(B)"] and default[1][0] == "vision(A)"
-    tr, cases = held
+    _, cases = held
     assert cases.names.shape == cases.candidates.shape
     assert set(cases.names[cases.model_mask].tolist()) <= {"vision(A)", "vision(B)", "localization", "gripper",
                                                            "external"}
