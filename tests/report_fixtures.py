@@ -9,7 +9,7 @@ import numpy as np
 
 from experiments import metrics as M
 from experiments import plots
-from experiments.pipeline import summary_rows
+from experiments.methods import METHODS as REGISTRY
 
 METHODS = ("paper_mode", "exact", "exact_counted")
 LEARNED = {"em": {"iterations": 4, "converged": True, "final_log_likelihood": -101.5,
@@ -31,7 +31,7 @@ def write_run_folder(folder: Path, seed: int = 0) -> Path:
                for name, s in sharpness.items()}
     folder.mkdir(parents=True, exist_ok=True)
     metrics = {"config": {"seed": seed, "scale": "test", "source": "synthetic", "theta": 0.5},
-               "n_cases": n, "n_heldout": n, "methods": methods, "summary": summary_rows(methods)}
+               "n_cases": n, "n_heldout": n, "methods": methods, "summary": M.summary_rows(methods, {n: REGISTRY[n].title for n in methods})}
     (folder / "metrics.json").write_text(json.dumps(M.to_jsonable(metrics)))
     bars = M.accuracy_bar_arrays(methods, ("top-1", "top-2"))
     plots.save_png(plots.plot_accuracy_bars(bars["values"], bars["ci_low"], bars["ci_high"], bars["group_labels"],
