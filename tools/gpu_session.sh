@@ -9,6 +9,7 @@
 #   bash tools/gpu_session.sh mjxsweep   # MJX speed levers (model variants), carry .whl
 #   bash tools/gpu_session.sh prefetch   # the filter kernel with prefetch=True against without, B = 1e6 (~1.5 min)
 #   bash tools/gpu_session.sh kernelab   # the filter kernel of .wpa/old_fast.py against this tree's, B = 1e6 (carry .wpa)
+#   bash tools/gpu_session.sh gate       # this tree's kernels against an earlier tree's (.wpa/old), one machine
 #   bash tools/gpu_session.sh defaults   # filter and Viterbi with this tree's defaults against the earlier ones (carry .bench_site)
 #   bash tools/gpu_session.sh estep      # the Pallas E-step by loop option, 1e6 plans
 #   bash tools/gpu_session.sh sharded    # the sharded entry points against the unsharded ones, 1e6 plans
@@ -103,6 +104,21 @@ case "${1:-jax}" in
       pallas,pallas_u2,pallas_u2_rcp,pallas_u4_rcp,pallas_end,pallas_end_u2,pallas_end_rcp,pallas_end_u2_rcp,pallas_end_u4_rcp,pallas_end_bb32_u2_rcp,pallas_end_u2_rcp_pf,pallas_end_bb32_u2_rcp_pf
     (PYTHONPATH=. timeout 120 python3 benchmarks/bench_inference.py --sizes 1e5 --repeat 3 --max-exact 1e5 \
       --variants exact,pallas_u2_rcp,pallas_end_u2_rcp --out "$OUT/inference_rcp_check.json" 2>&1 | grep -E "^ +100000 ")
+    ;;
+  gate)   # issue 15's gate: this tree's filter, Viterbi and EM kernels against a committed earlier tree's, one
+          # machine, side by side; the earlier tree travels in .wpa/old (`rm -rf .wpa/old && mkdir -p .wpa/old &&
+          # git archive REV hhmm_jax learning experiments/bench_inference.py benchmarks/bench_inference.py
+          # experiments/bench_learning.py benchmarks/bench_learning.py 2>/dev/null | tar x -C .wpa/old`; carry .wpa)
+    for tree in .wpa/old .; do
+      name=$([ $tree = . ] && echo new || echo old)
+      script=$(ls $tree/benchmarks/bench_inference.py $tree/experiments/bench_inference.py 2>/dev/null | head -1)
+      (cd $tree && PYTHONPATH=. timeout 200 python3 ${script#$tree/} --sizes 1e5,1e6 --repeat 5 --max-exact 1e5 \
+        --variants exact,pallas,pallas_end,viterbi_exact,viterbi_pallas --out "$OUT/gate_inference_$name.json" \
+        2>&1 | tee "$OUT/gate_inference_$name.log" | grep -E "^ +(100000|1000000) " | sed "s/^/$name /")
+      lscript=$(ls $tree/benchmarks/bench_learning.py $tree/experiments/bench_learning.py 2>/dev/null | head -1)
+      (cd $tree && PYTHONPATH=. timeout 120 python3 ${lscript#$tree/} --no-flat --sizes 1e6 --ref-T 256 --ref-K 16 \
+        --engines auto --sweep-iters 3 --repeats 2 --out "$OUT/gate_em_$name.json" 2>&1 | tail -3 | sed "s/^/$name /")
+    done
     ;;
   defaults)   # issue 6 after the fifth session's defaults (unroll=4, fast_reciprocal): filter and Viterbi at 1e5
               # and 1e6 against the previous defaults (_u1_div), exact and dynamax at 1e5 (carry .bench_site)
