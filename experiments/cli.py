@@ -62,6 +62,8 @@ def _add_run(sub):
                    help="folder of the UCI robot execution failures (default: $HHMM_UCI_DATA or "
                         "../shared/data/uci-robot-execution-failures beside the repository)")
     p.add_argument("--no-scenarios", action="store_true", help="skip the paper's scenarios and Table 2")
+    p.add_argument("--uci-repeats", type=int, default=3,
+                   help="repeats of the UCI study's grouped 5-fold CV (default 3; hhmm-fi uci --repeats 10 for the full table)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
     p.add_argument("--resume", action="store_true", help="finish an interrupted run in the same folder")
 
@@ -70,7 +72,7 @@ def _cmd_run(a) -> int:
     from experiments.pipeline import RunConfig, run_pipeline
     cfg = RunConfig(seed=a.seed, scale="gpu" if a.gpu else a.scale, source=a.source, theta=a.theta, at=a.at,
                     max_objects=a.max_objects, uci_data=str(a.uci_data) if a.uci_data else None,
-                    scenarios=not a.no_scenarios)
+                    scenarios=not a.no_scenarios, uci_repeats=a.uci_repeats)
     report = run_pipeline(cfg, a.out, overwrite=a.overwrite, resume=a.resume)
     summary = json.loads((a.out / "metrics.json").read_text())["summary"]
     print(f"\nIsolation on {summary[0]['cases'] if summary else 0} held-out failures (top-1 accuracy, 95% CI):")
@@ -313,13 +315,16 @@ def _add_uci(sub):
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--seed", type=int, default=0, help="cross-validation seed (default 0)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    from experiments.uci_study import add_study_options
+    add_study_options(p)
 
 
 def _cmd_uci(a) -> int:
     from experiments.pipeline import default_uci_dir
     from experiments.uci import run_uci_study
+    from experiments.uci_study import study_settings
     _refuse_existing(a.out / "uci_summary.json", a.overwrite)
-    res = run_uci_study(a.data or default_uci_dir(), a.out, seed=a.seed)
+    res = run_uci_study(a.data or default_uci_dir(), a.out, seed=a.seed, **study_settings(a))
     print(json.dumps(res.get("summary", res), indent=1, default=str)[:4000])
     return 0
 

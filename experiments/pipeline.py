@@ -62,6 +62,7 @@ class RunConfig:
         runs ``200 x max_objects`` observation steps (:func:`sim_config`), enough for every object's
         fetch-and-place.
       uci_data: folder of the UCI data set (``None``: :func:`default_uci_dir`); skipped if absent.
+      uci_repeats: repeats of the UCI study's 5-fold grouped CV (``hhmm-fi uci --repeats 10`` for the full table).
       scenarios: reproduce the paper's scenarios and Table 2.
     """
 
@@ -73,6 +74,7 @@ class RunConfig:
     max_objects: int = 2
     uci_data: str | None = None
     scenarios: bool = True
+    uci_repeats: int = 3
 
     def __post_init__(self):
         if self.scale not in SCALES:
@@ -274,7 +276,7 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
         if not uci_dir.exists():
             return {"skipped": f"UCI data not found at {uci_dir} (set --uci-data or HHMM_UCI_DATA)"}
         from experiments.uci import run_uci_study
-        return M.to_jsonable(run_uci_study(uci_dir, run.file("uci"), seed=config.seed))
+        return M.to_jsonable(run_uci_study(uci_dir, run.file("uci"), seed=config.seed, repeats=config.uci_repeats))
     uci = run.step("uci", uci_step, log)
 
     def report_step():

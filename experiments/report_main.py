@@ -43,10 +43,15 @@ EXPLAIN = {
                "other object and put it down (actions related to one model); scenario III, one approach "
                "that fails, relates 3 of 5 models and matches the paper's gain."),
     "uci": ("Real data: force/torque traces of a robot arm after a failure (UCI Robot Execution "
-            "Failures). Per-class HMMs learned with our EM on discretised readings classify held-out "
-            "traces by likelihood; cross-validation groups identical traces so no test trace leaks into "
-            "training. LP4 (coarse) and LP5 (fine) label the same traces at two levels: the hierarchical "
-            "classifier predicts the coarse class first, then the fine class within it."),
+            "Failures). Repeated grouped cross-validation (folds group identical traces, so no test trace "
+            "leaks into training); on the same folds, in the same run: our per-class HMMs (the engine's "
+            "EM and exact filter on discretised readings) with the original setting and with the setting "
+            "chosen by nested CV inside the training folds, against a random forest, logistic regression, "
+            "1-NN, a Gaussian HMM and the majority class. Mean ± standard deviation over the repeats; "
+            "paired exact McNemar tests per repeat. This validates the engine as a per-class HMM "
+            "classifier, not the paper's failure isolation (one always-active model per trace: no "
+            "parallel models, relations or noisy-OR). The two-stage LP5 classifier uses LP5's records "
+            "only; the LP4 -> LP5 transfer trains on LP4 and tests on the LP5 records not in LP4."),
 }
 
 
@@ -133,27 +138,17 @@ def write_main_report(run: Path, config, learned: dict, evaluation: dict, scen: 
 def _uci_blocks(run: Path, uci: dict) -> list:
     if "skipped" in uci:
         return [uci["skipped"]]
+    from experiments.uci_study import METHODS, accuracy_rows, aim_rows, paired_rows, per_class_rows
+    c = uci.get("config", {})
     blocks: list[Any] = [f"{uci.get('n_records')} records, {uci.get('n_distinct')} distinct traces; "
-                         f"settings {json.dumps(uci.get('config', {}))}."]
-    problems = uci.get("problems", {})
-    rows, per_class = [], []
-
-    def row(name, res, base):
-        lo, hi = res["accuracy_ci95"]
-        return {"problem": name, "traces": res["n"], "accuracy": res["accuracy"], "95% CI": _fmt_ci(lo, hi),
-                "macro F1": res["macro_f1"], "majority baseline": None if base is None else base["accuracy"]}
-
-    for name, p in problems.items():
-        rows.append(row(name.upper(), p["hmm"], p.get("majority_baseline")))
-        for cls, v in p["hmm"].get("per_class", {}).items():
-            per_class.append({"problem": name.upper(), "class": cls, **v})
-        hier = p.get("hierarchical_lp4_lp5")
-        if hier:
-            rows.append(row("LP4 -> LP5 (hierarchical)", hier, None))
-            for cls, v in hier.get("per_class", {}).items():
-                per_class.append({"problem": "LP4->LP5", "class": cls, **v})
-    blocks.append(Table(rows, caption="Per-problem accuracy (95% Wilson interval) against the majority class"))
-    blocks.append(Table(per_class, caption="Per-class precision, recall, F1 and support"))
+                         f"{c.get('repeats')} x {c.get('n_folds')} grouped folds (the full 10 x 5 table: "
+                         "docs/uci.md, from hhmm-fi uci --repeats 10); settings " + json.dumps(c) + ".",
+                         Table({"method": list(METHODS), "what": list(METHODS.values())})]
+    blocks.append(Table(accuracy_rows(uci, "accuracy"), caption="Accuracy, mean ± sd over repeats"))
+    blocks.append(Table(accuracy_rows(uci, "macro_f1"), caption="Macro-F1, mean ± sd over repeats"))
+    blocks.append(Table(paired_rows(uci), caption="Paired tests: exact McNemar per repeat, A - B over repeats"))
+    blocks.append(Table(per_class_rows(uci), caption="Per-class recall, mean over repeats"))
+    blocks.append(Table(aim_rows(uci), caption="Ours (improved) against the best baseline: mean accuracy gap"))
     uci_dir = run / "uci"
     if uci_dir.exists():
         for p in sorted(uci_dir.glob("*.png")):

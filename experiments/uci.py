@@ -23,16 +23,18 @@ test.
 
 Discretisation (fitted on the TRAINING fold only)
 -------------------------------------------------
-:class:`QuantileDiscretiser`. Features per time step, default ``"force_torque"``:
-the six raw components ``Fx, Fy, Fz, Tx, Ty, Tz`` plus the force magnitude
-``|F|`` and torque magnitude ``|T|`` (8 channels). Each feature is cut at its
-empirical quantiles ``1/n, .., (n-1)/n`` (``n = n_bins``, default 4) computed
-on the training traces of the fold only (all 15 steps pooled); ties of the
+:class:`Discretiser`. Feature sets (:func:`features`): ``"components"`` (the
+six readings), ``"force_torque"`` (plus the force and torque magnitudes
+``|F|``, ``|T|``: 8 channels, the original setting) and ``"force_torque_diff"``
+(plus the step-to-step change of each reading: 14). Each channel is cut into
+at most ``n_bins`` symbols, on the training traces of the fold only (all 15
+steps pooled), either at its empirical quantiles ``1/n, .., (n-1)/n``
+(``"quantile"``) or at the splits of a best-first Gini tree that separates the
+training classes (``"supervised"``, :func:`supervised_edges`). Ties of the
 integer readings may merge edges, so a channel can use fewer than ``n``
 symbols (its spec still declares ``n``; unused symbols keep only the Dirichlet
 pseudo-count mass). Symbol ``v`` = number of edges ``<= x`` (``np.searchsorted``,
 right side), so values outside the training range fall in the end bins.
-``"components"`` uses the six raw components only.
 
 Models and classification
 -------------------------
@@ -41,39 +43,31 @@ channel per feature, always active over one action of 15 steps. With one
 action the upper state ``u`` is drawn once and stays fixed, so each class model
 is a two-component mixture (``u``) of 2-state HMMs over ``z`` whose emissions
 (per channel, given ``z``) are shared by the components: 4 hidden states in
-the flattened chain. Per class, parameters are fitted by Baum-Welch EM
-(:func:`learning.em.fit_em`, MAP with pseudo-count 0.5) on all training traces of that class
-batched into one :class:`~hhmm_jax.batch.PlanBatch`. A held-out trace goes to
+the flattened chain, fixed by the engine's model. Per class, parameters are
+fitted by Baum-Welch EM (:func:`learning.em.fit_em`, MAP with pseudo-count
+0.5) on all training traces of that class batched into one
+:class:`~hhmm_jax.batch.PlanBatch`. A held-out trace goes to
 ``argmax_c log p(y | class c) + log prior_c`` with ``log p`` from
 :func:`hhmm_jax.inference.filter_exact` and the prior the class frequency in
-the training fold (add-one smoothed).
+the training fold (add-one smoothed): :func:`hmm_fit_score`.
 
-Hierarchical LP4 -> LP5
------------------------
-LP5's fine labels refine LP4's coarse ones on the 116 shared traces; the
-refinement map (fine -> coarse) is read off those traces
-(:func:`refinement_map`; it must be a function or loading fails). On LP5's
-folds, coarse class models are trained on the training traces relabelled
-coarse; a test trace is classified coarse first, then among the fine classes
-that refine the predicted coarse class (fine models of the flat LP5 run,
-same folds). Compared against flat LP5 classification in the summary.
+:class:`HMMConfig` is one setting (bins, features, edges); :data:`CURRENT`
+the original one. :func:`select_hmm_config` picks a setting from a grid
+(:func:`candidate_grid`) by grouped CV inside the traces it is given (the
+training fold: nested CV). The repeated study, the baselines, the two-stage
+LP5 classifier and the LP4 -> LP5 transfer are in :mod:`experiments.uci_study`.
 
 Metrics
 -------
 Per class precision, recall, F1 and support, confusion matrices, accuracy with
-a Wilson 95% score interval, macro F1, and a majority-class baseline (the
-training fold's most frequent class predicted for all test traces).
+a Wilson 95% score interval and macro F1 (:func:`classification_report`).
 """
 
 from __future__ import annotations
 
-import argparse
-import csv
 import dataclasses
 import hashlib
-import json
 import os
-import time
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -289,49 +283,119 @@ def shared_traces(data: UCIData) -> dict[str, int]:
 
 # ---- discretisation --------------------------------------------------------------------------------
 
+FEATURE_KINDS: tuple[str, ...] = ("components", "force_torque", "force_torque_diff")
+
+
 def features(traces: np.ndarray, kind: str = "force_torque") -> tuple[np.ndarray, tuple[str, ...]]:
-    """``[N, 15, F]`` float features of ``[N, 15, 6]`` readings and their names."""
+    """``[N, 15, F]`` float features of ``[N, 15, 6]`` readings and their names.
+
+    ``components``: the six readings; ``force_torque``: plus ``|F|`` and ``|T|``
+    (8); ``force_torque_diff``: plus the step-to-step change of each reading
+    (``dFx`` .. ``dTz``, 0 at the first step; 14).
+    """
     x = np.asarray(traces, np.float64)
     if kind == "components":
         return x, AXES
-    if kind == "force_torque":
-        fm = np.linalg.norm(x[..., :3], axis=-1, keepdims=True)
-        tm = np.linalg.norm(x[..., 3:], axis=-1, keepdims=True)
-        return np.concatenate([x, fm, tm], -1), AXES + ("|F|", "|T|")
-    raise ValueError(f"features: unknown kind {kind!r}; use 'force_torque' or 'components'")
+    if kind not in FEATURE_KINDS:
+        raise ValueError(f"features: unknown kind {kind!r}; use one of {list(FEATURE_KINDS)}")
+    fm = np.linalg.norm(x[..., :3], axis=-1, keepdims=True)
+    tm = np.linalg.norm(x[..., 3:], axis=-1, keepdims=True)
+    out, names = np.concatenate([x, fm, tm], -1), AXES + ("|F|", "|T|")
+    if kind == "force_torque_diff":
+        d = np.diff(x, axis=1, prepend=x[:, :1])
+        out, names = np.concatenate([out, d], -1), names + tuple(f"d{a}" for a in AXES)
+    return out, names
+
+
+def _best_split(v: np.ndarray, cum: np.ndarray, lo: int, hi: int, min_leaf: int) -> tuple[float, int]:
+    """Best Gini split of the sorted slice ``v[lo:hi]``: ``(impurity decrease x items, cut index)``."""
+    i = np.arange(lo + min_leaf, hi - min_leaf + 1)
+    i = i[v[i - 1] < v[np.minimum(i, len(v) - 1)]] if len(i) else i
+    if len(i) == 0:
+        return 0.0, -1
+    left, right, node = cum[i] - cum[lo], cum[hi] - cum[i], cum[hi] - cum[lo]
+    nl, nr, n = left.sum(1), right.sum(1), node.sum()
+    gain = (n - (node ** 2).sum() / n) - (nl - (left ** 2).sum(1) / nl) - (nr - (right ** 2).sum(1) / nr)
+    j = int(np.argmax(gain))
+    return float(gain[j]), int(i[j])
+
+
+def supervised_edges(values: np.ndarray, labels: np.ndarray, n_bins: int) -> np.ndarray:
+    """Sorted interior cut points of one channel that best separate ``labels``.
+
+    A best-first classification tree on the pooled values ``[n]`` with their
+    traces' labels ``[n]`` (Gini impurity, at most ``n_bins`` leaves, leaves of
+    at least 2% of the values, cuts midway between neighbouring values: the
+    splits of scikit-learn's ``DecisionTreeClassifier(max_leaf_nodes=n_bins)``);
+    fewer than ``n_bins - 1`` edges where no split lowers the impurity.
+    """
+    values = np.asarray(values, np.float64)
+    order = np.argsort(values, kind="stable")
+    v = values[order]
+    codes = np.unique(np.asarray(labels), return_inverse=True)[1][order]
+    cum = np.zeros((len(v) + 1, codes.max() + 1))
+    cum[1:] = np.cumsum(np.eye(codes.max() + 1)[codes], 0)
+    min_leaf = max(1, len(v) // 50)
+    leaves = {(0, len(v)): _best_split(v, cum, 0, len(v), min_leaf)}
+    edges = []
+    while len(leaves) < n_bins:
+        (lo, hi), (gain, i) = max(leaves.items(), key=lambda kv: kv[1][0])
+        if gain <= 1e-12 or i < 0:
+            break
+        del leaves[(lo, hi)]
+        edges.append((v[i - 1] + v[i]) / 2)
+        leaves[(lo, i)] = _best_split(v, cum, lo, i, min_leaf)
+        leaves[(i, hi)] = _best_split(v, cum, i, hi, min_leaf)
+    return np.sort(np.asarray(edges, np.float64))
+
+
+THRESHOLDS: tuple[str, ...] = ("quantile", "supervised")
 
 
 @dataclasses.dataclass
-class QuantileDiscretiser:
-    """Per-feature quantile bins, fitted on training traces only (see the module docstring).
+class Discretiser:
+    """Per-feature bins, fitted on training traces only (see the module docstring).
 
     Attributes:
       n_bins: symbols per channel (>= 2).
-      kind: feature set, ``"force_torque"`` (8 channels) or ``"components"`` (6).
+      kind: feature set (:data:`FEATURE_KINDS`).
+      thresholds: ``"quantile"`` (edges at the pooled quantiles ``1/n .. (n-1)/n``)
+        or ``"supervised"`` (:func:`supervised_edges`, needs the labels).
       edges: after :meth:`fit`, one sorted array of interior cut points per channel.
       fitted_ids: trace ids of the traces it was fitted on (audit trail for leakage tests).
     """
 
     n_bins: int = 4
     kind: str = "force_torque"
+    thresholds: str = "quantile"
     edges: list | None = None
     names: tuple[str, ...] = ()
     fitted_ids: frozenset = frozenset()
 
-    def fit(self, traces: np.ndarray, ids: Sequence[str] | None = None) -> "QuantileDiscretiser":
+    def fit(self, traces: np.ndarray, ids: Sequence[str] | None = None,
+            labels: Sequence[str] | None = None) -> "Discretiser":
+        """Fit on ``[N, 15, 6]`` training readings (``labels [N]`` for supervised thresholds)."""
         if self.n_bins < 2:
             raise ValueError(f"n_bins: need >= 2 symbols per channel, got {self.n_bins}")
+        if self.thresholds not in THRESHOLDS:
+            raise ValueError(f"thresholds: unknown {self.thresholds!r}; use one of {list(THRESHOLDS)}")
         x, self.names = features(traces, self.kind)
         flat = x.reshape(-1, x.shape[-1])
-        qs = np.arange(1, self.n_bins) / self.n_bins
-        self.edges = [np.unique(np.quantile(flat[:, c], qs)) for c in range(flat.shape[1])]
+        if self.thresholds == "quantile":
+            qs = np.arange(1, self.n_bins) / self.n_bins
+            self.edges = [np.unique(np.quantile(flat[:, c], qs)) for c in range(flat.shape[1])]
+        else:
+            if labels is None or len(labels) != len(x):
+                raise ValueError("labels: supervised thresholds need one label per training trace")
+            lab = np.repeat(np.asarray(labels), x.shape[1])
+            self.edges = [supervised_edges(flat[:, c], lab, self.n_bins) for c in range(flat.shape[1])]
         self.fitted_ids = frozenset(ids) if ids is not None else frozenset()
         return self
 
     def transform(self, traces: np.ndarray) -> np.ndarray:
         """``[N, 15, C]`` int symbols in ``0 .. n_bins - 1``."""
         if self.edges is None:
-            raise RuntimeError("QuantileDiscretiser.transform before fit")
+            raise RuntimeError("Discretiser.transform before fit")
         x, _ = features(traces, self.kind)
         out = np.stack([np.searchsorted(e, x[..., c], side="right") for c, e in enumerate(self.edges)], -1)
         return out.astype(np.int8)
@@ -390,12 +454,18 @@ def flat_spec(n_channels: int, n_bins: int, names: Sequence[str] | None = None):
                 relations=(("move_to_loc", ("ft",)),), object_classes=("part",))
 
 
+#: Plans per batch at least: with sizes 16, 32, 64, 128 only, the study's fits and scores share a few
+#: compiled EM loops and filters per (channels, symbols); larger pads cost compute on tiny classes.
+PAD_PLANS = 16
+
+
 def make_batch(symbols: np.ndarray, spec, pad_to: int | None = None):
-    """One flat plan per trace (``[N, 15, C]`` symbols), padded to ``pad_to`` plans (power of two)."""
+    """One flat plan per trace (``[N, 15, C]`` symbols), padded to ``pad_to`` plans (default: the
+    next power of two, at least :data:`PAD_PLANS`)."""
     from hhmm_jax.batch import Action, Plan, bucket, build_batch
     N, T, C = symbols.shape
     plans = [Plan((), (Action("move_to_loc", "dest", 0, T),), s[:, None, :]) for s in symbols]
-    B = pad_to or bucket(N, 8)
+    B = pad_to or max(PAD_PLANS, bucket(N, 8))
     return build_batch(plans, spec, shape=(B, bucket(T, 8), 4, 4))
 
 
@@ -485,16 +555,33 @@ def classification_report(y_true: Sequence[str], y_pred: Sequence[str],
             "per_class": per, "classes": list(classes), "confusion": cm.tolist()}
 
 
-# ---- the study -----------------------------------------------------------------------------------
+# ---- our classifier: per-class HMMs on discretised readings ---------------------------------------
 
-@dataclasses.dataclass
-class StudyConfig:
-    seed: int = 0
-    n_folds: int = 5
+@dataclasses.dataclass(frozen=True)
+class HMMConfig:
+    """One setting of our classifier: symbols per channel, feature set, how edges are cut."""
+
     n_bins: int = 4
     features: str = "force_torque"
-    n_iter: int = 25
-    n_restarts: int = 1
+    thresholds: str = "quantile"
+
+    @property
+    def name(self) -> str:
+        return f"{self.features}/{self.thresholds}/{self.n_bins}"
+
+
+#: The study's original setting ("ours, current").
+CURRENT = HMMConfig()
+
+
+def candidate_grid(bins: Sequence[int] = (4, 6, 8),
+                   feature_kinds: Sequence[str] = ("force_torque", "force_torque_diff"),
+                   thresholds: Sequence[str] = THRESHOLDS) -> list[HMMConfig]:
+    """All combinations, simplest first (fewer bins, quantile edges, fewer features): ties go to it."""
+    for b in bins:
+        if b < 2:
+            raise ValueError(f"bins: need >= 2 symbols per channel, got {b}")
+    return [HMMConfig(b, f, t) for b in bins for t in thresholds for f in feature_kinds]
 
 
 def _log_prior(train_labels: np.ndarray, classes: Sequence[str]) -> np.ndarray:
@@ -502,9 +589,8 @@ def _log_prior(train_labels: np.ndarray, classes: Sequence[str]) -> np.ndarray:
     return np.log((counts + 1) / (counts.sum() + len(classes)))
 
 
-def _fit_classes(sym_train, lab_train, classes, spec, rng, cfg, info_sink):
-    """Per-class EM (best of ``n_restarts`` by final log-likelihood). One PlanBatch per class,
-    padded to a power-of-two plan count so fits of similar size share one compiled loop."""
+def _fit_classes(sym_train, lab_train, classes, spec, rng, n_iter, n_restarts, info_sink):
+    """Per-class EM (best of ``n_restarts`` by final log-likelihood); ``None`` for an absent class."""
     out = {}
     for c in classes:
         s = sym_train[lab_train == c]
@@ -512,12 +598,13 @@ def _fit_classes(sym_train, lab_train, classes, spec, rng, cfg, info_sink):
             out[c] = None
             continue
         best = None
-        for _ in range(cfg.n_restarts):
-            p, info = fit_class_model(s, spec, rng, cfg.n_iter)
+        for _ in range(n_restarts):
+            p, info = fit_class_model(s, spec, rng, n_iter)
             if best is None or info["loglik"][-1] > best[1]["loglik"][-1]:
                 best = (p, info)
         out[c] = best[0]
-        info_sink.append({"class": c, "n_train": int(len(s)), **best[1]})
+        if info_sink is not None:
+            info_sink.append({"class": c, "n_train": int(len(s)), **best[1]})
     return out
 
 
@@ -527,61 +614,57 @@ def _scores(models, sym, spec, classes):
     if present:
         got = score(present, sym, spec)
         for j, c in enumerate(present):
-            ll[:, classes.index(c)] = got[:, j]
+            ll[:, list(classes).index(c)] = got[:, j]
     return ll
 
 
-def run_problem(data: UCIData, cfg: StudyConfig, coarse_map: Mapping[str, str] | None = None) -> dict:
-    """Grouped stratified CV of per-class HMM classification on one problem's records.
+def hmm_fit_score(train_traces: np.ndarray, train_labels: np.ndarray, train_ids: Sequence[str],
+                  test_traces: np.ndarray, classes: Sequence[str], cfg: HMMConfig,
+                  rng: np.random.Generator, n_iter: int = 25, n_restarts: int = 1,
+                  info_sink: list | None = None) -> tuple[np.ndarray, Discretiser]:
+    """Fit our classifier on the training traces only and score the test traces.
 
-    With ``coarse_map`` (fine -> coarse labels), also runs the hierarchical
-    classifier (coarse first, then fine within the predicted coarse class) on
-    the same folds. Returns reports, per-item predictions and fold audit data.
+    Args:
+      train_traces: ``[N, 15, 6]``; train_labels: ``[N]``; train_ids: ``[N]`` trace ids.
+      test_traces: ``[M, 15, 6]``.
+      classes: the ``K`` class labels (columns; a class absent from training scores ``-inf``).
+    Returns:
+      ``([M, K] log p(y | class) + log prior, the fitted discretiser)``.
     """
-    classes = sorted(set(data.labels.tolist()))
-    folds = grouped_stratified_folds(data.labels, data.ids, cfg.n_folds, cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    pred = np.empty(len(data), object)
-    base = np.empty(len(data), object)
-    hpred = np.empty(len(data), object)
-    hcoarse = np.empty(len(data), object)
-    fold_audit, em_info = [], []
-    coarse_classes = sorted(set(coarse_map.values())) if coarse_map else []
-    for f, test in enumerate(folds):
-        train = np.setdiff1d(np.arange(len(data)), test)
-        disc = QuantileDiscretiser(cfg.n_bins, cfg.features).fit(data.traces[train], data.ids[train])
-        spec = flat_spec(len(disc.edges), cfg.n_bins, disc.names)
-        s_tr, s_te = disc.transform(data.traces[train]), disc.transform(data.traces[test])
-        y_tr = data.labels[train]
-        models = _fit_classes(s_tr, y_tr, classes, spec, rng, cfg, em_info)
-        ll = _scores(models, s_te, spec, classes) + _log_prior(y_tr, classes)
-        pred[test] = np.asarray(classes)[ll.argmax(1)]
-        vals, counts = np.unique(y_tr, return_counts=True)
-        base[test] = vals[np.argmax(counts)]
-        if coarse_map:
-            yc_tr = np.asarray([coarse_map[y] for y in y_tr])
-            cmodels = _fit_classes(s_tr, yc_tr, coarse_classes, spec, rng, cfg, em_info)
-            cll = _scores(cmodels, s_te, spec, coarse_classes) + _log_prior(yc_tr, coarse_classes)
-            cp = np.asarray(coarse_classes)[cll.argmax(1)]
-            hcoarse[test] = cp
-            allowed = np.asarray([[coarse_map[c] == k for c in classes] for k in cp])
-            hll = np.where(allowed, ll, -np.inf)
-            hpred[test] = np.asarray(classes)[hll.argmax(1)]
-        fold_audit.append({"fold": f, "test": test.tolist(), "train_ids": sorted(set(data.ids[train])),
-                           "test_ids": sorted(set(data.ids[test])),
-                           "discretiser_fitted_ids": sorted(disc.fitted_ids),
-                           "edges": [e.tolist() for e in disc.edges]})
-    out = {"classes": classes, "report": classification_report(data.labels, pred, classes),
-           "majority_baseline": classification_report(data.labels, base, classes),
-           "predictions": pred.tolist(), "baseline_predictions": base.tolist(),
-           "labels": data.labels.tolist(), "folds": fold_audit, "em": em_info}
-    if coarse_map:
-        true_c = [coarse_map[y] for y in data.labels]
-        out["hierarchical"] = classification_report(data.labels, hpred, classes)
-        out["hierarchical_coarse"] = classification_report(true_c, hcoarse, coarse_classes)
-        out["flat_as_coarse"] = classification_report(true_c, [coarse_map[p] for p in pred], coarse_classes)
-        out["hierarchical_predictions"] = hpred.tolist()
-    return out
+    train_labels = np.asarray(train_labels)
+    disc = Discretiser(cfg.n_bins, cfg.features, cfg.thresholds).fit(train_traces, train_ids, train_labels)
+    spec = flat_spec(len(disc.edges), cfg.n_bins, disc.names)
+    models = _fit_classes(disc.transform(train_traces), train_labels, classes, spec, rng, n_iter,
+                          n_restarts, info_sink)
+    ll = _scores(models, disc.transform(test_traces), spec, classes)
+    return ll + _log_prior(train_labels, classes), disc
+
+
+def select_hmm_config(traces: np.ndarray, labels: np.ndarray, ids: np.ndarray,
+                      candidates: Sequence[HMMConfig], classes: Sequence[str], n_inner: int, seed: int,
+                      rng: np.random.Generator, n_iter: int = 25,
+                      n_restarts: int = 1) -> tuple[HMMConfig, dict[str, float]]:
+    """Nested selection: the candidate with the best accuracy over ``n_inner`` grouped folds of the
+    given (training) traces; ties go to the earlier candidate. Sees nothing but its arguments.
+
+    Returns ``(best, {candidate name: inner accuracy})``.
+    """
+    labels, ids = np.asarray(labels), np.asarray(ids)
+    if len(candidates) == 1:
+        return candidates[0], {}
+    folds = grouped_stratified_folds(labels, ids, n_inner, seed)
+    names = np.asarray(classes)
+    acc: dict[str, float] = {}
+    for cfg in candidates:
+        correct = 0
+        for test in folds:
+            train = np.setdiff1d(np.arange(len(labels)), test)
+            ll, _ = hmm_fit_score(traces[train], labels[train], ids[train], traces[test], classes, cfg, rng,
+                                  n_iter, n_restarts)
+            correct += int((names[ll.argmax(1)] == labels[test]).sum())
+        acc[cfg.name] = correct / len(labels)
+    best = max(candidates, key=lambda c: acc[c.name])
+    return best, acc
 
 
 def _plot_confusion(rep: dict, title: str, path: Path) -> None:
@@ -598,8 +681,7 @@ def _plot_confusion(rep: dict, title: str, path: Path) -> None:
         for j in range(k):
             ax.text(j, i, str(cm[i, j]), ha="center", va="center",
                     color="white" if cm[i, j] > cm.max() / 2 else "black")
-    lo, hi = rep["accuracy_ci95"]
-    ax.set_title(f"{title}\nacc {rep['accuracy']:.3f} [{lo:.3f}, {hi:.3f}], n={rep['n']}", fontsize=9)
+    ax.set_title(title, fontsize=9)
     ax.set_xlabel("predicted")
     ax.set_ylabel("true")
     fig.tight_layout()
@@ -607,103 +689,12 @@ def _plot_confusion(rep: dict, title: str, path: Path) -> None:
     plt.close(fig)
 
 
-def _brief(rep: dict) -> dict:
-    return {k: rep[k] for k in ("accuracy", "accuracy_ci95", "n", "correct", "macro_f1")}
-
-
-def run_uci_study(data_dir: str | os.PathLike | None = None, out_dir: str | os.PathLike = "results/uci",
-                  seed: int = 0, n_folds: int = 5, problems: Sequence[str] = PROBLEMS,
-                  hierarchical: bool = True, n_bins: int = 4, features: str = "force_torque",
-                  n_iter: int = 25, n_restarts: int = 1) -> dict:
-    """Run the whole study; write ``summary.json``, ``per_class.csv``, ``predictions.csv`` and
-    ``confusion_<name>.png`` under ``out_dir``; return the summary dict.
-
-    ``hierarchical`` (needs lp4 and lp5 loaded) adds the LP4 -> LP5 classifier,
-    evaluated on LP5's records and folds and compared with flat LP5.
-    """
-    import jax
-    jax.config.update("jax_enable_x64", True)
-    t0 = time.time()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg = StudyConfig(seed, n_folds, n_bins, features, n_iter, n_restarts)
-    need = list(dict.fromkeys(list(problems) + (["lp4", "lp5"] if hierarchical else [])))
-    data = load_uci(data_dir, need)
-    cmap = refinement_map(data) if hierarchical else None
-    results, summary = {}, {"config": dataclasses.asdict(cfg), "data_dir": str(default_data_dir(data_dir)),
-                            "n_records": len(data), "n_distinct": int(len(set(data.ids))),
-                            "shared_traces": shared_traces(data), "problems": {}}
-    for p in problems:
-        results[p] = run_problem(data.problem(p), cfg, cmap if (hierarchical and p == "lp5") else None)
-    if hierarchical and "lp5" not in problems:
-        results["lp5"] = run_problem(data.problem("lp5"), cfg, cmap)
-    rows, preds = [], []
-    for p, r in results.items():
-        entry = {"hmm": {**_brief(r["report"]), "per_class": r["report"]["per_class"],
-                         "confusion": r["report"]["confusion"]},
-                 "majority_baseline": _brief(r["majority_baseline"]), "classes": r["classes"],
-                 "em": sorted({e["em"] for e in r["em"]}),
-                 "fold_sizes": [len(f["test"]) for f in r["folds"]]}
-        _plot_confusion(r["report"], f"{p} per-class HMM", out / f"confusion_{p}.png")
-        for c, m in r["report"]["per_class"].items():
-            rows.append({"problem": p, "method": "hmm", "class": c, **m})
-        if "hierarchical" in r:
-            entry["hierarchical_lp4_lp5"] = {**_brief(r["hierarchical"]),
-                                             "per_class": r["hierarchical"]["per_class"],
-                                             "confusion": r["hierarchical"]["confusion"],
-                                             "coarse_stage": _brief(r["hierarchical_coarse"]),
-                                             "flat_lp5_collapsed_to_coarse": _brief(r["flat_as_coarse"]),
-                                             "refinement_map": dict(cmap)}
-            _plot_confusion(r["hierarchical"], "lp4->lp5 hierarchical", out / "confusion_lp4_lp5_hier.png")
-            for c, m in r["hierarchical"]["per_class"].items():
-                rows.append({"problem": p, "method": "hierarchical_lp4_lp5", "class": c, **m})
-        for i, (y, yh, yb) in enumerate(zip(r["labels"], r["predictions"], r["baseline_predictions"])):
-            preds.append({"problem": p, "index": i, "label": y, "hmm": yh, "majority": yb,
-                          "hierarchical": r.get("hierarchical_predictions", [""] * len(r["labels"]))[i]})
-        if p in problems or p == "lp5":
-            summary["problems"][p] = entry
-    summary["seconds"] = time.time() - t0
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    with open(out / "per_class.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, ["problem", "method", "class", "precision", "recall", "f1", "support"])
-        w.writeheader()
-        w.writerows(rows)
-    with open(out / "predictions.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, ["problem", "index", "label", "hmm", "majority", "hierarchical"])
-        w.writeheader()
-        w.writerows(preds)
-    return summary
-
-
-def main(argv: Sequence[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description="Per-class HMM failure classification on the UCI "
-                                             "Robot Execution Failures data (grouped CV).")
-    ap.add_argument("--uci-data", default=None,
-                    help=f"data directory (default: ${DATA_ENV}, else <repo>/{DEFAULT_RELATIVE})")
-    ap.add_argument("--out", default="results/uci")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--folds", type=int, default=5)
-    ap.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=PROBLEMS)
-    ap.add_argument("--no-hierarchical", action="store_true")
-    ap.add_argument("--bins", type=int, default=4)
-    ap.add_argument("--features", default="force_torque", choices=["force_torque", "components"])
-    ap.add_argument("--em-iters", type=int, default=25)
-    ap.add_argument("--restarts", type=int, default=1)
-    a = ap.parse_args(argv)
-    s = run_uci_study(a.uci_data, a.out, a.seed, a.folds, a.problems, not a.no_hierarchical, a.bins,
-                      a.features, a.em_iters, a.restarts)
-    for p, e in s["problems"].items():
-        h, b = e["hmm"], e["majority_baseline"]
-        line = (f"{p}: acc {h['accuracy']:.3f} [{h['accuracy_ci95'][0]:.3f}, {h['accuracy_ci95'][1]:.3f}] "
-                f"macroF1 {h['macro_f1']:.3f} | majority {b['accuracy']:.3f}")
-        if "hierarchical_lp4_lp5" in e:
-            hh = e["hierarchical_lp4_lp5"]
-            line += (f" | hier {hh['accuracy']:.3f} [{hh['accuracy_ci95'][0]:.3f}, {hh['accuracy_ci95'][1]:.3f}]"
-                     f" (coarse stage {hh['coarse_stage']['accuracy']:.3f})")
-        print(line)
-    print(f"{s['seconds']:.1f} s; em: {sorted({x for e in s['problems'].values() for x in e['em']})}")
-    return s
+def run_uci_study(*args, **kwargs) -> dict:
+    """The repeated-CV study with baselines: :func:`experiments.uci_study.run_uci_study`."""
+    from experiments.uci_study import run_uci_study as run
+    return run(*args, **kwargs)
 
 
 if __name__ == "__main__":
+    from experiments.uci_study import main
     main()

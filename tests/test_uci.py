@@ -146,7 +146,7 @@ def test_grouped_folds_synthetic():
 def test_discretiser_symbols_and_quantiles():
     rng = np.random.default_rng(0)
     tr = rng.integers(-50, 50, size=(20, 15, 6))
-    d = uci.QuantileDiscretiser(4, "force_torque").fit(tr)
+    d = uci.Discretiser(4, "force_torque").fit(tr)
     s = d.transform(tr)
     assert s.shape == (20, 15, 8) and s.min() >= 0 and s.max() <= 3
     # roughly a quarter of the training values per symbol on each channel
@@ -158,29 +158,98 @@ def test_discretiser_symbols_and_quantiles():
     assert np.all(far == 3)
 
 
+def test_derivative_features():
+    rng = np.random.default_rng(1)
+    tr = rng.integers(-50, 50, size=(3, 15, 6))
+    x, names = uci.features(tr, "force_torque_diff")
+    assert x.shape == (3, 15, 14) and names[8:] == ("dFx", "dFy", "dFz", "dTx", "dTy", "dTz")
+    np.testing.assert_array_equal(x[:, 0, 8:], 0)
+    for t in range(1, 15):
+        np.testing.assert_array_equal(x[:, t, 8:], tr[:, t] - tr[:, t - 1])
+    np.testing.assert_allclose(x[..., 6], np.sqrt((tr[..., :3].astype(float) ** 2).sum(-1)))
+    with pytest.raises(ValueError, match="unknown kind"):
+        uci.features(tr, "fft")
+
+
+def test_supervised_edges_separate_classes():
+    # class a lives in [0, 10), b in [20, 30), c in [40, 50): two cuts, one in each gap
+    rng = np.random.default_rng(2)
+    v = np.concatenate([rng.uniform(0, 10, 60), rng.uniform(20, 30, 60), rng.uniform(40, 50, 60)])
+    lab = np.repeat(["a", "b", "c"], 60)
+    e = uci.supervised_edges(v, lab, 3)
+    assert len(e) == 2 and 10 <= e[0] <= 20 and 30 <= e[1] <= 40
+    assert len(uci.supervised_edges(v, lab, 8)) <= 7
+    # on traces: the symbol tells the class apart where a quantile cut would not
+    tr = np.zeros((6, 15, 6))
+    tr[:3, :, 0], tr[3:, :, 0] = -5.0, 7.0
+    d = uci.Discretiser(2, "components", "supervised").fit(tr, labels=["a"] * 3 + ["b"] * 3)
+    s = d.transform(tr)
+    assert np.all(s[:3, :, 0] == 0) and np.all(s[3:, :, 0] == 1)
+    with pytest.raises(ValueError, match="labels"):
+        uci.Discretiser(2, "components", "supervised").fit(tr)
+    with pytest.raises(ValueError, match="thresholds"):
+        uci.Discretiser(2, "components", "median").fit(tr)
+
+
+def test_candidate_grid():
+    g = uci.candidate_grid((4, 8), ("force_torque",), ("quantile", "supervised"))
+    assert [c.name for c in g] == ["force_torque/quantile/4", "force_torque/supervised/4",
+                                   "force_torque/quantile/8", "force_torque/supervised/8"]
+    assert uci.CURRENT == uci.HMMConfig(4, "force_torque", "quantile")
+    with pytest.raises(ValueError, match="bins"):
+        uci.candidate_grid((1, 4))
+
+
+TINY = dict(n_folds=3, repeats=1, bins=(4,), feature_kinds=("force_torque",), n_inner=2, n_iter=2,
+            n_estimators=5, gaussian_states=2, baselines=("random_forest", "gaussian_hmm", "majority"))
+
+
 @needs_data
-def test_discretiser_fitted_on_training_fold_only(data, monkeypatch):
-    lp1 = data.problem("lp1")
-    seen = []
-    real_fit = uci.QuantileDiscretiser.fit
+def test_nested_selection_never_sees_the_test_fold(data, monkeypatch):
+    """Every fit (outer, inner selection, baselines, discretisers) of outer fold f excludes fold f's test
+    traces; inner validation traces come from the outer training fold only."""
+    from experiments import uci_study
+    lp2 = data.problem("lp2")
+    calls, fits, base = [], [], []
+    real_score, real_fit, real_base = uci.hmm_fit_score, uci.Discretiser.fit, uci_study.run_baselines
 
-    def spy(self, traces, ids=None):
-        seen.append(np.asarray(traces).copy())
-        return real_fit(self, traces, ids)
+    def spy_score(tr, ytr, idtr, te, *a, **k):
+        calls.append((frozenset(idtr), frozenset(uci.trace_id(t) for t in te)))
+        return real_score(tr, ytr, idtr, te, *a, **k)
 
-    monkeypatch.setattr(uci.QuantileDiscretiser, "fit", spy)
-    cfg = uci.StudyConfig(seed=0, n_folds=3, n_iter=2)
-    res = uci.run_problem(lp1, cfg)
-    assert len(seen) == 3
-    for fold, traces in zip(res["folds"], seen):
-        test = np.asarray(fold["test"])
-        fit_ids = {uci.trace_id(t) for t in traces}
-        assert not fit_ids & set(lp1.ids[test])
-        assert set(fold["discretiser_fitted_ids"]) == fit_ids == set(fold["train_ids"])
-        train = np.setdiff1d(np.arange(len(lp1)), test)
-        ref = uci.QuantileDiscretiser(cfg.n_bins, cfg.features).fit(lp1.traces[train])
-        for e, r in zip(fold["edges"], ref.edges):
-            np.testing.assert_array_equal(e, r)
+    def spy_fit(self, traces, ids=None, labels=None):
+        fits.append(frozenset(uci.trace_id(t) for t in traces))
+        return real_fit(self, traces, ids, labels)
+
+    def spy_base(tr, ytr, te, *a, **k):
+        base.append((frozenset(uci.trace_id(t) for t in tr), frozenset(uci.trace_id(t) for t in te)))
+        return real_base(tr, ytr, te, *a, **k)
+
+    monkeypatch.setattr(uci, "hmm_fit_score", spy_score)
+    monkeypatch.setattr(uci.Discretiser, "fit", spy_fit)
+    monkeypatch.setattr(uci_study, "run_baselines", spy_base)
+    cfg = uci_study.StudyConfig(**TINY)
+    res = uci_study.run_problem(lp2, cfg, "lp2")
+    assert fits == [c[0] for c in calls]                 # each discretiser saw its call's training traces only
+    outer = [frozenset(lp2.ids[t]) for t in res["folds"][0]]
+    assert len(base) == len(outer) and [b[1] for b in base] == outer
+    # calls come fold by fold: current (outer), 2 candidates (quantile, supervised) x 2 inner folds, selected
+    per_fold = 1 + len(cfg.grid) * cfg.n_inner + 1
+    assert len(calls) == per_fold * len(outer)
+    for f, test in enumerate(outer):
+        train = frozenset(lp2.ids) - test
+        chunk = calls[f * per_fold:(f + 1) * per_fold]
+        assert chunk[0][1] == test and chunk[-1][1] == test
+        for fit_ids, eval_ids in chunk:
+            assert not fit_ids & test and fit_ids <= train
+        for fit_ids, eval_ids in chunk[1:-1]:            # inner selection: validation inside the training fold
+            assert eval_ids <= train and not fit_ids & eval_ids
+        assert base[f][0] == train
+    assert {s["config"] for s in res["selected"]} <= {c.name for c in cfg.grid}
+    # same seed, same result
+    monkeypatch.undo()
+    again = uci_study.run_problem(lp2, cfg, "lp2")
+    assert again["predictions"] == res["predictions"]
 
 
 # ---- metrics -----------------------------------------------------------------------------------------------
@@ -219,29 +288,49 @@ def test_reference_em_likelihood_matches_engine_and_improves():
 
 @needs_data
 def test_end_to_end_lp1_beats_majority(tmp_path):
-    s = uci.run_uci_study(DATA, tmp_path, seed=0, n_folds=2, problems=["lp1"], hierarchical=False,
-                          n_iter=8)
+    s = uci.run_uci_study(DATA, tmp_path, seed=0, n_folds=2, problems=["lp1"], hierarchical=False, repeats=2,
+                          n_iter=8, bins=(4,), thresholds=("quantile",), n_estimators=5,
+                          baselines=("random_forest", "majority"))
+    assert s["schema"] == "hhmm_fi.uci" and s["config"]["repeats"] == 2
     e = s["problems"]["lp1"]
-    h, b = e["hmm"], e["majority_baseline"]
+    h, b = e["methods"]["hmm_current"], e["methods"]["majority"]
     assert h["n"] == 88 and sum(m["support"] for m in h["per_class"].values()) == 88
-    assert np.asarray(h["confusion"]).sum() == 88 and np.trace(h["confusion"]) == h["correct"]
+    assert np.asarray(h["confusion"]).sum() == 2 * 88            # summed over the repeats
+    assert len(h["accuracy"]["per_repeat"]) == 2 and h["accuracy"]["sd"] >= 0
     lo, hi = h["accuracy_ci95"]
-    assert 0 <= lo <= h["accuracy"] <= hi <= 1
+    assert 0 <= lo <= h["accuracy"]["mean"] <= hi <= 1
     # measured: ~0.8 vs 0.386 with these settings; the margin is far beyond fold noise
-    assert h["accuracy"] > b["accuracy"] + 0.2
-    for f in ("summary.json", "per_class.csv", "predictions.csv", "confusion_lp1.png"):
+    assert h["accuracy"]["mean"] > b["accuracy"]["mean"] + 0.2
+    assert e["best_baseline"] == "random_forest"
+    t = e["paired"]["hmm_current_vs_majority"]
+    assert t["wins"] == 2 and len(t["per_repeat"]) == 2 and t["per_repeat"][0]["p"] < 0.05
+    for f in ("summary.json", "uci.md", "per_class.csv", "predictions.csv", "confusion_lp1.png"):
         assert (tmp_path / f).stat().st_size > 0
+    md = (tmp_path / "uci.md").read_text()
+    assert "2 x 2 grouped cross-validation" in md and "does not validate the paper's failure isolation" in md
+    assert len((tmp_path / "predictions.csv").read_text().splitlines()) == 1 + 2 * 88
+    from experiments.report import Table
+    from experiments.report_main import _uci_blocks
+    tables = [b for b in _uci_blocks(tmp_path.parent, s) if isinstance(b, Table)]
+    assert len(tables) == 6 and tables[1].data[0]["hmm_current"].startswith(f"{h['accuracy']['mean']:.3f} ± ")
 
 
 @needs_data
-def test_hierarchical_lp4_lp5_well_formed(tmp_path):
-    s = uci.run_uci_study(DATA, tmp_path, seed=1, n_folds=3, problems=["lp5"], hierarchical=True,
-                          n_iter=5)
-    h = s["problems"]["lp5"]["hierarchical_lp4_lp5"]
+def test_two_stage_and_transfer_well_formed(tmp_path, data):
+    s = uci.run_uci_study(DATA, tmp_path, seed=1, n_folds=2, problems=["lp5"], hierarchical=True, repeats=1,
+                          n_iter=3, bins=(4,), thresholds=("supervised",), n_estimators=5,
+                          baselines=("random_forest", "majority"))
+    h = s["two_stage_lp5"]
     assert h["n"] == 164 and np.asarray(h["confusion"]).shape == (5, 5)
     assert h["refinement_map"]["bottom_obstruction"] == "obstruction"
-    assert 0 <= h["coarse_stage"]["accuracy"] <= 1
-    assert (tmp_path / "confusion_lp4_lp5_hier.png").is_file()
+    assert 0 <= h["coarse_stage"]["accuracy"]["mean"] <= 1 and "vs_flat" in h
+    assert (tmp_path / "confusion_lp5_two_stage.png").is_file()
+    t = s["transfer_lp4_lp5"]
+    lp4, lp5 = data.problem("lp4"), data.problem("lp5")
+    assert t["n_train"] == 117 and t["n_test"] == int((~np.isin(lp5.ids, lp4.ids)).sum()) == 47
+    assert t["classes"] == ["collision", "normal", "obstruction"]
+    assert sum(t["test_fine_labels"].values()) == t["n_test"]
+    assert t["methods"]["hmm_selected"]["n"] == t["n_test"]
 
 
 def test_learning_em_agrees_with_reference_em():
@@ -259,3 +348,18 @@ def test_learning_em_agrees_with_reference_em():
     np.testing.assert_allclose(ll_le[:6], ll_fb, rtol=1e-8)
     lik = [float(np.asarray(filter_exact(p, batch, dtype=jnp.float64).log_likelihood).sum()) for p in (p_fb, p_le)]
     assert lik[0] == pytest.approx(lik[1], rel=1e-8)
+
+
+@pytest.mark.parametrize("seed, n_bins, integer", [(0, 4, False), (1, 8, False), (2, 6, True), (3, 3, True)])
+def test_supervised_edges_match_sklearn_tree(seed, n_bins, integer):
+    """Our best-first Gini splits are scikit-learn's max_leaf_nodes tree on one feature (the oracle)."""
+    from sklearn.tree import DecisionTreeClassifier
+    rng = np.random.default_rng(seed)
+    lab = rng.choice(["a", "b", "c", "d"], size=600)
+    shift = {"a": 0.0, "b": 1.0, "c": 2.5, "d": 2.7}
+    v = rng.normal(size=600) + np.asarray([shift[x] for x in lab])
+    v = np.round(v * 5) if integer else v
+    tree = DecisionTreeClassifier(max_leaf_nodes=n_bins, min_samples_leaf=600 // 50).fit(v[:, None], lab)
+    t = tree.tree_
+    want = np.sort(t.threshold[t.children_left >= 0])
+    np.testing.assert_allclose(uci.supervised_edges(v, lab, n_bins), want, rtol=1e-6)   # sklearn: float32 X
