@@ -85,6 +85,8 @@ class RunConfig:
             raise ValueError(f"theta: {self.theta} is outside [0, 1]")
         if self.at not in ("first", "last"):
             raise ValueError(f"at: {self.at!r} is not 'first' or 'last'")
+        if self.uci_repeats < 1:
+            raise ValueError(f"uci_repeats: need >= 1 repeat of the UCI cross-validation, got {self.uci_repeats}")
 
     @property
     def sizes(self) -> tuple[int, int, int, int, int]:

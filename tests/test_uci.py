@@ -363,3 +363,16 @@ def test_supervised_edges_match_sklearn_tree(seed, n_bins, integer):
     t = tree.tree_
     want = np.sort(t.threshold[t.children_left >= 0])
     np.testing.assert_allclose(uci.supervised_edges(v, lab, n_bins), want, rtol=1e-6)   # sklearn: float32 X
+
+
+def test_study_settings_are_validated():
+    from experiments.pipeline import RunConfig
+    from experiments.uci_study import StudyConfig
+    with pytest.raises(ValueError, match="repeats: need >= 1"):
+        StudyConfig(repeats=0)
+    with pytest.raises(ValueError, match="bins"):
+        StudyConfig(bins=(1,))
+    with pytest.raises(ValueError, match="unknown.*svm"):
+        StudyConfig(baselines=("svm",))
+    with pytest.raises(ValueError, match="uci_repeats"):
+        RunConfig(uci_repeats=0)
