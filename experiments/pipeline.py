@@ -74,7 +74,7 @@ class RunConfig:
     max_objects: int = 2
     uci_data: str | None = None
     scenarios: bool = True
-    uci_repeats: int = 3
+    uci_repeats: int = 2
 
     def __post_init__(self):
         if self.scale not in SCALES:
