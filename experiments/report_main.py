@@ -144,11 +144,19 @@ def _uci_blocks(run: Path, uci: dict) -> list:
                          f"{c.get('repeats')} x {c.get('n_folds')} grouped folds (the full 10 x 5 table: "
                          "docs/uci.md, from hhmm-fi uci --repeats 10); settings " + json.dumps(c) + ".",
                          Table({"method": list(METHODS), "what": list(METHODS.values())})]
-    blocks.append(Table(accuracy_rows(uci, "accuracy"), caption="Accuracy, mean ± sd over repeats"))
+    blocks.append(Table(accuracy_rows(uci, "accuracy"), caption="Accuracy, mean ± sd over repeats [Wilson 95% "
+                        "interval of the mean]"))
     blocks.append(Table(accuracy_rows(uci, "macro_f1"), caption="Macro-F1, mean ± sd over repeats"))
     blocks.append(Table(paired_rows(uci), caption="Paired tests: exact McNemar per repeat, A - B over repeats"))
     blocks.append(Table(per_class_rows(uci), caption="Per-class recall, mean over repeats"))
     blocks.append(Table(aim_rows(uci), caption="Ours (improved) against the best baseline: mean accuracy gap"))
+    committed = Path(__file__).resolve().parents[1] / "docs" / "uci_summary.json"
+    if c.get("repeats", 0) < 10 and committed.is_file():
+        full = json.loads(committed.read_text())
+        fc = full.get("config", {})
+        blocks.append(Table(accuracy_rows(full, "accuracy"), caption=(
+            f"The committed {fc.get('repeats')} x {fc.get('n_folds')} result (docs/uci_summary.json, from "
+            "hhmm-fi uci --repeats 10; not recomputed in this run): accuracy, mean ± sd [Wilson 95%]")))
     uci_dir = run / "uci"
     if uci_dir.exists():
         for p in sorted(uci_dir.glob("*.png")):

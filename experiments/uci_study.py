@@ -246,20 +246,25 @@ def _cell(s: dict) -> str:
 
 
 def accuracy_rows(summary: dict, metric: str = "accuracy") -> list[dict]:
-    """One row per problem (and the two-stage / transfer rows): ``metric`` mean ± sd of each method."""
+    """One row per problem (and the two-stage / transfer rows): ``metric`` mean ± sd over repeats of
+    each method; for accuracy also the Wilson 95% interval of the mean on the problem's records."""
+    def cell(s: dict) -> str:
+        lo, hi = s["accuracy_ci95"]
+        return _cell(s[metric]) + (f" [{lo:.2f}, {hi:.2f}]" if metric == "accuracy" else "")
+
     rows = []
     for p, e in summary["problems"].items():
         row = {"problem": p.upper(), "traces": e["n"]}
-        row.update({m: _cell(e["methods"][m][metric]) for m in METHODS if m in e["methods"]})
+        row.update({m: cell(e["methods"][m]) for m in METHODS if m in e["methods"]})
         row["best baseline"] = e["best_baseline"]
         rows.append(row)
     if "two_stage_lp5" in summary:
         rows.append({"problem": "LP5 two-stage (ours)", "traces": summary["two_stage_lp5"]["n"],
-                     "hmm_selected": _cell(summary["two_stage_lp5"][metric])})
+                     "hmm_selected": cell(summary["two_stage_lp5"])})
     if "transfer_lp4_lp5" in summary:
         t = summary["transfer_lp4_lp5"]
         rows.append({"problem": "LP4 -> LP5 transfer", "traces": t["n_test"],
-                     **{m: _cell(t["methods"][m][metric]) for m in METHODS if m in t["methods"]}})
+                     **{m: cell(t["methods"][m]) for m in METHODS if m in t["methods"]}})
     return rows
 
 
@@ -286,7 +291,7 @@ def per_class_rows(summary: dict) -> list[dict]:
             rows.append({"problem": p.upper(), "class": c, "support": m["hmm_selected"]["per_class"][c]["support"],
                          "recall, ours current": round(m["hmm_current"]["per_class"][c]["recall"], 3),
                          "recall, ours improved": round(m["hmm_selected"]["per_class"][c]["recall"], 3),
-                         f"recall, best baseline": round(m[best]["per_class"][c]["recall"], 3) if best else None})
+                         "recall, best baseline": round(m[best]["per_class"][c]["recall"], 3) if best else None})
     return rows
 
 
@@ -327,7 +332,7 @@ def markdown_report(summary: dict) -> str:
             + "\n".join(f"- `{m}`: {d}" for m, d in METHODS.items()) + "\n")
     sel = "\n".join(f"- {p.upper()}: " + ", ".join(f"{k} ({v})" for k, v in e["selected_configs"].items())
                     for p, e in summary["problems"].items())
-    parts = [head, "## Accuracy\n\n" + _md_table(accuracy_rows(summary, "accuracy")),
+    parts = [head, "## Accuracy (mean ± sd over repeats [Wilson 95% interval of the mean])\n\n" + _md_table(accuracy_rows(summary, "accuracy")),
              "## Macro-F1\n\n" + _md_table(accuracy_rows(summary, "macro_f1")),
              "## Paired tests (exact McNemar per repeat; A - B over repeats)\n\n" + _md_table(paired_rows(summary)),
              "## Per-class recall (mean over repeats)\n\n" + _md_table(per_class_rows(summary)),
@@ -372,12 +377,12 @@ def _write_csv(path: Path, rows: list[dict], fields: Sequence[str]) -> None:
 
 
 def run_uci_study(data_dir=None, out_dir="results/uci", seed: int = 0, n_folds: int = 5,
-                  problems: Sequence[str] = uci.PROBLEMS, hierarchical: bool = True, repeats: int = 10,
+                  problems: Sequence[str] = uci.PROBLEMS, lp4_lp5: bool = True, repeats: int = 10,
                   progress: Callable[[str], None] | None = None, **settings) -> dict:
     """Run the study (module docstring); write ``summary.json``, ``uci.md``, ``per_class.csv``,
     ``predictions.csv`` and ``confusion_<problem>.png`` under ``out_dir``; return the summary.
 
-    ``hierarchical`` (loads lp4 and lp5) adds the two-stage LP5 classifier and
+    ``lp4_lp5`` (loads lp4 and lp5) adds the two-stage LP5 classifier (when lp5 is in ``problems``) and
     the LP4 -> LP5 transfer. ``settings``: further :class:`StudyConfig` fields.
     """
     import jax
@@ -387,9 +392,9 @@ def run_uci_study(data_dir=None, out_dir="results/uci", seed: int = 0, n_folds: 
     cfg = StudyConfig(seed=seed, n_folds=n_folds, repeats=repeats, **settings)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    need = list(dict.fromkeys(list(problems) + (["lp4", "lp5"] if hierarchical else [])))
+    need = list(dict.fromkeys(list(problems) + (["lp4", "lp5"] if lp4_lp5 else [])))
     data = uci.load_uci(data_dir, need)
-    cmap = uci.refinement_map(data) if hierarchical else None
+    cmap = uci.refinement_map(data) if lp4_lp5 else None
     summary = {"schema": SUMMARY_SCHEMA, "schema_version": SUMMARY_VERSION,
                "config": {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()},
                "data_dir": str(uci.default_data_dir(data_dir)), "n_records": len(data),
@@ -397,7 +402,7 @@ def run_uci_study(data_dir=None, out_dir="results/uci", seed: int = 0, n_folds: 
                "methods": dict(METHODS), "problems": {}}
     per_class, pred_rows = [], []
     for p in problems:
-        res = run_problem(data.problem(p), cfg, p, cmap if (hierarchical and p == "lp5") else None, progress)
+        res = run_problem(data.problem(p), cfg, p, cmap if (lp4_lp5 and p == "lp5") else None, progress)
         e = summarise_problem(res, cfg)
         summary["problems"][p] = e
         if "two_stage" in res["predictions"]:
@@ -413,7 +418,7 @@ def run_uci_study(data_dir=None, out_dir="results/uci", seed: int = 0, n_folds: 
             for i, y in enumerate(res["labels"]):
                 pred_rows.append({"problem": p, "repeat": r, "index": i, "label": y,
                                   **{m: res["predictions"][m][r][i] for m in res["predictions"]}})
-    if hierarchical:
+    if lp4_lp5:
         summary["transfer_lp4_lp5"] = run_transfer(data, cmap, cfg, progress)
     summary["seconds"] = time.time() - t0
     atomic_write_json(out / "summary.json", summary)
@@ -435,10 +440,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
     ap.add_argument("--folds", type=int, default=5)
     add_study_options(ap)
     ap.add_argument("--problems", nargs="+", default=list(uci.PROBLEMS), choices=uci.PROBLEMS)
-    ap.add_argument("--no-hierarchical", action="store_true")
+    ap.add_argument("--no-lp4-lp5", action="store_true", help="skip the two-stage LP5 classifier and the LP4 -> LP5 transfer")
     ap.add_argument("--em-iters", type=int, default=25)
     a = ap.parse_args(argv)
-    s = run_uci_study(a.uci_data, a.out, a.seed, a.folds, a.problems, not a.no_hierarchical,
+    s = run_uci_study(a.uci_data, a.out, a.seed, a.folds, a.problems, not a.no_lp4_lp5,
                       progress=lambda m: print(m, flush=True), n_iter=a.em_iters, **study_settings(a))
     print(markdown_report(s))
     return s

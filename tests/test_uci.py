@@ -288,7 +288,7 @@ def test_reference_em_likelihood_matches_engine_and_improves():
 
 @needs_data
 def test_end_to_end_lp1_beats_majority(tmp_path):
-    s = uci.run_uci_study(DATA, tmp_path, seed=0, n_folds=2, problems=["lp1"], hierarchical=False, repeats=2,
+    s = uci.run_uci_study(DATA, tmp_path, seed=0, n_folds=2, problems=["lp1"], lp4_lp5=False, repeats=2,
                           n_iter=8, bins=(4,), thresholds=("quantile",), n_estimators=5,
                           baselines=("random_forest", "majority"))
     assert s["schema"] == "hhmm_fi.uci" and s["config"]["repeats"] == 2
@@ -312,12 +312,12 @@ def test_end_to_end_lp1_beats_majority(tmp_path):
     from experiments.report import Table
     from experiments.report_main import _uci_blocks
     tables = [b for b in _uci_blocks(tmp_path.parent, s) if isinstance(b, Table)]
-    assert len(tables) == 6 and tables[1].data[0]["hmm_current"].startswith(f"{h['accuracy']['mean']:.3f} ± ")
+    assert len(tables) == 7 and tables[1].data[0]["hmm_current"].startswith(f"{h['accuracy']['mean']:.3f} ± ")
 
 
 @needs_data
 def test_two_stage_and_transfer_well_formed(tmp_path, data):
-    s = uci.run_uci_study(DATA, tmp_path, seed=1, n_folds=2, problems=["lp5"], hierarchical=True, repeats=1,
+    s = uci.run_uci_study(DATA, tmp_path, seed=1, n_folds=2, problems=["lp5"], lp4_lp5=True, repeats=1,
                           n_iter=3, bins=(4,), thresholds=("supervised",), n_estimators=5,
                           baselines=("random_forest", "majority"))
     h = s["two_stage_lp5"]
