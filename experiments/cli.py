@@ -63,7 +63,7 @@ def _add_run(sub):
                         "../shared/data/uci-robot-execution-failures beside the repository)")
     p.add_argument("--no-scenarios", action="store_true", help="skip the paper's scenarios and Table 2")
     p.add_argument("--uci-repeats", type=int, default=2,
-                   help="repeats of the UCI study's grouped 5-fold CV (default 2, about 5 CPU-minutes; hhmm-fi uci --repeats 10 for the full table)")
+                   help="repeats of the UCI study's grouped 5-fold CV (default 2, about 4 CPU-minutes; hhmm-fi uci --repeats 10 for the full table)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
     p.add_argument("--resume", action="store_true", help="finish an interrupted run in the same folder")
 
