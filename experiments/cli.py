@@ -217,6 +217,8 @@ def _add_run(sub):
                         "UCI study are skipped")
     p.add_argument("--heldout-traces", type=Path, default=None,
                    help="with --traces: the held-out plans (then --traces is all training)")
+    p.add_argument("--uci-repeats", type=int, default=2,
+                   help="repeats of the UCI study's grouped 5-fold CV (default 2, about 4 CPU-minutes; hhmm-fi uci --repeats 10 for the full table)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
     p.add_argument("--resume", action="store_true", help="finish an interrupted run in the same folder")
 
@@ -242,7 +244,8 @@ def _cmd_run(a) -> int:
                     traces=str(a.traces) if a.traces else None,
                     heldout_traces=str(a.heldout_traces) if a.heldout_traces else None,
                     prior=a.prior, tol=a.tol, max_iter=a.max_iter, train=a.train, heldout=a.heldout,
-                    labelled=a.labelled, seeds=a.seeds if a.seeds and len(a.seeds) > 1 else None)
+                    labelled=a.labelled, seeds=a.seeds if a.seeds and len(a.seeds) > 1 else None,
+                    uci_repeats=a.uci_repeats)
     report = run_pipeline(cfg, a.out, overwrite=a.overwrite, resume=a.resume)
     doc = json.loads((a.out / "metrics.json").read_text())
     summary = doc["summary"]
@@ -478,19 +481,23 @@ def _add_uci(sub):
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--seed", type=_seed, default=0, help="cross-validation seed (default 0)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    from experiments.uci_study import add_study_options
+    add_study_options(p)
 
 
 def _cmd_uci(a) -> int:
     from experiments.pipeline import check_uci_dir, default_uci_dir
     from experiments.uci import run_uci_study
+    from experiments.uci_study import markdown_report, study_settings
     check_output_path(a.out, a.overwrite, "folder")
     if a.data is not None:
         data = check_uci_dir(a.data, "--data")
     else:
         data = check_uci_dir(default_uci_dir(), "the default UCI data folder",
                              "pass --data DIR or set $HHMM_UCI_DATA")
-    res = run_uci_study(data, a.out, seed=a.seed)
-    print(json.dumps(res.get("summary", res), indent=1, default=str)[:4000])
+    res = run_uci_study(data, a.out, seed=a.seed, **study_settings(a))
+    print(markdown_report(res))
+    print(f"wrote {a.out}: summary.json, uci.md, per_class.csv, predictions.csv and the confusion plots")
     return 0
 
 

@@ -89,6 +89,7 @@ class RunConfig:
         fetch-and-place.
       uci_data: folder of the UCI data set (``None``: :func:`default_uci_dir`, the study is skipped
         if that is absent); a folder given here must exist.
+      uci_repeats: repeats of the UCI study's 5-fold grouped CV (``hhmm-fi uci --repeats 10`` for the full table).
       scenarios: reproduce the paper's scenarios and Table 2.
       traces: a trace file to learn and evaluate on instead of simulated fleets
         (``None``: simulate); split into training and held-out plans by ``seed``.
@@ -121,6 +122,7 @@ class RunConfig:
     heldout: int | None = None
     labelled: int | None = None
     seeds: tuple[int, ...] | None = None
+    uci_repeats: int = 2
 
     def __post_init__(self):
         if self.scale not in SCALES:
@@ -159,6 +161,9 @@ class RunConfig:
             if self.seed != self.seeds[0]:
                 raise ValueError(f"seed: {self.seed} is not seeds[0] = {self.seeds[0]}; with seeds, seed is the "
                                  "first of them (it seeds the bootstrap intervals)")
+        if isinstance(self.uci_repeats, bool) or not isinstance(self.uci_repeats, int) or self.uci_repeats < 1:
+            raise ValueError(f"uci_repeats: need an integer >= 1 repeat of the UCI cross-validation, "
+                             f"got {self.uci_repeats!r}")
 
     @property
     def sizes(self) -> tuple[int, int, int, int, int]:
@@ -537,7 +542,7 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
         if not uci_dir.exists():
             return {"skipped": f"UCI data not found at {uci_dir} (set --uci-data or HHMM_UCI_DATA)"}
         from experiments.uci import run_uci_study
-        return M.to_jsonable(run_uci_study(uci_dir, run.file("uci"), seed=config.seed))
+        return M.to_jsonable(run_uci_study(uci_dir, run.file("uci"), seed=config.seed, repeats=config.uci_repeats))
     uci = run.step("uci", uci_step, log)
 
     def report_step():

@@ -280,8 +280,10 @@ def test_the_uci_study_writes_through_the_atomic_helpers(tmp_path, monkeypatch):
     written, real = [], fileio.atomic_write
     monkeypatch.setattr(fileio, "atomic_write", lambda path, *a, **kw: written.append(Path(path).name)
                         or real(path, *a, **kw))
-    uci.run_uci_study(UCI_DATA, tmp_path, seed=0, n_folds=2, problems=["lp1"], hierarchical=False, n_iter=2)
-    assert set(written) == {p.name for p in tmp_path.iterdir()} >= {"summary.json", "per_class.csv",
+    uci.run_uci_study(UCI_DATA, tmp_path, seed=0, n_folds=2, problems=["lp1"], lp4_lp5=False, repeats=1,
+                      n_iter=2, bins=(4,), thresholds=("quantile",), n_estimators=5,
+                      baselines=("random_forest", "majority"))
+    assert set(written) == {p.name for p in tmp_path.iterdir()} >= {"summary.json", "uci.md", "per_class.csv",
                                                                   "predictions.csv", "confusion_lp1.png"}
     assert json.loads((tmp_path / "summary.json").read_text())["written_by"] == provenance.environment_info()
 
