@@ -21,6 +21,13 @@ Two stages, both driven by explicit PRNG keys (same key, same result):
    - ``y[c] ~ emission[g, c, z]`` on active steps for each channel the
      model's failure type has; ``-1`` elsewhere (passive, padding, padded
      channel);
+   - what the sensors read on every real step, passive ones too
+     (``extras["all_symbols"]``, as the MJX simulator records them): on
+     active steps the symbols above; on passive steps ``z`` continues its
+     chain (``A_low[g, u]``, from the last lower state, nominal before the
+     model's first active action) and emits as on active steps. These draws
+     use the step's own random numbers, so the recorded symbols do not
+     depend on them;
    - action status (``0`` success, ``1`` failure) ``~ Bernoulli(1 - (1 -
      leak) * prod_{m related} (1 - cause_strength[g_m]) ** u_m)``.
 
@@ -229,7 +236,8 @@ def _sample_one_plan(key_plan, params: HHMMParams, n_symbols, active, boundary, 
       group: ``[M]`` int parameter group of each model.
 
     Returns:
-      ``u, z`` ``[T, M]`` int8 and ``symbols`` ``[T, M, C]`` int8 (see :class:`Labels`).
+      ``u, z`` ``[T, M]`` int8, ``symbols`` ``[T, M, C]`` int8 (see :class:`Labels`) and
+      ``all_symbols`` ``[T, M, C]`` int8: the sensors' readings on every real step, passive ones too.
     """
     T, M = active.shape
     C = n_symbols.shape[1]
@@ -242,7 +250,7 @@ def _sample_one_plan(key_plan, params: HHMMParams, n_symbols, active, boundary, 
     models = jnp.arange(M)
 
     def step(carry, xs):
-        u_prev, z_prev = carry                                  # [M] int32, -1 = none yet
+        u_prev, z_prev, z_seen = carry                          # [M] int32, -1 = none yet
         t, act, bnd = xs
         draws = jax.random.uniform(jax.random.fold_in(key_plan, t), (M, 2 + C),
                                    dtype=emission_cdf.dtype)
@@ -252,16 +260,20 @@ def _sample_one_plan(key_plan, params: HHMMParams, n_symbols, active, boundary, 
         p_z = jnp.where(bnd, p_start[models, uc], p_low[models, uc, jnp.clip(z_prev, 0)])
         z_new = (draws[:, 1] < p_z).astype(jnp.int32)
         z = jnp.where(act, z_new, -1)
-        cdf = emission_cdf[models, :, jnp.clip(z_new, 0)]      # [M, C, V]
+        # passive steps: the lower chain goes on from the last lower state (seen by all_symbols only)
+        z_passive = (draws[:, 1] < p_low[models, uc, jnp.clip(z_seen, 0)]).astype(jnp.int32)
+        z_sensed = jnp.where(act, z_new, z_passive)
+        cdf = emission_cdf[models, :, z_sensed]                 # [M, C, V]
         y = jnp.sum(draws[:, 2:, None] >= cdf[:, :, :-1], axis=-1)
-        y = jnp.minimum(y, n_symbols - 1)                       # guard against rounding of the cdf
-        y = jnp.where(act[:, None] & has_channel, y, -1)
-        return (u, jnp.where(act, z_new, z_prev)), (u, z, y)
+        y_all = jnp.where(has_channel, jnp.minimum(y, n_symbols - 1), -1)   # guard against cdf rounding
+        y = jnp.where(act[:, None], y_all, -1)
+        return (u, jnp.where(act, z_new, z_prev), z_sensed), (u, z, y, y_all)
 
-    init = (jnp.full((M,), -1, jnp.int32), jnp.full((M,), -1, jnp.int32))
-    _, (u, z, y) = jax.lax.scan(step, init, (jnp.arange(T), active, boundary))
+    init = (jnp.full((M,), -1, jnp.int32),) * 3
+    _, (u, z, y, y_all) = jax.lax.scan(step, init, (jnp.arange(T), active, boundary))
     u = jnp.where(step_mask[:, None], u, -1)
-    return u.astype(jnp.int8), z.astype(jnp.int8), y.astype(jnp.int8)
+    y_all = jnp.where(step_mask[:, None, None], y_all, -1)
+    return u.astype(jnp.int8), z.astype(jnp.int8), y.astype(jnp.int8), y_all.astype(jnp.int8)
 
 
 def _sample_traces_impl(key, params: HHMMParams, structure: PlanBatch, spec: Spec):
@@ -278,7 +290,7 @@ def _sample_traces_impl(key, params: HHMMParams, structure: PlanBatch, spec: Spe
     active = jnp.asarray(structure.active)
     boundary = jnp.asarray(structure.boundary)
     step_mask = jnp.asarray(structure.step_mask)
-    u, z, symbols = jax.vmap(_sample_one_plan, in_axes=(0, None, 0, 0, 0, 0, 0))(
+    u, z, symbols, all_symbols = jax.vmap(_sample_one_plan, in_axes=(0, None, 0, 0, 0, 0, 0))(
         keys_states, params, n_symbols, active, boundary, step_mask, group)
 
     # Upper state during each related action: u at the action's first step.
@@ -298,7 +310,7 @@ def _sample_traces_impl(key, params: HHMMParams, structure: PlanBatch, spec: Spe
 
     batch = PlanBatch(*(jnp.asarray(x) for x in structure))
     batch = batch._replace(symbols=symbols, action_status=status)
-    return batch, Labels(u=u, z=z, u_action=u_action)
+    return batch, Labels(u=u, z=z, u_action=u_action), all_symbols
 
 
 _sample_traces_jit = jax.jit(_sample_traces_impl, static_argnames=("spec",))
@@ -318,13 +330,14 @@ def sample_traces(key, spec: Spec, params: HHMMParams, structure: PlanBatch) -> 
       :class:`Traces` of JAX arrays: the batch with ``symbols [B, T, M, C]``
       int8 and ``action_status [B, K]`` int8 (0 success, 1 failure, -1 padding)
       drawn; :class:`Labels` ``u, z [B, T, M]`` and ``u_action [B, K, M]``
-      int8; ``extras`` empty.
+      int8; ``extras["all_symbols"] [B, T, M, C]`` int8: the sensors' readings on every real step,
+      passive steps too (equal to ``symbols`` on active steps; ``-1`` on padding and padded channels).
     """
     params = HHMMParams(*(jnp.asarray(x) for x in params))
     if not jnp.issubdtype(params.pi_up.dtype, jnp.floating):
         params = params.astype(jnp.float32)
-    batch, labels = _sample_traces_jit(key, params, structure, spec)
-    return Traces(batch=batch, labels=labels, extras={})
+    batch, labels, all_symbols = _sample_traces_jit(key, params, structure, spec)
+    return Traces(batch=batch, labels=labels, extras={"all_symbols": all_symbols})
 
 
 def sample(key, spec: Spec, params: HHMMParams, n_plans: int, **structure_kwargs) -> Traces:

@@ -212,3 +212,42 @@ def test_reference_workload_has_exact_dims():
     assert (np.asarray(batch.symbols)[np.asarray(batch.active)] >= 0).all()
     small = reference_workload(jax.random.key(0), 2, T=32, K=8, M=5)
     assert small.shape == (2, 32, 8, 5, 1)
+
+
+def test_all_symbols_are_the_sensors_on_every_step_and_the_recorded_ones_where_active():
+    """extras["all_symbols"] (what the no-relations baseline reads): passive steps are read too.
+
+    Every model is faulty from its first active action on and its faulty lower state emits its
+    last symbol, its nominal one symbol 0; so a passive step reads the last symbol after the model's
+    first active step (the lower chain goes on, faulty) and 0 before it (nominal)."""
+    spec = paper_spec()
+    p = default_params(spec)
+    G = len(spec.groups)
+    em = np.zeros_like(np.asarray(p.emission))
+    n_sym = np.zeros(em.shape[:2], int)
+    for g in range(G):
+        for c in range(em.shape[1]):
+            n = int((np.asarray(p.emission)[g, c, 0] > 0).sum())
+            n_sym[g, c] = n
+            if n:
+                em[g, c, 0, 0] = 1.0
+                em[g, c, 1, n - 1] = 1.0
+    stay = np.array([[1.0, 0.0], [0.0, 1.0]])
+    p = p._replace(pi_up=np.tile([0.0, 1.0], (G, 1)), A_up=np.tile(stay, (G, 1, 1)),
+                   pi_low=np.tile(stay, (G, 1, 1)), A_low=np.tile(np.stack([stay, [[0.0, 1.0], [0.0, 1.0]]]),
+                                                                  (G, 1, 1, 1)), emission=em)
+    tr = sample(jax.random.key(4), spec, p, 24, max_objects=2)
+    sym, every = np.asarray(tr.batch.symbols), np.asarray(tr.extras["all_symbols"])
+    assert every.shape == sym.shape and every.dtype == np.int8
+    np.testing.assert_array_equal(every[sym >= 0], sym[sym >= 0])          # the recorded symbols where active
+    active = np.asarray(tr.batch.active)
+    step_mask = np.asarray(tr.batch.step_mask)
+    has = n_sym[np.asarray(tr.batch.model_group)] > 0                         # [B, M, C]
+    seen = np.maximum.accumulate(active, axis=1)                              # at or after the first active step
+    real = step_mask[:, :, None, None] & np.asarray(tr.batch.model_mask)[:, None, :, None] & has[:, None]
+    last = np.broadcast_to((n_sym[np.asarray(tr.batch.model_group)] - 1)[:, None], every.shape)
+    passive = real & ~active[..., None]
+    assert (passive & seen[..., None]).sum() > 100 and (passive & ~seen[..., None]).sum() > 100
+    np.testing.assert_array_equal(every[passive & seen[..., None]], last[passive & seen[..., None]])
+    assert (every[passive & ~seen[..., None]] == 0).all()
+    assert (every[~real] == -1).all()
