@@ -248,9 +248,9 @@ def _cmd_run(a) -> int:
     summary = doc["summary"]
     pooled = f" of {len(cfg.replicates)} seeds, pooled" if len(cfg.replicates) > 1 else ""
     print(f"\nIsolation on {summary[0]['cases'] if summary else 0} held-out failures{pooled} "
-          "(top-1 accuracy, 95% CI):")
+          "(top-1 accuracy, 95% CI; ECE):")
     for r in summary:
-        print(f"  {r['method']:<16} {_num(r['top1'])}  {_ci(r['top1_ci'])}  {r['description']}")
+        print(f"  {r['method']:<16} {_num(r['top1'])}  {_ci(r['top1_ci'])}  {_num(r['ece'])}  {r['description']}")
     if doc.get("paired"):
         print("\nTop-1 difference, paired on the same cases (95% bootstrap CI):")
         for r in doc["paired"]:
@@ -354,7 +354,9 @@ def _cmd_learn(a) -> int:
 def _add_isolate(sub):
     p = sub.add_parser("isolate", help="rank the causes of each failed plan in a trace file",
                        description="For every plan with a failed action: the related failure models ranked by "
-                                   "P(faulty), those over theta, and (exact mode) the noisy-OR posterior.")
+                                   "P(faulty), those over theta, and (exact mode, --at first or last) the "
+                                   "noisy-OR posterior conditioned on the failure, which then leads each record "
+                                   "and orders the list (rank; equal posteriors keep the order of P(faulty)).")
     p.add_argument("--traces", type=Path, required=True, help="trace file (.npz)")
     p.add_argument("--params", type=Path, default=None, help="parameter file (default: hand-set CPTs)")
     p.add_argument("--mode", choices=["exact", "paper"], default="exact", help="inference mode (default exact)")
@@ -385,6 +387,9 @@ def _cmd_isolate(a) -> int:
         posterior = condition_on_action(probs, b, params, at=a.at)
     names, objects = model_display_names(spec, b, traces.object_names)
     records = isolation_records(ranking, names=names, objects=objects, posterior=posterior)
+    if posterior is not None:   # lead with the failure-conditioned posterior; ties keep the filter's order
+        records = [[{"posterior": r["posterior"], **r, "rank": i + 1}
+                    for i, r in enumerate(sorted(recs, key=lambda r: -r["posterior"]))] for recs in records]
     from hhmm_jax.provenance import environment_info
     real = np.asarray(b.action_mask).any(1)            # padded plans (no actions) are not plans
     ids = prov.get("plan_ids")

@@ -7,9 +7,27 @@ isolation runs). Every method returns, for each case, a score per model
 belief curve for onset-to-isolation times and a set it proposes itself.
 
 :data:`METHODS` is the one registry of methods: each :class:`Method` names
-its function, the parameter set it uses (``"hand"``, ``"em"`` or
-``"counted"``), its title and its candidate rule. The pipeline, ``hhmm-fi
-evaluate``, the report and the plots read it; a new method is one entry.
+its function, the parameter set it uses (one of :data:`PARAMETER_SETS`),
+its title and its candidate rule. The pipeline, ``hhmm-fi evaluate``, the
+report and the plots read it; a new method is one entry.
+
+The headline method, :data:`MAIN_METHOD`, is ``exact_detection``: exact
+filtering with EM-learned CPTs, then the noisy-OR posterior conditioned on the
+failure of ``k*`` (the plain filter's ``P(u = faulty)`` is not conditioned on
+the failure, so on failure cases it runs low). The baselines a reviewer asks
+for sit beside it: the paper's Algorithm 1, the same posterior with hand-set
+CPTs, a model without the relation table that reads every sensor, symptom
+counting, and classifiers trained on the labelled fleet's symptom features
+(:func:`symptom_features`); the same posterior with counted CPTs (labels) and,
+for a model-source fleet, with the true parameters (the Bayes ceiling) are
+references.
+
+Ties: a method's scores may tie. Top-1 accuracy gives a tied case the
+expected hit of a uniformly random tie-break
+(:func:`experiments.metrics.topk_hits`); wherever one model must be named
+(case records, confusion matrices, ``hhmm-fi isolate``) the lower model index
+comes first (:func:`experiments.metrics.order_by_score`). ``metrics.json``
+counts the tied cases (``summary`` ``ties``).
 """
 
 from __future__ import annotations
@@ -182,6 +200,133 @@ def symptom_counting(traces: Traces, cases: Cases, spec: Spec, params: HHMMParam
     return MethodOutput(final, None, per_step, None)
 
 
+class Labelled(NamedTuple):
+    """The parameter set ``"labelled"``: a labelled fleet to train on, and which failed action its cases are at.
+
+    Attributes:
+      traces: the labelled fleet (``labels.u_action`` says which models were truly faulty).
+      at: ``"first"`` or ``"last"`` failed action, as the evaluated cases.
+    """
+
+    traces: Traces
+    at: str = "first"
+
+
+def symptom_feature_names(spec: Spec) -> list[str]:
+    """The names of :func:`symptom_features`' columns, in order."""
+    C = spec.n_channels
+    names = []
+    for what in ("action_abnormal", "action_severity", "plan_abnormal"):
+        names += [f"{what}[{t},{c}]" for t in spec.failure_type_names for c in range(C)]
+    names += [f"type={t}" for t in spec.failure_type_names]
+    names += [f"action={a}" for a in spec.action_types]
+    names += [f"type={t},action={a}" for t in spec.failure_type_names for a in spec.action_types]
+    names += ["earlier_related_successes", "earlier_related_failures", "earlier_failures", "one_over_candidates"]
+    return names
+
+
+def symptom_features(traces: Traces, cases: Cases, spec: Spec) -> np.ndarray:
+    """Per-model symptom features at each case's action ``k*``, ``[n, M, D]`` float64.
+
+    Columns (:func:`symptom_feature_names`): for each failure type and channel, a slot that only
+    that type's models fill (so a linear model weighs each type's channels on their own):
+    ``action_abnormal`` the fraction of the model's observed symbols during ``k*`` that are not
+    nominal (symbol > 0), ``action_severity`` their mean ``symbol / (symbols - 1)`` during ``k*``,
+    ``plan_abnormal`` the non-nominal fraction over the plan up to ``k*``'s end; then one-hots of
+    the model's failure type, of ``k*``'s action type and of the pair; then the action status
+    history: ``log(1 + n)`` of the earlier actions related to the model that succeeded, of those
+    that failed, and of all earlier failed actions; and ``1 / (number of candidates)``. A channel
+    without observations gives 0. Only the recorded symbols are read (what the methods see).
+    """
+    b = traces.batch
+    F, C, A = len(spec.failure_types), spec.n_channels, len(spec.action_types)
+    n = len(cases.plan)
+    sym = np.asarray(b.symbols)[cases.plan].astype(np.int64)                 # [n, T, M, C]
+    T, M = sym.shape[1], sym.shape[2]
+    mtype = np.clip(cases.model_type, 0, F - 1)                                # [n, M]
+    levels = np.maximum(np.asarray(spec.n_symbols_table())[mtype] - 1, 1)     # [n, M, C]
+    step_action = np.asarray(b.step_action)[cases.plan]                        # [n, T]
+    in_action = (step_action == cases.action[:, None])[:, :, None, None]
+    upto = (np.arange(T)[None, :] <= cases.end_step[:, None])[:, :, None, None]
+    observed = sym >= 0
+
+    def mean_over(values, steps):                                              # [n, M, C]
+        count = (observed & steps).sum(1)
+        return np.where(count > 0, (np.where(observed & steps, values, 0)).sum(1) / np.maximum(count, 1), 0.0)
+
+    per_channel = [mean_over(sym > 0, in_action), mean_over(sym / levels[:, None], in_action),
+                   mean_over(sym > 0, upto)]
+    type_hot = np.eye(F)[mtype] * cases.model_mask[..., None]                 # [n, M, F]
+    slots = [(type_hot[..., :, None] * x[..., None, :]).reshape(n, M, F * C) for x in per_channel]
+    atype = np.asarray(b.action_type)[cases.plan, cases.action]
+    action_hot = np.broadcast_to(np.eye(A)[atype][:, None, :], (n, M, A))
+    pair_hot = (type_hot[..., :, None] * action_hot[..., None, :]).reshape(n, M, F * A)
+    K = np.asarray(b.action_status).shape[1]
+    earlier = (np.arange(K)[None, :] < cases.action[:, None]) & np.asarray(b.action_mask)[cases.plan]   # [n, K]
+    failed = np.asarray(b.action_status)[cases.plan] == 1
+    related = np.asarray(b.related)[cases.plan] & earlier[..., None]          # [n, K, M]
+    history = np.stack([np.log1p((related & ~failed[..., None]).sum(1)),
+                        np.log1p((related & failed[..., None]).sum(1)),
+                        np.broadcast_to(np.log1p((earlier & failed).sum(1))[:, None], (n, M))], -1)
+    n_cand = np.broadcast_to((1.0 / np.maximum(cases.candidates.sum(1), 1))[:, None, None], (n, M, 1))
+    return np.concatenate(slots + [type_hot, action_hot, pair_hot, history, n_cand], axis=-1).astype(np.float64)
+
+
+SUPERVISED_SEED = 0
+"""The classifiers' ``random_state`` (same labelled fleet, same predictions)."""
+
+
+def supervised_classifier(kind: str):
+    """An unfitted scikit-learn classifier: ``"lr"`` standardised logistic regression, ``"gb"`` gradient boosting."""
+    from sklearn.ensemble import GradientBoostingClassifier
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+    if kind == "lr":
+        return make_pipeline(StandardScaler(), LogisticRegression(max_iter=5000, random_state=SUPERVISED_SEED))
+    if kind == "gb":
+        return GradientBoostingClassifier(n_estimators=100, max_depth=3, learning_rate=0.1,
+                                          random_state=SUPERVISED_SEED)
+    raise ValueError(f"kind: {kind!r} is not 'lr' or 'gb'")
+
+
+def training_rows(labelled: Labelled, spec: Spec) -> tuple[np.ndarray, np.ndarray]:
+    """``(X [R, D], y [R] bool)``: one row per candidate of each labelled case, labelled by its truth."""
+    cases = evaluation_cases(labelled.traces, spec, at=labelled.at)
+    features = symptom_features(labelled.traces, cases, spec)
+    return features[cases.candidates], cases.truth[cases.candidates]
+
+
+def supervised_scores(kind: str, labelled: Labelled, traces: Traces, cases: Cases, spec: Spec) -> np.ndarray:
+    """``[n, M]`` P(model faulty) of a classifier fitted on the labelled fleet's candidates.
+
+    With fewer than two classes among the training rows (no data, or no faulty or no healthy
+    candidate) every model gets the training rows' faulty fraction (0.5 without rows): all tied.
+    """
+    X, y = training_rows(labelled, spec)
+    features = symptom_features(traces, cases, spec)
+    if len(np.unique(y)) < 2:
+        return np.full(features.shape[:2], float(y.mean()) if y.size else 0.5)
+    model = supervised_classifier(kind).fit(X, y)
+    flat = features.reshape(-1, features.shape[-1])
+    return model.predict_proba(flat)[:, list(model.classes_).index(True)].reshape(features.shape[:2])
+
+
+def _supervised(kind: str) -> Callable:
+    def run(traces: Traces, cases: Cases, spec: Spec, labelled: Labelled) -> MethodOutput:
+        if not isinstance(labelled, Labelled):
+            raise TypeError(f"labelled: a supervised method needs a Labelled fleet, got {type(labelled).__name__}")
+        return MethodOutput(supervised_scores(kind, labelled, traces, cases, spec), None, None, None)
+    run.__name__ = run.__qualname__ = f"supervised_{kind}"
+    run.__doc__ = (f"A {'logistic regression' if kind == 'lr' else 'gradient boosting'} classifier on "
+                   ":func:`symptom_features`, fitted on the labelled fleet: ``P(model faulty)``.")
+    return run
+
+
+supervised_lr = _supervised("lr")
+supervised_gb = _supervised("gb")
+
+
 MethodFunction = Callable[[Traces, Cases, Spec, HHMMParams], MethodOutput]
 
 CANDIDATE_RULES: dict[str, Callable[[Cases], np.ndarray]] = {
@@ -190,8 +335,10 @@ CANDIDATE_RULES: dict[str, Callable[[Cases], np.ndarray]] = {
 }
 """Named candidate rules: ``Cases -> [n, M]`` bool, the models a method ranks."""
 
-PARAMETER_SETS = ("hand", "em", "counted")
-"""The parameter sets a method can use: hand-set CPTs, EM-learned, learned by supervised counting."""
+PARAMETER_SETS = ("hand", "em", "counted", "truth", "labelled")
+"""The parameter sets a method can use: hand-set CPTs, EM-learned, learned by supervised counting, the
+generating parameters (a model-source fleet's; the Bayes ceiling), or the labelled fleet itself
+(a :class:`Labelled`, for methods trained on it)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -200,8 +347,10 @@ class Method:
 
     Attributes:
       name: its key in :data:`METHODS`, in files (``metrics.json``, ``cases.csv``) and plots.
-      run: ``(traces, cases, spec, params) -> MethodOutput``.
-      params: the parameter set it uses, one of :data:`PARAMETER_SETS`.
+      run: ``(traces, cases, spec, params) -> MethodOutput``; ``params`` is the parameter set's
+        value (:class:`~hhmm_jax.params.HHMMParams`, or a :class:`Labelled` fleet).
+      params: the parameter set it uses, one of :data:`PARAMETER_SETS`; a run without that set
+        (e.g. no labelled fleet, or ``truth`` off the model source) leaves the method out.
       title: a short description for tables and plots.
       candidates: the models it ranks: a rule of :data:`CANDIDATE_RULES` or ``Cases -> [n, M] bool``.
     """
@@ -232,14 +381,23 @@ class Method:
 
 
 METHODS: dict[str, Method] = {m.name: m for m in (
+    Method("exact_detection", exact_detection, "em", "EM-HHMM: exact, conditioned on the failure"),
+    Method("exact", exact_mode, "em", "EM-HHMM: exact filter, not conditioned"),
+    Method("exact_hand", exact_detection, "hand", "exact, failure-conditioned, hand-set CPTs"),
     Method("paper_mode", paper_mode, "hand", "paper mode, hand-set CPTs"),
-    Method("exact", exact_mode, "em", "exact, EM-learned CPTs"),
-    Method("exact_detection", exact_detection, "em", "exact + detection (noisy-OR), EM"),
-    Method("no_relations", without_relations, "em", "exact without relations, EM", candidates="all"),
+    Method("no_relations", without_relations, "em", "exact without relations, all sensors, EM", candidates="all"),
     Method("symptom_count", symptom_counting, "hand", "symptom counting heuristic"),
-    Method("exact_counted", exact_mode, "counted", "exact, counted CPTs (reference)"),
+    Method("supervised_lr", supervised_lr, "labelled", "logistic regression, labelled fleet"),
+    Method("supervised_gb", supervised_gb, "labelled", "gradient boosting, labelled fleet"),
+    Method("exact_counted", exact_detection, "counted", "exact, failure-conditioned, counted CPTs (reference)"),
+    Method("exact_truth", exact_detection, "truth", "exact, failure-conditioned, true CPTs (Bayes ceiling)"),
 )}
 """The methods in report order: name -> :class:`Method`. A new method is one entry here."""
 
-MAIN_METHOD = "exact"
-"""The method the paired comparisons (``metrics.json`` ``paired``) set against every other."""
+MAIN_METHOD = "exact_detection"
+"""The headline method (EM-HHMM, failure-conditioned), which the paired comparisons (``metrics.json``
+``paired``) set against every other."""
+
+REFERENCE_METHODS = ("exact_counted", "exact_truth")
+"""Methods that see what a deployed robot cannot (the labels' counted CPTs, the true parameters): ceilings,
+not contenders."""

@@ -45,7 +45,10 @@ Decisions (written down because the data admits several readings)
   (default) gives the expected hit under a uniformly random tie-break (a
   fractional credit), ``"optimistic"`` / ``"pessimistic"`` the best / worst
   tie-break.  Functions that must pick one model (confusion matrix, case
-  records) take the lowest model index among tied scores.
+  records) take the lowest model index among tied scores
+  (:func:`order_by_score`).  Ties are exact equality, and the cases whose
+  top score is shared by two or more candidates are counted
+  (:func:`top_tie_summary`, ``ties`` in :func:`summary_rows`).
 * **Isolated set over theta**: candidates with ``score >= theta``, the
   paper's rule, as :func:`hhmm_jax.isolation.rank_candidates` lists them
   (``p == theta`` is isolated); the confusion matrix's ``theta`` and
@@ -267,6 +270,21 @@ def order_by_score(scores, candidates=None) -> np.ndarray:
     values, cand = prepare_scores(scores, candidates)
     keyed = np.where(cand, -values, np.inf)
     return np.argsort(keyed, axis=1, kind="stable")
+
+
+def tied_at_top(scores, candidates=None) -> np.ndarray:
+    """``[n]`` bool: cases whose highest candidate score is shared by two or more candidates (exact equality)."""
+    values, cand = prepare_scores(scores, candidates)
+    best = np.max(np.where(cand, values, -np.inf), axis=1, initial=-np.inf)
+    return (cand & (values == best[:, None])).sum(axis=1) >= 2
+
+
+def top_tie_summary(scores, candidates, truth) -> dict[str, int]:
+    """How many cases have a tie at the top: ``n_tied`` of all cases, ``n_tied_evaluable`` of those with a
+    true cause among the candidates (top-1's denominator, where :func:`topk_hits` credits the tie)."""
+    values, cand, true, _ = _prepare(scores, candidates, truth)
+    tied = tied_at_top(values, cand)
+    return {"n_tied": int(tied.sum()), "n_tied_evaluable": int((tied & true.any(axis=1)).sum())}
 
 
 def top_candidate(scores, candidates=None) -> np.ndarray:
@@ -834,7 +852,7 @@ def evaluate_method(
     """All metrics for one method (inputs as in the module docstring).
 
     Returns a dict (pass through :func:`to_jsonable` before ``json.dump``):
-    ``topk`` ({"top-k": topk_accuracy}), ``topk_by_fault_type``,
+    ``topk`` ({"top-k": topk_accuracy}), ``ties`` (:func:`top_tie_summary`), ``topk_by_fault_type``,
     ``threshold_set`` (set P/R/F1 of ``score >= theta`` with bootstrap F1
     interval), ``predicted_set`` (same for the given set, when given),
     ``no_cause`` (false alarms), ``calibration`` (reliability bins + ECE
@@ -847,6 +865,7 @@ def evaluate_method(
     out: dict[str, Any] = {"n_cases": int(values.shape[0]), "theta": float(theta)}
     out["topk"] = {f"top-{k}": topk_accuracy(values, cand, true, k, tie_policy=tie_policy,
                                              confidence=confidence) for k in ks}
+    out["ties"] = top_tie_summary(values, cand, true)
     if fault_type is not None:
         out["topk_by_fault_type"] = {
             f"top-{k}": topk_accuracy_by_fault_type(values, cand, true, fault_type, k,
@@ -1002,7 +1021,7 @@ def write_csv(path: str | Path, records: Sequence[Mapping[str, Any]],
 # --------------------------------------------------------------------------
 
 
-SUMMARY_FIELDS = ("method", "description", "cases", "top1", "top1_ci", "top2", "f1_micro", "ece")
+SUMMARY_FIELDS = ("method", "description", "cases", "top1", "top1_ci", "top2", "f1_micro", "ece", "ties")
 """The columns of :func:`summary_rows` (``metrics.json`` ``summary``; a stable schema)."""
 
 
@@ -1014,8 +1033,10 @@ def summary_rows(results_by_method: Mapping[str, Mapping[str, Any]],
     (``titles[method]``, default the name), ``cases`` (the top-1
     denominator: cases with a true cause among the candidates), ``top1``
     with its Wilson interval ``top1_ci = [low, high]``, ``top2``,
-    ``f1_micro`` (the set over theta, micro-averaged) and ``ece`` (``None``
-    when the scores are not probabilities).
+    ``f1_micro`` (the set over theta, micro-averaged), ``ece`` (``None``
+    when the scores are not probabilities) and ``ties`` (of the ``cases``,
+    those whose top score is shared by two or more candidates; ``None``
+    for results without the count).
     """
     rows = []
     for name, res in results_by_method.items():
@@ -1028,6 +1049,7 @@ def summary_rows(results_by_method: Mapping[str, Mapping[str, Any]],
             "top2": t2.get("accuracy"),
             "f1_micro": res["threshold_set"]["micro"]["f1"],
             "ece": calib.get("ece"),
+            "ties": res.get("ties", {}).get("n_tied_evaluable"),
         })
     return rows
 

@@ -6,12 +6,16 @@
 2. learn CPTs by EM on the unlabelled training traces, and by supervised
    counting on the labelled fleet (a reference for the model class);
 3. isolate every held-out failure with the methods of
-   :data:`experiments.methods.METHODS` (paper mode with the hand-set CPTs,
-   exact mode with EM-learned CPTs, exact mode with detection conditioning,
-   a model without the relation table, symptom counting and, for reference,
-   exact mode with counted CPTs);
+   :data:`experiments.methods.METHODS` (the headline: exact mode with EM-learned
+   CPTs conditioned on the failure; the same without the conditioning and
+   with hand-set CPTs, paper mode, a model without the relation table that
+   reads every sensor, symptom counting, classifiers trained on the labelled
+   fleet and, for reference, the headline posterior with counted CPTs and,
+   with ``source="model"``, with the true parameters: the Bayes ceiling);
 4. compute metrics per method and per fault type, with confidence intervals,
    and the main method's top-1 accuracy against each other's (paired bootstrap);
+   with ``source="model"`` also the L1 error of every learned CPT row against
+   the truth (:func:`cpt_l1_errors`);
 5. reproduce the paper's scenarios (Figure 3) and Table 2;
 6. run the real-data study on the UCI robot execution failures (skipped if the
    default folder is missing; a ``uci_data`` folder given but missing is an error);
@@ -43,7 +47,7 @@ import numpy as np
 
 from experiments import metrics as M
 from experiments import plots
-from experiments.methods import MAIN_METHOD, METHODS, Cases, evaluation_cases
+from experiments.methods import MAIN_METHOD, METHODS, Cases, Labelled, evaluation_cases
 from experiments.runfolder import RunFolder
 from hhmm_jax.params import HHMMParams, default_params, load_params, save_params
 from hhmm_jax.spec import Spec, paper_spec
@@ -221,6 +225,30 @@ def model_truth_params(spec: Spec) -> HHMMParams:
     return p._replace(emission=em)
 
 
+def cpt_l1_errors(params: HHMMParams, truth: HHMMParams, spec: Spec) -> dict[str, dict]:
+    """How far ``params`` are from ``truth``: the L1 distance of each CPT row (a distribution), per table.
+
+    Rows: ``pi_up [g]``, ``A_up [g, u]``, ``pi_low [g, u]``, ``A_low [g, u, z]``, ``emission
+    [g, c, z]`` over the channels a group's type has, and the noisy-OR's ``cause_strength [g]``
+    and ``leak`` as Bernoulli rows ``(1 - p, p)`` (L1 ``2 |p - q|``). Returns ``{table: {"rows",
+    "max", "mean"}}`` (L1 lies in ``[0, 2]``).
+    """
+    def rows(x, n_lead):
+        x = np.asarray(x, np.float64)
+        return x.reshape(int(np.prod(x.shape[:n_lead])), -1) if x.ndim > n_lead else x.reshape(-1, 1)
+
+    out = {}
+    for table, lead in (("pi_up", 1), ("A_up", 2), ("pi_low", 2), ("A_low", 3), ("emission", 3)):
+        p, q = rows(getattr(params, table), lead), rows(getattr(truth, table), lead)
+        keep = q.sum(1) > 0                                        # channels a group's type lacks are all zero
+        d = np.abs(p - q).sum(1)[keep]
+        out[table] = {"rows": int(d.size), "max": float(d.max()), "mean": float(d.mean())}
+    for table in ("cause_strength", "leak"):
+        d = 2.0 * np.abs(np.ravel(getattr(params, table)) - np.ravel(getattr(truth, table))).astype(np.float64)
+        out[table] = {"rows": int(d.size), "max": float(d.max()), "mean": float(d.mean())}
+    return out
+
+
 # ---- learning --------------------------------------------------------------------------------
 
 LEARN_METHODS = ("em", "count", "gradient")
@@ -302,10 +330,10 @@ def _true_onsets(cases: Cases) -> np.ndarray:
     return np.where(cases.truth, cases.onset, -1)
 
 
-def run_methods(traces: Traces, cases: Cases, spec: Spec, params: dict[str, HHMMParams],
+def run_methods(traces: Traces, cases: Cases, spec: Spec, params: dict[str, HHMMParams | Labelled],
                 theta: float) -> dict[str, MethodResult]:
     """Every method of :data:`~experiments.methods.METHODS` whose parameter set is in ``params``
-    (``"hand"``, ``"em"``, optionally ``"counted"``), in registry order."""
+    (``"hand"``, ``"em"``, optionally ``"counted"``, ``"truth"`` and ``"labelled"``), in registry order."""
     out = {}
     for name, method in METHODS.items():
         if method.params not in params:
@@ -314,6 +342,14 @@ def run_methods(traces: Traces, cases: Cases, spec: Spec, params: dict[str, HHMM
         iso = None if res.per_step is None else M.first_crossing_step(res.per_step, _true_onsets(cases), theta)
         out[name] = MethodResult(res.scores, res.candidates, res.predicted_set, iso)
     return out
+
+
+def u_labelled(traces: Traces, spec: Spec, at: str = "first") -> bool:
+    """Whether the traces say, for every candidate of every failed plan, if it was faulty (``u_action >= 0``):
+    what a supervised method trains on. False without a failed plan."""
+    cases = evaluation_cases(traces, spec, at=at)
+    u = np.asarray(traces.labels.u_action)[cases.plan, cases.action]
+    return bool(len(cases.plan) and (u[cases.candidates] >= 0).all())
 
 
 def _fault_types(cases: Cases, spec: Spec) -> np.ndarray:
@@ -395,8 +431,9 @@ def evaluate(traces: Traces, cases: Cases, spec: Spec, params: dict[str, HHMMPar
              seed: int) -> tuple[Evaluation, list[dict]]:
     """All methods on the held-out cases: ``(metrics, one record per case and method)``.
 
-    ``params`` maps ``"hand"``, ``"em"`` and optionally ``"counted"`` to parameters; a method whose
-    parameter set (:attr:`~experiments.methods.Method.params`) is not given is left out.
+    ``params`` maps ``"hand"``, ``"em"`` and optionally ``"counted"`` and ``"truth"`` to parameters and
+    ``"labelled"`` to a :class:`~experiments.methods.Labelled` fleet; a method whose parameter set
+    (:attr:`~experiments.methods.Method.params`) is not given is left out.
     """
     results = run_methods(traces, cases, spec, params, theta)
     return assess(cases, results, spec, theta, seed), case_table(cases, results, spec, theta)
@@ -495,13 +532,28 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
         result = run.step(step(seed, "learn"), lambda seed=seed: learn_step(seed), log)
         learned = result if learned is None else learned
 
+    truth = model_truth_params(spec) if config.source == "model" and parts is None else None
+
+    def labelled_fleet(seed):
+        """The fleet the supervised methods train on: the labelled one, or an imported training part with u labels."""
+        if parts is None:
+            return Labelled(load(seed, "labelled"), config.at)
+        train = load(seed, "train")
+        return Labelled(train, config.at) if u_labelled(train, spec, config.at) else None
+
     def evaluate_step():
-        replicas, per_seed, records, n_heldout = [], [], [], 0
+        replicas, per_seed, records, n_heldout, cpt_error = [], [], [], 0, []
         for seed in seeds:
             held = load(seed, "heldout")
             cases = evaluation_cases(held, spec, at=config.at)
             params = {p: load_params(run.file(name(seed, f"params_{p}.json")), spec)[0]
                       for p in ("hand", "em", "counted") if run.file(name(seed, f"params_{p}.json")).exists()}
+            if truth is not None:
+                cpt_error.append({"seed": seed, **{p: cpt_l1_errors(params[p], truth, spec) for p in params}})
+                params["truth"] = truth
+            lab = labelled_fleet(seed)
+            if lab is not None:
+                params["labelled"] = lab
             results = run_methods(held, cases, spec, params, config.theta)
             replicas.append((cases, results))
             records += case_table(cases, results, spec, config.theta, extra={"seed": seed} if multi else None)
@@ -513,9 +565,12 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
                                  "summary": own.summary, "paired": own.paired})
         cases, results = pool_cases(replicas) if multi else replicas[0]
         ev = assess(cases, results, spec, config.theta, config.seed)
+        extra = {"seeds": list(seeds), "per_seed": per_seed} if multi else {}
+        if cpt_error:
+            extra["cpt_error"] = cpt_error
         write_evaluation(run.path, ev, records,
                          header={"config": config.to_dict(), "n_cases": int(len(cases.plan)), "n_heldout": n_heldout},
-                         extra={"seeds": list(seeds), "per_seed": per_seed} if multi else None)
+                         extra=extra)
         _evaluation_plots(run, ev.methods, config.theta)
         return {"n_cases": int(len(cases.plan)), "summary": M.to_jsonable(ev.summary),
                 "paired": M.to_jsonable(ev.paired)}
@@ -573,4 +628,5 @@ def _evaluation_plots(run: RunFolder, metrics: dict[str, Any], theta: float) -> 
 
 
 __all__ = ["RunConfig", "run_pipeline", "simulate_traces", "learn", "LEARN_METHODS", "run_methods", "assess",
-           "evaluate", "pool_cases", "paired_rows", "write_evaluation", "Evaluation", "MethodResult", "SCALES"]
+           "evaluate", "pool_cases", "paired_rows", "write_evaluation", "Evaluation", "MethodResult", "SCALES",
+           "cpt_l1_errors", "u_labelled"]

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from experiments import plots
+from experiments.methods import MAIN_METHOD, REFERENCE_METHODS
 from experiments.report import Gallery, Image, Link, Section, Table, write_html_report
 from hhmm_jax.fileio import is_temp_file
 
@@ -18,7 +19,19 @@ EXPLAIN = {
         "failure had no modelled cause among the candidates are counted separately, not dropped). "
         "Intervals are 95% Wilson intervals from the number of cases. F1 is for the set of candidates "
         "over the threshold against the true set (micro-averaged). ECE is the expected calibration "
-        "error of the per-model probabilities (0 = calibrated)."),
+        "error of the per-model probabilities (0 = calibrated). Ties: a case whose top score is shared by "
+        "several candidates gets the expected top-1 hit of a random tie-break; the ties column counts "
+        "such cases (where one model must be named, the lower model index comes first)."),
+    "paired": ("The headline method against each other method on the same cases: the difference of top-1 "
+               "accuracy (positive: the headline method isolates more), with its 95% paired-bootstrap "
+               "interval (the same resampled cases for both methods). An interval above 0 is a win, below 0 "
+               "a loss, one that contains 0 no significant difference at this size. References see what a "
+               "deployed robot cannot (counted CPTs from labels, the true parameters): a ceiling, not a rival."),
+    "per_seed": "Each seed's replicate on its own (the tables above pool the cases of all seeds).",
+    "cpt_error": ("How far each parameter set is from the parameters that generated the fleet (model source "
+                  "only): the L1 distance of each CPT row, a distribution (0 = equal, 2 = disjoint), "
+                  "the mean and the largest over a table's rows (pooled over the seeds); the noisy-OR's "
+                  "cause strengths and leak as Bernoulli rows. Rows without data keep the hand-set values."),
     "accuracy": "Top-1/2/3 accuracy per method with 95% intervals; below, top-1 split by the true fault type.",
     "sets": ("Multiple faults: the isolated set is every candidate with probability >= theta (for the "
              "detection-conditioned method also its most probable cause set). Precision, recall and F1 "
@@ -27,7 +40,7 @@ EXPLAIN = {
                     "about p, a fraction p is truly faulty. The heuristic's scores are not probabilities."),
     "threshold": "Exact-match accuracy of the isolated set as the threshold theta varies (the dotted line is the theta used).",
     "delay": ("Steps from the true fault's onset to the first step at which the method's per-step belief "
-              "in the true cause exceeded theta (only faults it did isolate)."),
+              "in the true cause reached theta (only faults it did isolate)."),
     "confusion": "Rows: the true fault type of the case; columns: the fault type of the top-ranked candidate.",
     "learning": ("EM (Baum-Welch on the flattened two-level chain) learned the CPTs from the unlabelled "
                  "training fleet, starting from the hand-set CPTs; supervised counting used the labelled "
@@ -52,8 +65,8 @@ EXPLAIN = {
 }
 
 
-REFERENCE_METHODS = {"exact_counted"}
-"""Methods that use the simulator's labels: a ceiling for the model class, not a contender in the verdict."""
+ECE_TARGET = 0.03
+"""The headline posterior's calibration target (issue 16): ECE at most this on the fleet."""
 
 ALT = {
     "accuracy.png": "Bar chart: top-1, top-2 and top-3 accuracy of each method, with 95% Wilson intervals.",
@@ -88,7 +101,74 @@ def _img(run: Path, name: str, caption: str = "", alt: str = "") -> list:
 
 
 def _fmt_ci(lo, hi) -> str:
-    return f"[{lo:.2f}, {hi:.2f}]" if lo == lo and hi == hi else "-"
+    """``[lo, hi]`` to two decimals; ``-`` where the interval is undefined (``None`` or NaN in metrics.json)."""
+    return f"[{lo:.2f}, {hi:.2f}]" if _finite(lo) and _finite(hi) else "-"
+
+
+def paired_verdict(row: dict) -> str:
+    """A paired comparison in words: ``HHMM better`` (interval above 0), ``HHMM worse`` (below 0), ``no
+    significant difference`` (contains 0), ``no cases`` (no interval)."""
+    lo, hi = row.get("ci") or (None, None)
+    if not (_finite(lo) and _finite(hi)):
+        return "no cases"
+    return "HHMM better" if lo > 0 else "HHMM worse" if hi < 0 else "no significant difference"
+
+
+def _paired_table(paired: list[dict], titles: dict, caption: str, seed=None) -> Table:
+    rows = [{**({"seed": seed} if seed is not None else {}), "HHMM (A)": p["method_a"], "against (B)": p["method_b"],
+             "B is": titles.get(p["method_b"], p["method_b"]),
+             "role": "reference" if p["method_b"] in REFERENCE_METHODS else "baseline",
+             "cases": p["cases"], "top-1 A": p["top1_a"], "top-1 B": p["top1_b"], "A - B": p["difference"],
+             "95% CI": _fmt_ci(*p["ci"]), "verdict": paired_verdict(p)} for p in paired]
+    return Table(rows, caption=caption)
+
+
+def ece_statement(metrics: dict) -> str:
+    """Whether the headline method meets the calibration target :data:`ECE_TARGET`, as measured."""
+    calib = (metrics.get("methods", {}).get(MAIN_METHOD) or {}).get("calibration")
+    if not calib or not _finite(calib.get("ece")):
+        return f"Calibration: the headline method ({MAIN_METHOD}) has no measured ECE in this run."
+    ece, ci = calib["ece"], calib.get("ece_ci") or {}
+    lo, hi = ci.get("low"), ci.get("high")
+    met = ece <= ECE_TARGET
+    text = (f"Calibration: the headline posterior's ECE is {ece:.3f} {_fmt_ci(lo, hi)} over "
+            f"{calib.get('n_pairs', '?')} candidate probabilities, so the target ECE <= {ECE_TARGET} is "
+            f"{'met' if met else 'not met'}")
+    if met and _finite(hi) and hi > ECE_TARGET:
+        text += f" by the estimate, though the interval reaches {hi:.3f}"
+    return text + "."
+
+
+def main_verdict(metrics: dict) -> str:
+    """The headline method against each baseline, in words: where it wins, where it does not."""
+    titles = {r["method"]: r["description"] for r in metrics.get("summary", [])}
+    head = next((r for r in metrics.get("summary", []) if r["method"] == MAIN_METHOD), None)
+    if head is None:
+        return f"The headline method ({MAIN_METHOD}) did not run."
+    text = (f"The headline method, {head['description']} ({MAIN_METHOD}), has top-1 {head['top1']:.2f} "
+            f"{_fmt_ci(*head['top1_ci'])}." if _finite(head["top1"]) else
+            f"The headline method ({MAIN_METHOD}) has no evaluable case.")
+    groups: dict[str, list[str]] = {}
+    for p in metrics.get("paired", []):
+        if p["method_b"] in REFERENCE_METHODS:
+            continue
+        groups.setdefault(paired_verdict(p), []).append(
+            f"{p['method_b']} ({p['difference']:+.3f} {_fmt_ci(*p['ci'])})" if _finite(p["difference"])
+            else p["method_b"])
+    words = {"HHMM better": "It beats", "no significant difference": "It is not told apart from",
+             "HHMM worse": "It loses to", "no cases": "It could not be compared with"}
+    for key, lead in words.items():
+        if groups.get(key):
+            text += f" {lead} {', '.join(groups[key])}."
+    refs = [p for p in metrics.get("paired", []) if p["method_b"] in REFERENCE_METHODS]
+    if refs:
+        text += " Against the references: " + "; ".join(
+            f"{titles.get(p['method_b'], p['method_b'])}: {paired_verdict(p)}"
+            + (f" ({p['difference']:+.3f} {_fmt_ci(*p['ci'])})" if _finite(p["difference"]) else "")
+            for p in refs) + "."
+    if metrics.get("paired"):
+        text += " (Top-1 differences, headline minus the other, 95% paired-bootstrap intervals.)"
+    return text + " " + ece_statement(metrics)
 
 
 def _finite(x) -> bool:
@@ -129,7 +209,7 @@ def verdict(metrics: dict) -> str:
 def _headline(metrics: dict) -> Table:
     rows = [{"method": r["method"], "what": r["description"], "cases": r["cases"],
              "top-1": r["top1"], "95% CI": _fmt_ci(*r["top1_ci"]), "top-2": r["top2"],
-             "F1 (micro)": r["f1_micro"], "ECE": r["ece"]} for r in metrics["summary"]]
+             "F1 (micro)": r["f1_micro"], "ECE": r["ece"], "ties": r.get("ties")} for r in metrics["summary"]]
     return Table(rows, caption="Isolation accuracy per method (top-1 with its 95% Wilson interval)",
                  anchor="headline")
 
@@ -175,6 +255,17 @@ def write_main_report(run: Path, config, learned: dict, evaluation: dict, scen: 
     methods = metrics["methods"]
     cfg = dict(metrics["config"])
     sections = []
+    titles = {r["method"]: r["description"] for r in metrics["summary"]}
+    if metrics.get("paired"):
+        sections.append(Section("Paired comparisons", EXPLAIN["paired"], [_paired_table(
+            metrics["paired"], titles, "Top-1 accuracy of the headline method minus each other's, on the same cases "
+            "(95% paired-bootstrap interval)")]))
+    if metrics.get("per_seed"):
+        sections.append(Section("Per seed", EXPLAIN["per_seed"], _per_seed_blocks(metrics["per_seed"], titles)))
+    if metrics.get("cpt_error"):
+        sections.append(Section("CPT errors against the truth", EXPLAIN["cpt_error"],
+                                [Table(cpt_error_rows(metrics["cpt_error"]),
+                                       caption="L1 distance of each CPT row to the generating parameters")]))
     sections.append(Section("Top-k accuracy", EXPLAIN["accuracy"],
                             _img(run, "accuracy.png") + _img(run, "accuracy_by_fault_type.png")))
     set_rows = []
@@ -193,9 +284,10 @@ def write_main_report(run: Path, config, learned: dict, evaluation: dict, scen: 
         c = m.get("calibration")
         if c:
             ci = c.get("ece_ci") or {}
-            cal_rows.append({"method": name, "ECE": c.get("ece"),
-                             "95% CI": _fmt_ci(ci.get("low", float("nan")), ci.get("high", float("nan")))})
-    sections.append(Section("Calibration", EXPLAIN["calibration"], _img(run, "reliability.png") + [Table(cal_rows)]))
+            cal_rows.append({"method": name, "ECE": c.get("ece"), "95% CI": _fmt_ci(ci.get("low"), ci.get("high")),
+                             f"ECE <= {ECE_TARGET}": _finite(c.get("ece")) and c["ece"] <= ECE_TARGET})
+    sections.append(Section("Calibration", EXPLAIN["calibration"],
+                            [ece_statement(metrics)] + _img(run, "reliability.png") + [Table(cal_rows)]))
     sections.append(Section("Accuracy against the threshold", EXPLAIN["threshold"], _img(run, "threshold.png")))
     delay_rows = []
     for name, m in methods.items():
@@ -204,7 +296,6 @@ def write_main_report(run: Path, config, learned: dict, evaluation: dict, scen: 
             delay_rows.append({"method": name, **{k: v for k, v in d.items() if not isinstance(v, (list, dict))}})
     sections.append(Section("Steps from fault onset to isolation", EXPLAIN["delay"], [Table(delay_rows)]))
     conf_blocks = []
-    titles = {r["method"]: r["description"] for r in metrics["summary"]}
     for name in methods:
         title = titles.get(name, name)
         conf_blocks += _img(run, f"confusion_{name}.png", alt=f"Confusion matrix of {title}: true fault type "
@@ -233,7 +324,37 @@ def write_main_report(run: Path, config, learned: dict, evaluation: dict, scen: 
     subtitle = (f"hhmm-fi main job: scale {cfg.get('scale', '?')}, source {cfg.get('source', '?')}, "
                 f"seed {cfg.get('seed', '?')}, theta {cfg.get('theta', '?')}")
     return write_html_report(run / "report.html", "Failure isolation: evaluation report", sections,
-                             subtitle=subtitle, lead=[verdict(metrics), _headline(metrics), EXPLAIN["summary"]])
+                             subtitle=subtitle, lead=[verdict(metrics), main_verdict(metrics), _headline(metrics),
+                                                      EXPLAIN["summary"]])
+
+
+def _per_seed_blocks(per_seed: list[dict], titles: dict) -> list:
+    methods = list(dict.fromkeys(r["method"] for s in per_seed for r in s["summary"]))
+    rows = []
+    for s in per_seed:
+        row = {"seed": s["seed"], "cases": s["n_cases"], "held-out plans": s["n_heldout"]}
+        by = {r["method"]: r for r in s["summary"]}
+        for m in methods:
+            row[f"top-1 {m}"] = by[m]["top1"] if m in by else None
+            row[f"ECE {m}"] = by[m]["ece"] if m in by else None
+        rows.append(row)
+    paired = [row for s in per_seed for row in _paired_table(s.get("paired", []), titles, "", seed=s["seed"]).data]
+    return [Table(rows, caption="Top-1 accuracy and ECE per seed and method"),
+            Table(paired, caption="Paired top-1 differences per seed (95% paired-bootstrap interval)")]
+
+
+def cpt_error_rows(cpt_error: list[dict]) -> list[dict]:
+    """One row per parameter set and CPT table: rows, mean and max L1 pooled over the seeds' entries."""
+    out = []
+    sets = list(dict.fromkeys(k for e in cpt_error for k in e if k != "seed"))
+    for p in sets:
+        for table in dict.fromkeys(t for e in cpt_error if p in e for t in e[p]):
+            got = [e[p][table] for e in cpt_error if p in e and table in e[p]]
+            n = sum(g["rows"] for g in got)
+            out.append({"parameters": p, "table": table, "rows": n,
+                        "mean L1": sum(g["mean"] * g["rows"] for g in got) / n if n else None,
+                        "max L1": max(g["max"] for g in got) if got else None})
+    return out
 
 
 def _uci_blocks(run: Path, uci: dict) -> list:

@@ -42,8 +42,8 @@ def test_pipeline_outputs(tiny_run):
                  "traces_heldout.npz", "accuracy.png", "threshold.png"):
         assert (tiny_run / name).stat().st_size > 0, name
     metrics = json.loads((tiny_run / "metrics.json").read_text())
-    assert set(metrics["methods"]) == {"paper_mode", "exact", "exact_detection", "no_relations",
-                                       "symptom_count", "exact_counted"}
+    from experiments.methods import METHODS
+    assert list(metrics["methods"]) == list(METHODS)               # the model source: every method, the truth too
     html = (tiny_run / "report.html").read_text()
     assert "Isolation accuracy" in html and "data:image/png;base64," in html
     assert "UCI data not found" in html
