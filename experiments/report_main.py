@@ -329,17 +329,11 @@ def write_main_report(run: Path, config, learned: dict, evaluation: dict, scen: 
 
 
 def _per_seed_blocks(per_seed: list[dict], titles: dict) -> list:
-    methods = list(dict.fromkeys(r["method"] for s in per_seed for r in s["summary"]))
-    rows = []
-    for s in per_seed:
-        row = {"seed": s["seed"], "cases": s["n_cases"], "held-out plans": s["n_heldout"]}
-        by = {r["method"]: r for r in s["summary"]}
-        for m in methods:
-            row[f"top-1 {m}"] = by[m]["top1"] if m in by else None
-            row[f"ECE {m}"] = by[m]["ece"] if m in by else None
-        rows.append(row)
+    rows = [{"seed": s["seed"], "held-out plans": s["n_heldout"], "method": r["method"], "cases": r["cases"],
+             "top-1": r["top1"], "95% CI": _fmt_ci(*r["top1_ci"]), "ECE": r["ece"], "ties": r.get("ties")}
+            for s in per_seed for r in s["summary"]]
     paired = [row for s in per_seed for row in _paired_table(s.get("paired", []), titles, "", seed=s["seed"]).data]
-    return [Table(rows, caption="Top-1 accuracy and ECE per seed and method"),
+    return [Table(rows, caption="Top-1 accuracy (95% Wilson interval) and ECE per seed and method"),
             Table(paired, caption="Paired top-1 differences per seed (95% paired-bootstrap interval)")]
 
 
@@ -351,7 +345,7 @@ def cpt_error_rows(cpt_error: list[dict]) -> list[dict]:
         for table in dict.fromkeys(t for e in cpt_error if p in e for t in e[p]):
             got = [e[p][table] for e in cpt_error if p in e and table in e[p]]
             n = sum(g["rows"] for g in got)
-            out.append({"parameters": p, "table": table, "rows": n,
+            out.append({"parameters": p, "table": table, "rows (all seeds)": n,
                         "mean L1": sum(g["mean"] * g["rows"] for g in got) / n if n else None,
                         "max L1": max(g["max"] for g in got) if got else None})
     return out
