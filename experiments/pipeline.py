@@ -61,16 +61,20 @@ SCALES = {
 }
 
 
-def default_uci_dir() -> Path:
-    """``$HHMM_UCI_DATA``, else ``../shared/data/uci-robot-execution-failures`` beside the repository."""
+def default_uci_dir() -> Path | None:
+    """``$HHMM_UCI_DATA``, else, in a source checkout, ``../shared/data/uci-robot-execution-failures``
+    beside the repository; ``None`` for an installed package without ``$HHMM_UCI_DATA``."""
     from experiments.uci import default_data_dir
     return default_data_dir()
 
 
-def check_uci_dir(path: str | Path, option: str, fix: str = "give the folder of the UCI robot execution "
+def check_uci_dir(path: str | Path | None, option: str, fix: str = "give the folder of the UCI robot execution "
                   "failures data") -> Path:
     """``path`` if it is a folder, else :class:`~experiments.uci.UCIDataError` naming ``option`` and ``fix``."""
-    from experiments.uci import UCIDataError
+    from experiments.uci import DOWNLOAD, UCIDataError
+    if path is None:
+        raise UCIDataError(f"{option}: none (an installed package has no default folder); {fix} (the data: "
+                           f"{DOWNLOAD})")
     path = Path(path)
     if not path.is_dir():
         what = "is a file, not a folder" if path.exists() else "no such folder"
@@ -594,8 +598,11 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
     def uci_step():
         if parts is not None:
             return {"skipped": "not run on imported traces (hhmm-fi uci runs the UCI study on its own)"}
-        if not uci_dir.exists():
-            return {"skipped": f"UCI data not found at {uci_dir} (set --uci-data or HHMM_UCI_DATA)"}
+        if uci_dir is None or not uci_dir.exists():
+            where = "no default folder (an installed package)" if uci_dir is None else f"not found at {uci_dir}"
+            reason = f"UCI data {where}; set --uci-data or HHMM_UCI_DATA"
+            log(f"[uci] skipped: {reason}")
+            return {"skipped": reason}
         from experiments.uci import run_uci_study
         return M.to_jsonable(run_uci_study(uci_dir, run.file("uci"), seed=config.seed, repeats=config.uci_repeats))
     uci = run.step("uci", uci_step, log)

@@ -80,6 +80,11 @@ AXES: tuple[str, ...] = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
 DATA_ENV = "HHMM_UCI_DATA"
 DEFAULT_RELATIVE = Path("..") / "shared" / "data" / "uci-robot-execution-failures"
 REPO_ROOT = Path(__file__).resolve().parents[1]
+# The checksums of the five files as published by UCI (shipped with the package, so that a folder holding
+# just the downloaded files is verified too); a SHA256SUMS in the data folder takes precedence.
+SHIPPED_CHECKSUMS = Path(__file__).resolve().with_name("uci_SHA256SUMS")
+DOWNLOAD = ("the UCI Machine Learning Repository, 'Robot Execution Failures' (DOI 10.24432/C5M89N): "
+            "lp1.data .. lp5.data")
 
 
 class UCIDataError(ValueError):
@@ -88,15 +93,18 @@ class UCIDataError(ValueError):
 
 # ---- loading ---------------------------------------------------------------------------------------
 
-def default_data_dir(data_dir: str | os.PathLike | None = None) -> Path:
-    """The data directory: ``data_dir`` if given, else ``$HHMM_UCI_DATA``, else
-    ``<repo>/../shared/data/uci-robot-execution-failures``."""
+def default_data_dir(data_dir: str | os.PathLike | None = None) -> Path | None:
+    """The data directory: ``data_dir`` if given, else ``$HHMM_UCI_DATA``, else, in a source checkout
+    (a ``pyproject.toml`` beside the packages), ``<repo>/../shared/data/uci-robot-execution-failures``;
+    ``None`` for an installed package with neither (it has no folder of its own to look in)."""
     if data_dir is not None:
         return Path(data_dir)
     env = os.environ.get(DATA_ENV)
     if env:
         return Path(env)
-    return (REPO_ROOT / DEFAULT_RELATIVE).resolve()
+    if (REPO_ROOT / "pyproject.toml").is_file():
+        return (REPO_ROOT / DEFAULT_RELATIVE).resolve()
+    return None
 
 
 def trace_id(trace: np.ndarray) -> str:
@@ -106,10 +114,10 @@ def trace_id(trace: np.ndarray) -> str:
 
 
 def read_checksums(data_dir: Path) -> dict[str, str]:
+    """``{file: sha256}`` from ``data_dir/SHA256SUMS``, else from the checksums shipped with the package."""
     path = data_dir / "SHA256SUMS"
     if not path.is_file():
-        raise UCIDataError(f"{path}: checksum file missing; the UCI directory must hold SHA256SUMS "
-                           "next to lp1.data .. lp5.data")
+        path = SHIPPED_CHECKSUMS
     out = {}
     for i, line in enumerate(path.read_text().splitlines(), 1):
         if not line.strip():
@@ -126,12 +134,13 @@ def verify_checksums(data_dir: Path, files: Sequence[str]) -> None:
     sums = read_checksums(data_dir)
     for name in files:
         if name not in sums:
-            raise UCIDataError(f"{data_dir / 'SHA256SUMS'}: no checksum listed for {name}")
+            raise UCIDataError(f"{data_dir / 'SHA256SUMS'}: no checksum listed for {name}; list it, or remove "
+                               "the file to verify against the checksums of the UCI originals")
         got = hashlib.sha256((data_dir / name).read_bytes()).hexdigest()
         if got != sums[name]:
-            raise UCIDataError(f"{data_dir / name}: checksum mismatch (sha256 {got[:16]}..., SHA256SUMS "
-                               f"says {sums[name][:16]}...); the file is corrupted or was edited; "
-                               "restore the original UCI file")
+            raise UCIDataError(f"{data_dir / name}: checksum mismatch (sha256 {got[:16]}..., expected "
+                               f"{sums[name][:16]}...); the file is corrupted or was edited; restore the "
+                               f"original file from {DOWNLOAD}")
 
 
 def parse_records(text: str, source: str = "<text>") -> list[tuple[str, np.ndarray]]:
@@ -216,6 +225,8 @@ def load_uci(data_dir: str | os.PathLike | None = None, problems: Sequence[str] 
     than the published one.
     """
     d = default_data_dir(data_dir)
+    if d is None:
+        raise UCIDataError(f"no UCI data folder: pass --uci-data DIR or set ${DATA_ENV} (the data: {DOWNLOAD})")
     if not d.is_dir():
         raise UCIDataError(f"{d}: UCI data directory not found; pass --uci-data DIR or set ${DATA_ENV} "
                            f"(default: <repo>/{DEFAULT_RELATIVE})")

@@ -387,7 +387,7 @@ def run_uci_study(data_dir=None, out_dir="results/uci", seed: int = 0, n_folds: 
     cmap = uci.refinement_map(data) if lp4_lp5 else None
     summary = {"schema": SUMMARY_SCHEMA, "schema_version": SUMMARY_VERSION,
                "config": {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()},
-               "data_dir": str(uci.default_data_dir(data_dir)), "n_records": len(data),
+               "data_dir": str(uci.default_data_dir(data_dir) or ""), "n_records": len(data),
                "n_distinct": int(len(set(data.ids))), "shared_traces": uci.shared_traces(data),
                "methods": dict(METHODS), "problems": {}}
     per_class, pred_rows = [], []

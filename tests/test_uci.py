@@ -376,3 +376,34 @@ def test_study_settings_are_validated():
         StudyConfig(baselines=("svm",))
     with pytest.raises(ValueError, match="uci_repeats"):
         RunConfig(uci_repeats=0)
+
+
+# ---- the files as downloaded, and an installed package (issue 18) -----------------------------------
+
+def test_shipped_checksums_are_the_published_ones():
+    sums = uci.read_checksums(Path("/nonexistent-folder"))          # no SHA256SUMS there: the shipped file
+    assert sorted(sums) == [f"{p}.data" for p in uci.PROBLEMS] and all(len(h) == 64 for h in sums.values())
+    if (DATA / "SHA256SUMS").is_file():
+        assert sums == uci.read_checksums(DATA)
+
+
+@needs_data
+def test_a_folder_of_just_the_downloaded_files_is_verified_and_loads(tmp_path):
+    d = tmp_path / "download"
+    d.mkdir()
+    for p in uci.PROBLEMS:
+        shutil.copy(DATA / f"{p}.data", d / f"{p}.data")
+    assert len(uci.load_uci(d, ["lp1"]).labels) == 88                # verified against the shipped sums
+    (d / "lp1.data").write_text((d / "lp1.data").read_text().replace("normal", "nromal", 1))
+    with pytest.raises(uci.UCIDataError, match="checksum mismatch.*UCI Machine Learning Repository"):
+        uci.load_uci(d, ["lp1"])
+
+
+def test_an_installed_package_has_no_default_folder(tmp_path, monkeypatch):
+    monkeypatch.delenv(uci.DATA_ENV, raising=False)
+    monkeypatch.setattr(uci, "REPO_ROOT", tmp_path / "site-packages")      # no pyproject.toml beside it
+    assert uci.default_data_dir() is None
+    with pytest.raises(uci.UCIDataError, match="no UCI data folder: pass --uci-data DIR"):
+        uci.load_uci(None, ["lp1"])
+    monkeypatch.setenv(uci.DATA_ENV, str(tmp_path / "mine"))
+    assert uci.default_data_dir() == tmp_path / "mine"
