@@ -599,8 +599,8 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
         if parts is not None:
             return {"skipped": "not run on imported traces (hhmm-fi uci runs the UCI study on its own)"}
         if uci_dir is None or not uci_dir.exists():
-            where = "no default folder (an installed package)" if uci_dir is None else f"not found at {uci_dir}"
-            reason = f"UCI data {where}; set --uci-data or HHMM_UCI_DATA"
+            where = "no default folder in an installed package" if uci_dir is None else f"not found at {uci_dir}"
+            reason = f"UCI data: {where}; set --uci-data or HHMM_UCI_DATA"
             log(f"[uci] skipped: {reason}")
             return {"skipped": reason}
         from experiments.uci import run_uci_study
