@@ -51,8 +51,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from hhmm_jax.batch import PlanBatch
-from hhmm_jax.chain import absorbs_evidence
-from hhmm_jax.inference import FilterResult, check_compatible, filter_exact
+from hhmm_jax.chain import (ChainRows, chain_rows, emission_evidence, emission_pairs, filter_step, kahan_add, marginals,
+                            start_belief)
+from hhmm_jax.inference import FilterResult, check_compatible, check_param_values, filter_exact, resolve_dtype
 from hhmm_jax.params import HHMMParams
 
 ALL_OUTPUTS = ("p_up", "p_low", "p_up_action_end", "log_likelihood")
@@ -114,58 +115,21 @@ def step_masks(sa_t, sa_prev, rel):
     return act, act & (sa_t != sa_prev), step_ok
 
 
-def _predict_lanes(a, started, sa_t, sa_prev, rel, act_given, bnd_given, prm):
-    """The predicted state of one step on lane arrays of any common shape.
-
-    ``a``: 4 arrays (``a00, a01, a10, a11``) of the previous belief; ``sa_t``/``sa_prev``
-    broadcast to the lane shape; ``started``: the lane has had a boundary before
-    this step. Returns ``(pred, act, bnd, start, step_ok)``: ``pred`` 4 arrays,
-    ``act``/``bnd``/``start`` the step's masks, ``step_ok`` the step is on the plan.
-    """
-    pi_up, A_up, pi_low, A_low = prm
-    a00, a01, a10, a11 = a
+def lane_masks(started, sa_t, sa_prev, rel, act_given=None, bnd_given=None):
+    """``(act, bnd, start, step_ok)`` of one step on lanes: derived by :func:`step_masks`, or the given
+    ``act``/``bnd`` (``masks="given"``); ``start`` is the lane's first boundary (``started``: it had one
+    before this step)."""
     if act_given is None:
         act, bnd, step_ok = step_masks(sa_t, sa_prev, rel)
     else:
         act, bnd, step_ok = act_given, bnd_given, sa_t >= 0
-    start = bnd & jnp.logical_not(started)
-    # inside an action: u kept, z -> w
-    l00 = a00 * A_low[0][0][0] + a01 * A_low[0][1][0]
-    l01 = a00 * A_low[0][0][1] + a01 * A_low[0][1][1]
-    l10 = a10 * A_low[1][0][0] + a11 * A_low[1][1][0]
-    l11 = a10 * A_low[1][0][1] + a11 * A_low[1][1][1]
-    # boundary: u -> v, then z ~ pi_low[v]
-    pu0, pu1 = a00 + a01, a10 + a11
-    q0 = pu0 * A_up[0][0] + pu1 * A_up[1][0]
-    q1 = pu0 * A_up[0][1] + pu1 * A_up[1][1]
-    pred = []
-    for (u, z), low, q in (((0, 0), l00, q0), ((0, 1), l01, q0), ((1, 0), l10, q1), ((1, 1), l11, q1)):
-        up = q * pi_low[u][z]
-        st = pi_up[u] * pi_low[u][z]
-        pred.append(jnp.where(start, st, jnp.where(bnd, up, jnp.where(act, low, a[2 * u + z]))))
-    return tuple(pred), act, bnd, start, step_ok
+    return act, bnd, bnd & jnp.logical_not(started), step_ok
 
 
-def _emission_lanes(ys, E, C, V):
-    """``(lik0, lik1)``: P(y_t | z) on lanes, from ``C`` int symbol arrays (``-1``: unobserved, factor 1).
-
-    Symbols are in ``[-1, V)`` (:func:`~hhmm_jax.inference.check_compatible` rejects larger ones), so
-    the last symbol needs no comparison: ``V - 1`` selects a lane step and factor, not ``V``.
-    """
-    lik0 = lik1 = None
-    for c in range(C):
-        y = ys[c]
-        e0, e1 = E[c][0][V - 1], E[c][1][V - 1]
-        for v in range(V - 2, -1, -1):
-            hit = y == v
-            e0 = jnp.where(hit, E[c][0][v], e0)
-            e1 = jnp.where(hit, E[c][1][v], e1)
-        miss = y < 0
-        e0 = jnp.where(miss, 1.0, e0)
-        e1 = jnp.where(miss, 1.0, e1)
-        lik0 = e0 if lik0 is None else lik0 * e0
-        lik1 = e1 if lik1 is None else lik1 * e1
-    return lik0, lik1
+def lane_rows(p, C: int, V: int) -> ChainRows:
+    """The :class:`~hhmm_jax.chain.ChainRows` of a ``[P, ...]`` parameter stack (logs taken here, once
+    a kernel program)."""
+    return chain_rows(*_unpack(p), _emission_rows(p, C, V))
 
 
 def exact_reciprocal(x):
@@ -198,28 +162,22 @@ def check_unroll(unroll, allow_none: bool = False) -> None:
                          + (" (or None: the engine's default)" if allow_none else ""))
 
 
-def _step_math(a, ll, started, sa_t, sa_prev, rel, act_given, bnd_given, ys, prm, E, C, V, want_ll=True,
+def _step_math(bel, ll, comp, started, sa_t, sa_prev, rel, act_given, bnd_given, ys, rows, V, want_ll=True,
                reciprocal=exact_reciprocal):
-    """One filter step on lane arrays of any common shape.
+    """One filter step on lane arrays of any common shape (:func:`hhmm_jax.chain.filter_step`).
 
-    ``a``: 4 arrays (``a00, a01, a10, a11``); ``sa_t``/``sa_prev`` broadcast to the
-    lane shape; ``ys``: ``C`` int arrays of symbols. Returns the new carry and
-    the validity of the step. ``want_ll=False``: ``ll`` is returned unchanged (no
-    logarithm a lane step where the caller does not ask for likelihoods).
-    ``reciprocal``: :func:`exact_reciprocal` or :func:`mufu_reciprocal`.
+    ``bel``: the :class:`~hhmm_jax.chain.Belief` carry; ``ll``/``comp``: the compensated
+    log-likelihood sum; ``sa_t``/``sa_prev`` broadcast to the lane shape; ``ys``: ``C`` int arrays
+    of symbols; ``rows``: :func:`lane_rows`. Returns ``(bel, ll, comp, started, step_ok)``.
+    ``want_ll=False``: ``ll`` and ``comp`` are returned unchanged. ``reciprocal``:
+    :func:`exact_reciprocal` or :func:`mufu_reciprocal`.
     """
-    (p00, p01, p10, p11), act, bnd, _, step_ok = _predict_lanes(a, started, sa_t, sa_prev, rel, act_given,
-                                                                 bnd_given, prm)
-    lik0, lik1 = _emission_lanes(ys, E, C, V)
-    j00, j01, j10, j11 = p00 * lik0, p01 * lik1, p10 * lik0, p11 * lik1
-    cn = (j00 + j01) + (j10 + j11)
-    ok = absorbs_evidence(act, cn)
-    safe = jnp.where(ok, cn, 1.0)
-    inv = reciprocal(safe)      # one reciprocal a lane step, four products (the kernels are arithmetic-bound)
-    a_new = tuple(jnp.where(ok, j * inv, p) for j, p in ((j00, p00), (j01, p01), (j10, p10), (j11, p11)))
+    act, bnd, start, step_ok = lane_masks(started, sa_t, sa_prev, rel, act_given, bnd_given)
+    lik, shift = emission_evidence(rows.log_emission, ys, V)
+    bel, inc, _ = filter_step(bel, rows, emission_pairs(lik), shift, act, bnd, start, reciprocal)
     if want_ll:
-        ll = ll + jnp.where(ok, jnp.log(safe), jnp.where(act, -jnp.inf, 0.0))
-    return a_new, ll, started | bnd, step_ok
+        ll, comp = kahan_add(ll, comp, inc)
+    return bel, ll, comp, started | bnd, step_ok
 
 
 # ---- engine 1: lax.scan over time on [B, M] lanes -------------------------------------------------------
@@ -261,7 +219,7 @@ def _scan_impl(params, batch: PlanBatch, outputs, out_dtype, unroll, masks):
     B, T, K, M, C = batch.shape
     dtype = jnp.float32
     _, _, rel, lane, V = kernel_inputs(params, batch)           # lane [P, B, M]
-    _, prm, E, _, start_state = kernel_lanes(lane, rel, lane.shape[0], C, V)
+    _, rows, _, bel0 = kernel_lanes(lane, rel, lane.shape[0], C, V)
     mm = batch.model_mask
     rel = rel if masks == "derive" else None
     sym_tm = jnp.moveaxis(batch.symbols, 1, 0)                 # [T, B, M, C] (int8)
@@ -274,22 +232,23 @@ def _scan_impl(params, batch: PlanBatch, outputs, out_dtype, unroll, masks):
         xs["bnd"] = jnp.moveaxis(batch.boundary, 1, 0)
 
     def step(carry, x):
-        a, ll, started, sa_prev = carry
+        bel, ll, comp, started, sa_prev = carry
         sa_t = x["sa"][:, None]
         ys = [x["sym"][..., c].astype(jnp.int32) for c in range(C)]
-        a, ll, started, step_ok = _step_math(a, ll, started, sa_t, sa_prev, rel, x.get("act"), x.get("bnd"),
-                                             ys, prm, E, C, V, want_ll)
+        bel, ll, comp, started, step_ok = _step_math(bel, ll, comp, started, sa_t, sa_prev, rel, x.get("act"),
+                                                     x.get("bnd"), ys, rows, V, want_ll)
         valid = step_ok & mm
+        p_up, p_low = marginals(bel)
         out = {}
         if want_up:
-            out["p_up"] = jnp.where(valid, a[2] + a[3], 0.0).astype(out_dtype)
+            out["p_up"] = jnp.where(valid, p_up, 0.0).astype(out_dtype)
         if want_low:
-            out["p_low"] = jnp.where(valid, a[1] + a[3], 0.0).astype(out_dtype)
-        return (a, ll, started, sa_t), out
+            out["p_low"] = jnp.where(valid, p_low, 0.0).astype(out_dtype)
+        return (bel, ll, comp, started, sa_t), out
 
-    init = (start_state, jnp.zeros((B, M), dtype), jnp.zeros((B, M), bool),
-            jnp.full((B, 1), -1, jnp.int32))
-    (a, ll, _, _), ys = jax.lax.scan(step, init, xs, unroll=unroll)
+    zeros = jnp.zeros((B, M), dtype)
+    init = (bel0, zeros, zeros, jnp.zeros((B, M), bool), jnp.full((B, 1), -1, jnp.int32))
+    (_, ll, _, _, _), ys = jax.lax.scan(step, init, xs, unroll=unroll)
     res = {k: jnp.moveaxis(v, 0, 1) for k, v in ys.items()}       # [B, T, M]
     if "p_up_action_end" in outputs:
         idx = jnp.clip(batch.action_end - 1, 0, T - 1)[:, :, None]
@@ -307,15 +266,13 @@ def kernel_lanes(prm_ref, rel_ref, P, C, V):
     """A lane kernel's per-block set-up from its parameter and related-bits blocks (refs in a
     kernel, or the :func:`kernel_inputs` arrays themselves in the scan engine).
 
-    Returns ``(mm, prm, E, rel, a0)``: the model mask ``[BB, M]``, the named
-    parameter rows (:func:`_unpack`), the emission rows, the related bits and
-    the start state ``pi_up x pi_low`` (4 arrays), all ``[BB, M]``.
+    Returns ``(mm, rows, rel, bel0)``: the model mask ``[BB, M]``, the lanes'
+    :class:`~hhmm_jax.chain.ChainRows` (:func:`lane_rows`), the related bits and the start
+    belief ``pi_up x pi_low`` (:func:`~hhmm_jax.chain.start_belief`), all of lane shape ``[BB, M]``.
     """
     lane = [prm_ref[j] for j in range(P)]                       # each [BB, M]
-    prm = _unpack(lane)
-    pi_up, _, pi_low, _ = prm
-    a0 = tuple(pi_up[u] * pi_low[u][z] for u in range(2) for z in range(2))
-    return lane[P - 1] > 0.5, prm, _emission_rows(lane, C, V), rel_ref[...], a0
+    rows = lane_rows(lane, C, V)
+    return lane[P - 1] > 0.5, rows, rel_ref[...], start_belief(rows)
 
 
 def fori_unrolled(n: int, body, init, unroll: int = 1):
@@ -337,7 +294,7 @@ def fori_unrolled(n: int, body, init, unroll: int = 1):
 def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K, C, V, P, flags, out_dtype,
                    prefetch=False, unroll=1, reciprocal=exact_reciprocal):
     want_up, want_low, want_end, want_ll = flags
-    mm, prm, E, rel, a0 = kernel_lanes(prm_ref, rel_ref, P, C, V)
+    mm, rows, rel, bel0 = kernel_lanes(prm_ref, rel_ref, P, C, V)
     BB, M = rel.shape
     zeros = jnp.zeros((BB, M), jnp.float32)
     outs = list(out_refs)
@@ -364,9 +321,9 @@ def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K
         return sa_ref[:, t][:, None], symbols_at(sym_ref, t, C)
 
     def body(t, carry):
-        a, ll, started, sa_prev, p_up_prev = carry[:5]
+        bel, ll, comp, started, sa_prev, p_up_prev = carry[:6]
         if prefetch:   # step t's inputs were loaded by step t - 1; load step t + 1's before computing
-            sa_t, ys = carry[5], list(carry[6])
+            sa_t, ys = carry[6], list(carry[7])
             sa_next, ys_next = load(jnp.minimum(t + 1, T - 1))
         else:
             sa_t, ys = load(t)
@@ -374,23 +331,24 @@ def _pallas_kernel(sym_ref, sa_ref, rel_ref, prm_ref, amask_ref, *out_refs, T, K
             # step t - 1 was the last of its action where step t's action differs: store its p_up now
             # (no look-ahead load of step t + 1's action; the plan's last step is stored after the loop)
             store_end(p_up_prev, sa_prev, (sa_prev >= 0) & (sa_t != sa_prev))
-        a, ll, started, step_ok = _step_math(a, ll, started, sa_t, sa_prev, rel, None, None, ys, prm, E, C, V,
-                                             want_ll, reciprocal)
+        bel, ll, comp, started, step_ok = _step_math(bel, ll, comp, started, sa_t, sa_prev, rel, None, None, ys,
+                                                     rows, V, want_ll, reciprocal)
         valid = step_ok & mm
-        p_up = jnp.where(valid, a[2] + a[3], 0.0)
+        p_up, p_low = marginals(bel)
+        p_up = jnp.where(valid, p_up, 0.0)
         if want_up:
             up_ref[:, t, :] = p_up.astype(out_dtype)
         if want_low:
-            low_ref[:, t, :] = jnp.where(valid, a[1] + a[3], 0.0).astype(out_dtype)
-        new = (a, ll, started, jnp.broadcast_to(sa_t, (BB, M)), p_up)
+            low_ref[:, t, :] = jnp.where(valid, p_low, 0.0).astype(out_dtype)
+        new = (bel, ll, comp, started, jnp.broadcast_to(sa_t, (BB, M)), p_up)
         return new + (sa_next, tuple(ys_next)) if prefetch else new
 
-    init = (a0, zeros, jnp.zeros((BB, M), jnp.bool_), jnp.full((BB, M), -1, jnp.int32), zeros)
+    init = (bel0, zeros, zeros, jnp.zeros((BB, M), jnp.bool_), jnp.full((BB, M), -1, jnp.int32), zeros)
     if prefetch:
         sa0, ys0 = load(0)
         init = init + (sa0, tuple(ys0))
     carry = fori_unrolled(T, body, init, unroll)
-    a, ll, started, sa_last, p_up_last = carry[:5]
+    _, ll, _, started, sa_last, p_up_last = carry[:6]
     if want_end:
         store_end(p_up_last, sa_last, sa_last >= 0)   # the last step (T - 1) ends any action still running
     if want_ll:
@@ -550,9 +508,23 @@ def _fast(params, batch, method, outputs, out_dtype, unroll, masks, block_plans,
                         res.get("p_up_action_end"), res.get("log_likelihood"), res.get("model_log_likelihood"))
 
 
+METHODS = ("auto", "pallas", "scan", "exact")
+"""The engines :func:`filter_fast` and :func:`~hhmm_jax.fast_viterbi.viterbi_fast` accept."""
+
+OUT_DTYPES = (jnp.dtype(jnp.float32), jnp.dtype(jnp.bfloat16))
+"""The probability output dtypes of :func:`filter_fast`."""
+
+
+def check_method(method) -> None:
+    """``ValueError`` naming ``method`` unless it is one of :data:`METHODS`."""
+    if not isinstance(method, str) or method not in METHODS:
+        raise ValueError(f"method: {method!r}; use one of {', '.join(repr(m) for m in METHODS)}")
+
+
 def choose_method(params: HHMMParams, batch: PlanBatch, method: str = "auto", dtype=jnp.float32,
                   masks: str = "derive") -> tuple[str, str]:
     """The engine :func:`filter_fast` will use: ``("pallas" | "scan" | "exact", reason)``."""
+    check_method(method)
     B, T, K, M, C = batch.shape
     if jnp.dtype(dtype) != jnp.float32:
         return "exact", f"dtype {jnp.dtype(dtype)}: the fast engines are float32"
@@ -614,8 +586,18 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
         raise ValueError(f"outputs: unknown fields {sorted(unknown)}; choose from {ALL_OUTPUTS}")
     if masks not in ("derive", "given"):
         raise ValueError(f"masks: {masks!r}; use 'derive' or 'given'")
+    check_method(method)
+    try:
+        out_dt = jnp.dtype(out_dtype)
+    except TypeError:
+        out_dt = None
+    if out_dt not in OUT_DTYPES:
+        raise ValueError(f"out_dtype: {out_dtype!r} is not supported; use jnp.float32 or jnp.bfloat16 "
+                         "(the probability outputs)")
+    dtype = resolve_dtype(dtype)
     check_unroll(unroll, allow_none=True)
     check_compatible(params, batch)
+    check_param_values(params)
     if interpret and method == "pallas":
         chosen = "pallas"
     else:
@@ -628,9 +610,10 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
         return FilterResult(*(v if keep[k] else None for k, v in full._asdict().items()))
     if unroll is None:
         unroll = PALLAS_UNROLL if chosen == "pallas" else 1
-    return _fast(params, batch, chosen, outputs, jnp.dtype(out_dtype), int(unroll), masks,
+    return _fast(params, batch, chosen, outputs, out_dt, int(unroll), masks,
                  int(block_plans), int(num_warps), bool(interpret), default_chunk_plans(chunk_plans), bool(prefetch),
                  bool(fast_reciprocal))
 
 
-__all__ = ["filter_fast", "choose_method", "pallas_applicable", "ALL_OUTPUTS", "PALLAS_UNROLL", "fori_unrolled"]
+__all__ = ["filter_fast", "choose_method", "check_method", "pallas_applicable", "ALL_OUTPUTS", "METHODS", "OUT_DTYPES",
+           "PALLAS_UNROLL", "fori_unrolled"]

@@ -31,10 +31,12 @@ import jax
 import jax.numpy as jnp
 
 from hhmm_jax.batch import PlanBatch
-from hhmm_jax.fast import (MAX_K_BITS, _emission_lanes, _emission_rows, _triton_params, _unpack, block_size,
-                           check_unroll, default_chunk_plans, fori_unrolled, kernel_in_specs, kernel_inputs,
-                           over_plan_chunks, pad_to_blocks, pallas_applicable, step_masks, symbols_at)
-from hhmm_jax.inference import ViterbiResult, check_compatible, resolve_dtype, viterbi_exact, viterbi_result
+from hhmm_jax.chain import emission_log_likelihood, kahan_add
+from hhmm_jax.fast import (MAX_K_BITS, _emission_rows, _triton_params, _unpack, block_size, check_method, check_unroll,
+                           default_chunk_plans, fori_unrolled, kernel_in_specs, kernel_inputs, over_plan_chunks,
+                           pad_to_blocks, pallas_applicable, step_masks, symbols_at)
+from hhmm_jax.inference import (ViterbiResult, check_compatible, check_param_values, resolve_dtype, viterbi_exact,
+                                viterbi_result)
 from hhmm_jax.params import HHMMParams
 
 N_TRANS = 18
@@ -53,13 +55,14 @@ def _first_max(x0, x1):
     return jnp.where(pick, x1, x0), pick
 
 
-def _vstep(d, offset, started, sa_t, sa_prev, rel, ys, lprm, E, C, V):
+def _vstep(d, offset, comp, started, sa_t, sa_prev, rel, ys, lprm, LE, V):
     """One Viterbi step, as :func:`~hhmm_jax.chain.max_predict` plus the evidence and the shift.
 
-    ``d``: 4 lane arrays of log-delta at ``t - 1``; ``offset`` (float32), ``started`` (bool) lane
-    arrays; ``sa_t``/``sa_prev``: step actions broadcasting to the lanes; ``rel``: related bits;
-    ``ys``: ``C`` int32 symbol arrays; ``lprm``: :func:`~hhmm_jax.fast._unpack` of the log-parameters.
-    Returns ``(d, offset, started, bp)`` with ``bp`` the packed backpointers (int32 in 0..255).
+    ``d``: 4 lane arrays of log-delta at ``t - 1``; ``offset``/``comp`` (float32: the shifts so far,
+    summed with compensation), ``started`` (bool) lane arrays; ``sa_t``/``sa_prev``: step actions
+    broadcasting to the lanes; ``rel``: related bits; ``ys``: ``C`` int32 symbol arrays; ``lprm``:
+    :func:`~hhmm_jax.fast._unpack` of the log-parameters; ``LE``: log-emission rows ``[c][z][v]``.
+    Returns ``(d, offset, comp, started, bp)`` with ``bp`` the packed backpointers (int32 in 0..255).
     """
     pi_up, A_up, pi_low, A_low = lprm
     act, bnd, _ = step_masks(sa_t, sa_prev, rel)
@@ -72,7 +75,7 @@ def _vstep(d, offset, started, sa_t, sa_prev, rel, ys, lprm, E, C, V):
         up_val.append(val)
         up_prev.append(jnp.where(pick, _i32(2) + top[1][1].astype(jnp.int32), top[0][1].astype(jnp.int32)))
     keep = start | jnp.logical_not(act)
-    ll = [jnp.log(x) for x in _emission_lanes(ys, E, C, V)]
+    ll = emission_log_likelihood(LE, ys, V)
     new, bps = [], []
     for s in range(4):
         u, w = divmod(s, 2)
@@ -85,7 +88,8 @@ def _vstep(d, offset, started, sa_t, sa_prev, rel, ys, lprm, E, C, V):
     shift = jnp.maximum(jnp.maximum(new[0], new[1]), jnp.maximum(new[2], new[3]))
     shift = jnp.where(act & (shift > -jnp.inf) & (shift < jnp.inf), shift, jnp.float32(0))
     packed = jnp.bitwise_or(jnp.bitwise_or(bps[0], bps[1]), jnp.bitwise_or(bps[2], bps[3]))
-    return tuple(x - shift for x in new), offset + shift, started | bnd, packed
+    offset, comp = kahan_add(offset, comp, shift)
+    return tuple(x - shift for x in new), offset, comp, started | bnd, packed
 
 
 def _to_int8(packed):
@@ -96,6 +100,13 @@ def _to_int8(packed):
 def _back(bp_int8, s):
     """The state at ``t - 1`` of lanes in state ``s`` (int32) at ``t``, from step ``t``'s packed byte."""
     return jnp.bitwise_and(jnp.right_shift(bp_int8.astype(jnp.int32), 2 * s), 3)
+
+
+def _log_rows(lane, C, V):
+    """``(lprm, LE)``: the log transition rows (:func:`~hhmm_jax.fast._unpack`) and log-emission rows
+    ``[c][z][v]`` of a parameter stack (``log 0 = -inf``)."""
+    return _unpack([jnp.log(x) for x in lane[:N_TRANS]]), [[[jnp.log(x) for x in z] for z in c]
+                                                           for c in _emission_rows(lane, C, V)]
 
 
 def _start_delta(lprm):
@@ -118,20 +129,20 @@ def _scan_impl(params, batch: PlanBatch, unroll=1):
     """``(states [B, T, M] int8, best [B, M] float32)``."""
     B, T, K, M, C = batch.shape
     _, _, rel, lane, V = kernel_inputs(params, batch)
-    lprm = _unpack(jnp.log(lane[:N_TRANS]))
-    E = _emission_rows(lane, C, V)
+    lprm, LE = _log_rows(lane, C, V)
     xs = (jnp.moveaxis(batch.symbols, 1, 0), jnp.moveaxis(batch.step_action.astype(jnp.int32), 1, 0))
 
     def fwd(carry, x):
-        d, off, started, sa_prev = carry
+        d, off, comp, started, sa_prev = carry
         sym_t, sa_t = x[0], x[1][:, None]
         ys = [sym_t[..., c].astype(jnp.int32) for c in range(C)]
-        d, off, started, bp = _vstep(d, off, started, sa_t, sa_prev, rel, ys, lprm, E, C, V)
-        return (d, off, started, sa_t), _to_int8(bp)
+        d, off, comp, started, bp = _vstep(d, off, comp, started, sa_t, sa_prev, rel, ys, lprm, LE, V)
+        return (d, off, comp, started, sa_t), _to_int8(bp)
 
     d0 = tuple(jnp.broadcast_to(x, (B, M)) for x in _start_delta(lprm))
-    init = (d0, jnp.zeros((B, M), jnp.float32), jnp.zeros((B, M), bool), jnp.full((B, 1), -1, jnp.int32))
-    (d, off, started, _), bps = jax.lax.scan(fwd, init, xs, unroll=unroll)    # bps [T, B, M] int8
+    zeros = jnp.zeros((B, M), jnp.float32)
+    init = (d0, zeros, zeros, jnp.zeros((B, M), bool), jnp.full((B, 1), -1, jnp.int32))
+    (d, off, _, started, _), bps = jax.lax.scan(fwd, init, xs, unroll=unroll)    # bps [T, B, M] int8
     last, best = _final(d, off, started)
 
     def bwd(s, bp_t):
@@ -145,23 +156,21 @@ def _scan_impl(params, batch: PlanBatch, unroll=1):
 
 def _forward_part(sym_ref, sa_ref, rel_ref, prm_ref, bp_ref, T, C, V, P, unroll):
     """The forward max-product loop of one block: writes ``bp_ref[:, t, :]``; returns ``(last, best)``."""
-    lane = [prm_ref[j] for j in range(P)]                        # each [BB, M]
-    lprm = _unpack([jnp.log(x) for x in lane[:N_TRANS]])
-    E = _emission_rows(lane, C, V)
+    lprm, LE = _log_rows([prm_ref[j] for j in range(P)], C, V)    # each [BB, M]
     rel = rel_ref[...]
     BB, M = rel.shape
 
     def fwd(t, carry):
-        d, off, started, sa_prev = carry
+        d, off, comp, started, sa_prev = carry
         sa_t = sa_ref[:, t][:, None]                              # [BB, 1]
         ys = symbols_at(sym_ref, t, C)
-        d, off, started, bp = _vstep(d, off, started, sa_t, sa_prev, rel, ys, lprm, E, C, V)
+        d, off, comp, started, bp = _vstep(d, off, comp, started, sa_t, sa_prev, rel, ys, lprm, LE, V)
         bp_ref[:, t, :] = _to_int8(bp)
-        return d, off, started, jnp.broadcast_to(sa_t, (BB, M))
+        return d, off, comp, started, jnp.broadcast_to(sa_t, (BB, M))
 
-    init = (_start_delta(lprm), jnp.zeros((BB, M), jnp.float32), jnp.zeros((BB, M), jnp.bool_),
-            jnp.full((BB, M), -1, jnp.int32))
-    d, off, started, _ = fori_unrolled(T, fwd, init, unroll)
+    zeros = jnp.zeros((BB, M), jnp.float32)
+    init = (_start_delta(lprm), zeros, zeros, jnp.zeros((BB, M), jnp.bool_), jnp.full((BB, M), -1, jnp.int32))
+    d, off, _, started, _ = fori_unrolled(T, fwd, init, unroll)
     return _final(d, off, started)
 
 
@@ -241,8 +250,7 @@ def _fast_viterbi(params, batch, method, block_plans, num_warps, interpret, fuse
 def choose_method(params: HHMMParams, batch: PlanBatch, method: str = "auto",
                   dtype=jnp.float32) -> tuple[str, str]:
     """The engine :func:`viterbi_fast` will use: ``("pallas" | "scan" | "exact", reason)``."""
-    if method not in ("auto", "scan", "pallas", "exact"):
-        raise ValueError(f"method: {method!r}; use 'auto', 'scan', 'pallas' or 'exact'")
+    check_method(method)
     K = batch.shape[2]
     if jnp.dtype(dtype) != jnp.float32:
         return "exact", f"dtype {jnp.dtype(dtype)}: the fast engines are float32"
@@ -283,8 +291,10 @@ def viterbi_fast(params: HHMMParams, batch: PlanBatch, *, method: str = "auto", 
       within float32 rounding.
     """
     dtype = resolve_dtype(dtype)
+    check_method(method)
     check_unroll(unroll)
     check_compatible(params, batch)
+    check_param_values(params)
     if interpret and method == "pallas" and dtype == jnp.float32 and batch.shape[2] <= MAX_K_BITS:
         chosen = "pallas"
     else:

@@ -3,8 +3,11 @@
 Every function takes :class:`~hhmm_jax.params.HHMMParams` and a
 :class:`~hhmm_jax.batch.PlanBatch` and treats the ``M`` models of each of the
 ``B`` plans as independent 4-state chains (``s = (u, z)``; see
-:mod:`hhmm_jax.chain`). Recursions are normalised per step (filter, smoother)
-or max-shifted in log space (Viterbi), so they are stable at any ``T``.
+:mod:`hhmm_jax.chain`). Recursions are normalised per step and per u-block,
+with the log-odds of ``u`` carried beside them (filter, smoother), or
+max-shifted in log space (Viterbi); log-likelihoods and Viterbi offsets are
+summed with compensation. So they are stable at any ``T``, and a branch of
+``u`` that one long action makes very unlikely is not lost (issue 15).
 
 Choices (METHOD.md leaves them open):
 
@@ -28,8 +31,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from hhmm_jax.batch import PlanBatch
-from hhmm_jax.chain import (ModelParams, absorbs_evidence, emission_likelihood, gather_model_params, log_params,
-                            max_predict, predict, pull_back, start_state)
+from hhmm_jax.chain import (Belief, ModelParams, emission_evidence, emission_log_likelihood, emission_pairs,
+                            end_future, filter_step, gather_model_params, kahan_add, log_params, marginals,
+                            max_predict, model_rows, predict, smooth_step, start_belief)
 from hhmm_jax.params import HHMMParams
 
 
@@ -86,17 +90,19 @@ class ViterbiResult(NamedTuple):
 
 
 class FilterState(NamedTuple):
-    """The online filter's carry for a batch of running robots.
+    """The online filter's carry for a batch of running robots (lane arrays ``[B, M]``).
 
     Attributes:
-      alpha: ``[B, M, 2, 2]`` P(u, z | y so far).
+      belief: the :class:`~hhmm_jax.chain.Belief` ``P(u, z | y so far)`` per u-block, with the log-odds of ``u``.
       started: ``[B, M]`` bool, the model has had an active step.
       log_likelihood: ``[B, M]`` accumulated log P(y so far) per model.
+      compensation: ``[B, M]`` the rounding error of that sum (compensated summation).
     """
 
-    alpha: jax.Array
+    belief: Belief
     started: jax.Array
     log_likelihood: jax.Array
+    compensation: jax.Array
 
 
 # ---- validation at the boundary ------------------------------------------------------------
@@ -141,6 +147,59 @@ def check_compatible(params: HHMMParams, batch: PlanBatch) -> None:
         raise ValueError(f"batch.symbols: symbol {top} but params.emission has only {V} symbols")
 
 
+CPT_FIELDS = ("pi_up", "A_up", "pi_low", "A_low", "emission")
+"""The parameter fields the recursions read: probability tables over their last axis."""
+
+
+def check_param_values(params: HHMMParams, atol: float = 1e-5) -> None:
+    """``ValueError`` naming the field, group and row unless every CPT of ``params`` is a probability
+    table: finite, non-negative, each row (last axis) summing to 1 within ``atol``; an emission row may
+    also be all zero (a channel the group's failure type lacks).
+
+    Skipped where a field is traced (under ``jit``: the caller outside it checks). Device arrays are
+    reduced on their device (one boolean per field comes back, as :func:`check_compatible` does);
+    anything else is checked in NumPy. :func:`hhmm_jax.params.validate_params` checks the same and
+    more against a spec (padding symbols, shapes, cause strengths) when parameters are loaded.
+    """
+    leaves = [getattr(params, k) for k in CPT_FIELDS]
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return
+    if any(isinstance(x, jax.Array) for x in leaves):
+        if not np.asarray(_bad_tables(leaves, atol)).any():
+            return
+    _explain_bad_tables(params, atol)
+
+
+def _bad_rows(x, xp, atol, may_be_empty):
+    """Per-row flags ``(not finite, negative, bad sum)`` of a table (rows on the last axis)."""
+    s = x.sum(-1)
+    sum_bad = xp.abs(s - 1) > atol
+    if may_be_empty:
+        sum_bad = sum_bad & (s != 0)
+    return ~xp.isfinite(x).all(-1), (x < 0).any(-1), sum_bad
+
+
+@functools.partial(jax.jit, static_argnames=("atol",))
+def _bad_tables(leaves, atol):
+    return jnp.stack([jnp.stack([f.any() for f in _bad_rows(jnp.asarray(x), jnp, atol, k == "emission")])
+                      for k, x in zip(CPT_FIELDS, leaves)])
+
+
+def _explain_bad_tables(params: HHMMParams, atol: float) -> None:
+    """Raise the :func:`check_param_values` error for the first bad row (NumPy; no-op if none)."""
+    fixes = ("contains NaN or inf; use finite probabilities",
+             "contains negative entries; probabilities are >= 0",
+             "sums to {s:.6g}, not 1; normalise the row (each CPT row is a probability distribution)")
+    for name in CPT_FIELDS:
+        x = np.asarray(getattr(params, name), np.float64)
+        for flags, fix in zip(_bad_rows(x, np, atol, name == "emission"), fixes):
+            if flags.any():
+                idx = tuple(int(i) for i in np.argwhere(flags)[0])
+                rest = "".join(f"[{i}]" for i in idx[1:])
+                raise ValueError(f"params.{name}[group {idx[0]}]{rest}: row {x[idx].tolist()} "
+                                 + fix.format(s=x[idx].sum()))
+
+
 # Batch-wide reductions run where the array lives: a device array on its device (one scalar comes back,
 # not the array), anything else in NumPy.
 
@@ -162,25 +221,31 @@ def _extent(x, mask) -> tuple[int | None, int | None]:
 
 # ---- the scans -----------------------------------------------------------------------------
 
+def _fresh_state(mp: ModelParams, dtype) -> FilterState:
+    B, M = mp.pi_up.shape[:2]
+    zeros = jnp.zeros((B, M), dtype)
+    bel = start_belief(model_rows(mp))
+    return FilterState(bel, jnp.zeros((B, M), bool), zeros, zeros)
+
+
 def init_filter_state(params: HHMMParams, model_group: jax.Array, dtype=jnp.float32) -> FilterState:
     """A fresh online filter for robots with models ``model_group [B, M]``."""
     dtype = resolve_dtype(dtype)
-    mp = gather_model_params(params, model_group, dtype)
-    B, M = model_group.shape
-    return FilterState(start_state(mp), jnp.zeros((B, M), bool), jnp.zeros((B, M), dtype))
+    check_param_values(params)
+    return _fresh_state(gather_model_params(params, model_group, dtype), dtype)
 
 
-def _filter_step(state: FilterState, mp: ModelParams, symbols_t, active_t, boundary_t):
+def _channels(symbols_t) -> list:
+    """``[..., C]`` int symbols -> the ``C`` int32 arrays of :func:`~hhmm_jax.chain.emission_evidence`."""
+    return [symbols_t[..., c].astype(jnp.int32) for c in range(symbols_t.shape[-1])]
+
+
+def _filter_step(state: FilterState, rows, V, symbols_t, active_t, boundary_t):
     start = boundary_t & ~state.started
-    pred = predict(state.alpha, mp, active_t, boundary_t, start)
-    lik = emission_likelihood(mp.emission, symbols_t)
-    joint = pred * lik[..., None, :]
-    c = joint.sum((-2, -1))
-    ok = absorbs_evidence(active_t, c)
-    alpha = jnp.where(ok[..., None, None], joint / jnp.where(ok, c, 1)[..., None, None], pred)
-    log_c = jnp.where(ok, jnp.log(jnp.where(ok, c, 1)), jnp.where(active_t, -jnp.inf, 0.0))
-    new = FilterState(alpha, state.started | boundary_t, state.log_likelihood + log_c)
-    return new, (alpha, log_c, ok)
+    lik, shift = emission_evidence(rows.log_emission, _channels(symbols_t), V)
+    bel, inc, ok = filter_step(state.belief, rows, emission_pairs(lik), shift, active_t, boundary_t, start)
+    ll, comp = kahan_add(state.log_likelihood, state.compensation, inc)
+    return FilterState(bel, state.started | boundary_t, ll, comp), (bel, inc, ok)
 
 
 def filter_update(params: HHMMParams, state: FilterState, model_group: jax.Array, symbols_t: jax.Array,
@@ -195,10 +260,13 @@ def filter_update(params: HHMMParams, state: FilterState, model_group: jax.Array
       boundary_t: ``[B, M]`` bool, this is the first step of that action.
     Returns:
       ``(new_state, p_up [B, M], p_low [B, M])`` filtered P(faulty) at this step.
+
+    ``params`` are checked (:func:`check_param_values`) unless they are traced (under ``jit``).
     """
-    mp = gather_model_params(params, model_group, state.alpha.dtype)
-    new, (alpha, _, _) = _filter_step(state, mp, symbols_t, active_t, boundary_t)
-    return new, alpha[..., 1, :].sum(-1), alpha[..., :, 1].sum(-1)
+    check_param_values(params)
+    mp = gather_model_params(params, model_group, state.log_likelihood.dtype)
+    new, (bel, _, _) = _filter_step(state, model_rows(mp), mp.emission.shape[-1], symbols_t, active_t, boundary_t)
+    return (new,) + marginals(bel)
 
 
 def _time_major(batch: PlanBatch):
@@ -207,21 +275,22 @@ def _time_major(batch: PlanBatch):
 
 
 def forward_scan(mp: ModelParams, batch: PlanBatch, dtype):
-    """Run the normalised forward recursion over ``T``.
+    """Run the forward recursion over ``T`` (per u-block, log-odds of ``u`` carried).
 
     Returns:
-      ``(final_state, alphas [T, B, M, 2, 2], log_c [T, B, M], ok [T, B, M])`` where
-      ``alphas[t]`` is the filtered distribution, ``log_c[t]`` the log normaliser
-      (0 on passive steps), and ``ok[t]`` whether evidence was absorbed.
+      ``(final_state, beliefs, log_c [T, B, M], ok [T, B, M])`` where ``beliefs`` is the
+      :class:`~hhmm_jax.chain.Belief` of every step (fields with a leading ``T`` axis; the filtered
+      distribution), ``log_c[t]`` the step's ``log P(y_t | y_<t)`` (0 on passive steps), and
+      ``ok[t]`` whether evidence was absorbed.
     """
-    B, T, K, M, C = batch.shape
-    init = FilterState(start_state(mp), jnp.zeros((B, M), bool), jnp.zeros((B, M), dtype))
+    rows = model_rows(mp)
+    V = mp.emission.shape[-1]
 
     def step(state, xs):
-        return _filter_step(state, mp, *xs)
+        return _filter_step(state, rows, V, *xs)
 
-    final, (alphas, log_c, ok) = jax.lax.scan(step, init, _time_major(batch))
-    return final, alphas, log_c, ok
+    final, (beliefs, log_c, ok) = jax.lax.scan(step, _fresh_state(mp, dtype), _time_major(batch))
+    return final, beliefs, log_c, ok
 
 
 def _valid(batch: PlanBatch) -> jax.Array:
@@ -238,10 +307,8 @@ def _gather_steps(x_btm: jax.Array, steps_bk: jax.Array) -> jax.Array:
 @functools.partial(jax.jit, static_argnames=("dtype",))
 def _filter(params, batch, dtype):
     mp = gather_model_params(params, batch.model_group, dtype)
-    final, alphas, _, _ = forward_scan(mp, batch, dtype)
-    valid = _valid(batch)
-    p_up = jnp.where(valid, jnp.moveaxis(alphas[..., 1, :].sum(-1), 0, 1), 0.0)
-    p_low = jnp.where(valid, jnp.moveaxis(alphas[..., :, 1].sum(-1), 0, 1), 0.0)
+    final, beliefs, _, _ = forward_scan(mp, batch, dtype)
+    p_up, p_low = _per_step(batch, *marginals(beliefs))
     end = _gather_steps(p_up, batch.action_end - 1)
     end = jnp.where(batch.action_mask[:, :, None] & batch.model_mask[:, None, :], end, 0.0)
     model_ll = jnp.where(batch.model_mask, final.log_likelihood, 0.0)
@@ -252,41 +319,45 @@ def filter_exact(params: HHMMParams, batch: PlanBatch, dtype=jnp.float32) -> Fil
     """Filtered P(faulty) of both levels for every model and step (see :class:`FilterResult`)."""
     dtype = resolve_dtype(dtype)
     check_compatible(params, batch)
+    check_param_values(params)
     return _filter(params, batch, dtype)
 
 
-def backward_scan(mp: ModelParams, batch: PlanBatch, log_c: jax.Array, ok: jax.Array, dtype) -> jax.Array:
-    """Scaled backward recursion: ``betas [T, B, M, 2, 2]`` with ``sum_s alpha_t beta_t = 1``."""
-    B, T, K, M, C = batch.shape
+def _per_step(batch: PlanBatch, *xs):
+    """Time-major ``[T, B, M]`` arrays -> ``[B, T, M]``, 0 off the plans' steps and models."""
+    valid = _valid(batch)
+    return tuple(jnp.where(valid, jnp.moveaxis(x, 0, 1), 0.0) for x in xs)
+
+
+def backward_scan(mp: ModelParams, batch: PlanBatch, beliefs: Belief, ok: jax.Array):
+    """The backward pass over ``T`` after :func:`forward_scan`: ``(P(u = 1 | y), P(z = 1 | y))``, each
+    ``[T, B, M]``, from the per-u-block messages of :func:`~hhmm_jax.chain.smooth_step`."""
+    rows = model_rows(mp)
+    V = mp.emission.shape[-1]
     symbols, active, boundary = _time_major(batch)
-    started_before = jnp.cumsum(boundary, axis=0) > boundary          # [T, B, M] started at an earlier step
-    start = boundary & ~started_before
-    c = jnp.exp(log_c)
+    start = boundary & ~(jnp.cumsum(boundary, axis=0) > boundary)      # [T, B, M] the first boundary
+    first = start_belief(rows)
+    prev = jax.tree_util.tree_map(lambda f, x: jnp.concatenate([jnp.broadcast_to(f, x.shape[1:])[None], x[:-1]]),
+                                  first, beliefs)                        # the belief at t - 1
 
-    def step(beta_next, xs):
-        sym_t, act_t, bnd_t, st_t, c_t, ok_t = xs
-        # beta_next is beta at step t; produce beta at t-1 via step t's transition
-        lik = emission_likelihood(mp.emission, sym_t)
-        w = jnp.where(ok_t[..., None, None], beta_next * lik[..., None, :] / jnp.where(ok_t, c_t, 1)[..., None, None],
-                      beta_next)
-        beta_prev = pull_back(w, mp, act_t, bnd_t, st_t)
-        return beta_prev, beta_next
+    def step(fut, xs):
+        bel_prev, sym_t, act_t, bnd_t, st_t, ok_t = xs
+        pred, _ = predict(bel_prev, rows, act_t, bnd_t, st_t)
+        lik, _ = emission_evidence(rows.log_emission, _channels(sym_t), V)
+        post, fut = smooth_step(fut, pred, emission_pairs(lik), ok_t, rows, act_t, bnd_t, st_t)
+        p_low = jnp.minimum(post.gamma[0][1] + post.gamma[1][1], 1.0)
+        return fut, (post.p_u[1], p_low)
 
-    ones = jnp.ones((B, M, 2, 2), dtype)
-    _, betas = jax.lax.scan(step, ones, (symbols, active, boundary, start, c, ok), reverse=True)
-    return betas
+    _, (p_up, p_low) = jax.lax.scan(step, end_future(first.d), (prev, symbols, active, boundary, start, ok),
+                                    reverse=True)
+    return p_up, p_low
 
 
 @functools.partial(jax.jit, static_argnames=("dtype",))
 def _smooth(params, batch, dtype):
     mp = gather_model_params(params, batch.model_group, dtype)
-    final, alphas, log_c, ok = forward_scan(mp, batch, dtype)
-    betas = backward_scan(mp, batch, log_c, ok, dtype)
-    gamma = alphas * betas
-    gamma = gamma / jnp.maximum(gamma.sum((-2, -1), keepdims=True), jnp.finfo(dtype).tiny)
-    valid = _valid(batch)
-    p_up = jnp.where(valid, jnp.moveaxis(gamma[..., 1, :].sum(-1), 0, 1), 0.0)
-    p_low = jnp.where(valid, jnp.moveaxis(gamma[..., :, 1].sum(-1), 0, 1), 0.0)
+    final, beliefs, _, ok = forward_scan(mp, batch, dtype)
+    p_up, p_low = _per_step(batch, *backward_scan(mp, batch, beliefs, ok))
     act = _gather_steps(p_up, batch.action_start)
     act = jnp.where(batch.action_mask[:, :, None] & batch.model_mask[:, None, :], act, 0.0)
     ll = jnp.where(batch.model_mask, final.log_likelihood, 0.0).sum(-1)
@@ -297,6 +368,7 @@ def smooth_exact(params: HHMMParams, batch: PlanBatch, dtype=jnp.float32) -> Smo
     """Smoothed marginals of both levels (forward-backward; see :class:`SmoothResult`)."""
     dtype = resolve_dtype(dtype)
     check_compatible(params, batch)
+    check_param_values(params)
     return _smooth(params, batch, dtype)
 
 
@@ -307,19 +379,24 @@ def _viterbi(params, batch, dtype):
     lmp = log_params(mp)
     symbols, active, boundary = _time_major(batch)
 
+    rows = model_rows(mp)
+    V = mp.emission.shape[-1]
+
     def step(carry, xs):
-        delta, offset, started = carry
+        delta, offset, comp, started = carry
         sym_t, act_t, bnd_t = xs
         start = bnd_t & ~started
         pred, bp = max_predict(delta, lmp, act_t, bnd_t, start)
-        log_lik = jnp.log(emission_likelihood(mp.emission, sym_t))
+        log_lik = jnp.stack(emission_log_likelihood(rows.log_emission, _channels(sym_t), V), -1)
         val = jnp.where(act_t[..., None, None], pred + log_lik[..., None, :], pred)
         shift = val.max((-2, -1))
         shift = jnp.where(jnp.isfinite(shift) & act_t, shift, 0.0)
-        return (val - shift[..., None, None], offset + shift, started | bnd_t), bp
+        offset, comp = kahan_add(offset, comp, shift)
+        return (val - shift[..., None, None], offset, comp, started | bnd_t), bp
 
-    init = (jnp.log(start_state(mp)), jnp.zeros((B, M), dtype), jnp.zeros((B, M), bool))
-    (delta, offset, ever_started), bps = jax.lax.scan(step, init, (symbols, active, boundary))
+    zeros = jnp.zeros((B, M), dtype)
+    init = (lmp.pi_up[..., :, None] + lmp.pi_low, zeros, zeros, jnp.zeros((B, M), bool))
+    (delta, offset, _, ever_started), bps = jax.lax.scan(step, init, (symbols, active, boundary))
     flat = delta.reshape(B, M, 4)
     last = flat.argmax(-1)
     best = jnp.where(ever_started, flat.max(-1) + offset, 0.0)
@@ -349,9 +426,10 @@ def viterbi_exact(params: HHMMParams, batch: PlanBatch, dtype=jnp.float32) -> Vi
     """Jointly most probable ``(u, z)`` labels of both levels (see :class:`ViterbiResult`)."""
     dtype = resolve_dtype(dtype)
     check_compatible(params, batch)
+    check_param_values(params)
     return _viterbi(params, batch, dtype)
 
 
 __all__ = ["FilterResult", "SmoothResult", "ViterbiResult", "FilterState", "filter_exact", "smooth_exact",
            "viterbi_exact", "init_filter_state", "filter_update", "forward_scan", "backward_scan",
-           "check_compatible", "resolve_dtype", "viterbi_result"]
+           "check_compatible", "check_param_values", "resolve_dtype", "viterbi_result"]

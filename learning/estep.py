@@ -1,23 +1,28 @@
 """The E-step: forward-backward with expected counts accumulated in the backward carry.
 
 Same recursions as :func:`hhmm_jax.inference.forward_scan` /
-:func:`~hhmm_jax.inference.backward_scan` (normalised ``alpha_t``, scaled
-``beta_t`` with ``sum alpha_t beta_t = 1``; passive steps are the identity,
-the first boundary restarts from ``pi_up x pi_low``, later boundaries apply
-``A_up`` then ``pi_low``, other active steps ``A_low``), but laid out
-*state-major*: every per-model array is ``[..., N]`` with the ``N = B M``
-chains last and the tiny state axes first, so each step is a handful of
-fused elementwise loops over ``N`` (no batched 2x2 matrix products). The
-emission likelihoods of all steps are computed once before the scans.
+:func:`~hhmm_jax.inference.backward_scan` (the per-u-block beliefs and
+messages of :mod:`hhmm_jax.chain`: :func:`~hhmm_jax.chain.filter_step`
+forward, :func:`~hhmm_jax.chain.smooth_step` backward; passive steps are the
+identity, the first boundary restarts from ``pi_up x pi_low``, later
+boundaries apply ``A_up`` then ``pi_low``, other active steps ``A_low``), but
+laid out *state-major*: every per-model array is ``[..., N]`` with the
+``N = B M`` chains last, so each step is a handful of fused elementwise loops
+over ``N``. The emission evidence of all steps (log domain, scaled to a
+maximum of 1 over ``z``) is computed once before the scans.
 
-Expected counts (``w_t = beta_t lik_t ev_t / c_t``):
+Expected counts at step ``t`` (:func:`transition_counts`; ``gamma``, ``w`` and
+``P(u_t | y)`` from :class:`~hhmm_jax.chain.Posterior`, ``b_{t-1}``, ``p_{t-1}``
+the filtered blocks and ``P(u)`` at ``t - 1``):
 
-- ``A_low[u, z, z'] += alpha_{t-1}[u, z] A_low[u, z, z'] w_t[u, z']`` on active non-boundary steps;
-- ``A_up[u, u'] += (sum_z alpha_{t-1}[u, z]) A_up[u, u'] sum_z' pi_low[u', z'] w_t[u', z']`` at later boundaries;
+- ``A_low[u, z, z'] += b_{t-1}[u, z] A_low[u, z, z'] w_t[u, z']`` on active non-boundary steps;
+- ``A_up[u, u'] += P(u_t = u' | y) p_{t-1}[u] A_up[u, u'] / sum_u p_{t-1}[u] A_up[u, u']`` at later boundaries;
 - ``pi_low[u, z] += gamma_t[u, z]`` at boundaries; ``pi_up[u] += sum_z gamma_t[u, z]`` at the first one;
 - ``emission[c, z, y] += sum_u gamma_t[u, z]`` on active steps where ``y_t[c]`` is observed.
 
-``ev [T, B, M, 2, 2]`` is an optional extra evidence factor (clamped labels).
+Each is a product of normalised quantities, so no count underflows while ``u``
+stays fixed over a long action. ``ev [T, B, M, 2, 2]`` is an optional extra
+evidence factor (clamped labels).
 """
 
 from __future__ import annotations
@@ -26,14 +31,10 @@ import jax
 import jax.numpy as jnp
 
 from hhmm_jax.batch import PlanBatch
-from hhmm_jax.chain import absorbs_evidence, gather_model_params
+from hhmm_jax.chain import (Belief, belief_from, chain_rows, end_future, filter_step, gather_model_params, kahan_add,
+                            predict, safe_log, smooth_step, start_belief)
 from hhmm_jax.params import HHMMParams
 from learning.stats import Counts, pool_by_group
-
-
-def _s2(x, axis):
-    """Sum over a size-2 axis as one add of two slices (XLA CPU fuses this; a reduce it does not)."""
-    return jax.lax.index_in_dim(x, 0, axis, False) + jax.lax.index_in_dim(x, 1, axis, False)
 
 
 def _sm(x, N):
@@ -42,60 +43,75 @@ def _sm(x, N):
 
 
 def _inputs(params: HHMMParams, batch: PlanBatch, dtype):
+    """``(rows, lik [T, 2, N], shift [T, N], act, bnd, st [T, N], y [T, N, C])`` of a batch, state-major."""
     B, T, K, M, C = batch.shape
     N = B * M
     mp = gather_model_params(params, batch.model_group, dtype)
     V = mp.emission.shape[-1]
-    pi_up, A_up, pi_low, A_low = (_sm(x, N) for x in mp[:4])
-    em = mp.emission.reshape(N, C, 2, V)
+    rows = chain_rows(*(_sm(x, N) for x in mp[:4]), None)
+    log_em = safe_log(mp.emission.reshape(N, C, 2, V))
     y = jnp.moveaxis(batch.symbols, 1, 0).reshape(T, N, C).astype(jnp.int32)        # [T, N, C]
-    # gather P(y | z) per channel: flat index into em [N, C, 2, V]
+    # gather log P(y | z) per channel: flat index into log_em [N, C, 2, V]
     base = ((jnp.arange(N)[:, None] * C + jnp.arange(C)[None, :]) * 2)[None, :, :, None]   # [1, N, C, 1]
     idx = (base + jnp.arange(2)) * V + jnp.clip(y, 0)[..., None]                     # [T, N, C, 2]
-    per_c = jnp.take(em.reshape(-1), idx, mode="clip")
-    per_c = jnp.where((y >= 0)[..., None], per_c, 1.0)
-    lik = jnp.moveaxis(per_c.prod(2), -1, 1)                                         # [T, 2, N]
+    per_c = jnp.take(log_em.reshape(-1), idx, mode="clip")
+    le = jnp.moveaxis(jnp.where((y >= 0)[..., None], per_c, 0.0).sum(2), -1, 1)     # [T, 2, N]
+    shift = le.max(1)
+    lik = jnp.exp(le - jnp.where(shift > -jnp.inf, shift, 0.0)[:, None])           # max over z is 1
     tm = lambda x: jnp.moveaxis(x, 1, 0).reshape(T, N)
     act, bnd = tm(batch.active), tm(batch.boundary)
     st = bnd & ~(jnp.cumsum(bnd, axis=0) > bnd)
-    return (pi_up, A_up, pi_low, A_low), lik, act, bnd, st, y
+    return rows, lik, shift, act, bnd, st, y
 
 
-def _predict(alpha, P, act, bnd, st):
-    pi_up, A_up, pi_low, A_low = P
-    lower = _s2(alpha[:, :, None, :] * A_low, 1)                                    # [u, z', N]
-    up = _s2(_s2(alpha, 1)[:, None, :] * A_up, 0)                                    # [u', N]
-    upper = up[:, None, :] * pi_low
-    start = pi_up[:, None, :] * pi_low
-    return jnp.where(st, start, jnp.where(bnd, upper, jnp.where(act, lower, alpha)))
+def _evidence(lik_t, ev_t):
+    """``e[u][z]``: the step's emission ratio ``lik_t [2, n]`` times the clamp factor ``ev_t [2, 2, n]`` (or None)."""
+    if ev_t is None:
+        return ((lik_t[0], lik_t[1]), (lik_t[0], lik_t[1]))
+    return tuple(tuple(lik_t[z] * ev_t[u, z] for z in range(2)) for u in range(2))
 
 
-def forward(P, lik, act, bnd, st, ev, dtype):
-    """Normalised forward pass. Returns ``(alphas [T, 2, 2, N], c [T, N], ok [T, N], ll [N])``."""
-    pi_up, A_up, pi_low, A_low = P
-    N = lik.shape[-1]
+def forward(rows, lik, shift, act, bnd, st, ev, dtype):
+    """Forward pass. Returns ``(blocks, log_odds, ok, ll)``: the filtered blocks ``b[u][z]`` and log-odds
+    of every step (``[T, n]`` arrays), ``ok [T, n]`` (evidence absorbed) and the log-likelihood ``[n]``."""
+    n = lik.shape[-1]
 
     def step(carry, xs):
-        alpha, ll = carry
-        if ev is None:
-            lik_t, act_t, bnd_t, st_t = xs
-            e = lik_t[None]
-        else:
-            lik_t, act_t, bnd_t, st_t, ev_t = xs
-            e = lik_t[None] * ev_t
-        pred = _predict(alpha, P, act_t, bnd_t, st_t)
-        joint = pred * e
-        c = _s2(_s2(joint, 0), 0)
-        ok = absorbs_evidence(act_t, c)
-        cs = jnp.where(ok, c, 1.0)
-        new = jnp.where(ok, joint / cs, pred)
-        ll = ll + jnp.where(ok, jnp.log(cs), jnp.where(act_t, -jnp.inf, 0.0))
-        return (new, ll), (new, cs, ok)
+        bel, ll, comp = carry
+        lik_t, shift_t, act_t, bnd_t, st_t = xs[:5]
+        e = _evidence(lik_t, xs[5] if ev is not None else None)
+        bel, inc, ok = filter_step(bel, rows, e, shift_t, act_t, bnd_t, st_t)
+        ll, comp = kahan_add(ll, comp, inc)
+        return (bel, ll, comp), (bel.b, bel.d, ok)
 
-    init = (pi_up[:, None, :] * pi_low, jnp.zeros((N,), dtype))
-    xs = (lik, act, bnd, st) + (() if ev is None else (ev,))
-    (_, ll), (alphas, c, ok) = jax.lax.scan(step, init, xs)
-    return alphas, c, ok, ll
+    zeros = jnp.zeros((n,), dtype)
+    xs = (lik, shift, act, bnd, st) + (() if ev is None else (ev,))
+    (_, ll, _), (blocks, d, ok) = jax.lax.scan(step, (start_belief(rows), zeros, zeros), xs)
+    return blocks, d, ok, ll
+
+
+def transition_counts(post, prev: Belief, p_hat, rows, bnd, start, m) -> tuple:
+    """The 18 transition statistics of one step (``pi_up[u]``, ``A_up[u][v]``, ``pi_low[u][z]``,
+    ``A_low[u][z][w]``, row-major) from its :class:`~hhmm_jax.chain.Posterior`, the belief ``prev``
+    at ``t - 1`` and the prediction's ``P(u)`` pair ``p_hat``; 0 where ``m`` is False. Shared by the
+    XLA and Pallas E-steps (module docstring)."""
+    tiny = jnp.finfo(prev.d.dtype).tiny
+    g = post.gamma
+    add = lambda mask, x: jnp.where(mask, x, 0.0)
+    later = m & bnd & jnp.logical_not(start)
+    inside = m & jnp.logical_not(bnd)
+    out = [add(m & start, g[u][0] + g[u][1]) for u in range(2)]
+    for u in range(2):
+        # the lighter branch is where a boundary's whole mass comes from when the heavier cannot reach v
+        lighter = prev.d >= 0 if u == 0 else prev.d < 0
+        for v in range(2):
+            reach = p_hat[v] >= tiny
+            cond = jnp.where(reach, prev.p[u] * rows.A_up[u][v] / jnp.where(reach, p_hat[v], 1.0), lighter)
+            out.append(add(later, post.p_u[v] * cond))
+    out += [add(m & bnd, g[u][z]) for u in range(2) for z in range(2)]
+    out += [add(inside, prev.b[u][z] * rows.A_low[u][z][w] * post.w[u][w])
+            for u in range(2) for z in range(2) for w in range(2)]
+    return tuple(out)
 
 
 CHUNK_CHAINS = 256
@@ -110,44 +126,37 @@ E-step over 1e6 plans x 8 models at T = 256 asked for a 61 GiB buffer and ran ou
 H200. (Chosen, not yet measured on a GPU.)"""
 
 
-def _chain_pass(P, lik, act, bnd, st, ev_t, mask, dtype):
-    """Forward-backward over ``n`` chains (last axis): ``(counts [..., n], gz [T, 2, n], ll [n])``."""
-    pi_up, A_up, pi_low, A_low = P
-    N = lik.shape[-1]
-    alphas, c, ok, ll = forward(P, lik, act, bnd, st, ev_t, dtype)
+def transition_fields(x) -> tuple:
+    """``(pi_up [..., 2], A_up, pi_low [..., 2, 2], A_low [..., 2, 2, 2])`` from the 18 statistics of
+    :func:`transition_counts` on the last axis of ``x``."""
+    cut = [(0, 2, (2,)), (2, 6, (2, 2)), (6, 10, (2, 2)), (10, 18, (2, 2, 2))]
+    return tuple(x[..., a:b].reshape(x.shape[:-1] + shape) for a, b, shape in cut)
+
+
+def _chain_pass(rows, lik, shift, act, bnd, st, ev_t, mask, dtype):
+    """Forward-backward over ``n`` chains (last axis): ``(counts (18 arrays [n]), gz [T, 2, n], ll [n])``."""
+    blocks, d, ok, ll = forward(rows, lik, shift, act, bnd, st, ev_t, dtype)
     good = mask & jnp.isfinite(ll)
-    alpha_prev = jnp.concatenate([(pi_up[:, None, :] * pi_low)[None], alphas[:-1]], axis=0)
+    first = start_belief(rows)
+    shifted = lambda f, x: jnp.concatenate([jnp.broadcast_to(f, x.shape[1:])[None], x[:-1]])
+    prev_b = jax.tree_util.tree_map(shifted, first.b, blocks)
+    prev_d = shifted(first.d, d)
 
     def step(carry, xs):
-        beta, acc = carry
-        if ev_t is None:
-            lik_t, act_t, bnd_t, st_t, c_t, ok_t, a_t, ap_t = xs
-            e = lik_t[None]
-        else:
-            lik_t, act_t, bnd_t, st_t, c_t, ok_t, a_t, ap_t, evt = xs
-            e = lik_t[None] * evt
-        w = jnp.where(ok_t, beta * e / c_t, beta)
-        gamma = a_t * beta
+        fut, acc = carry
+        b_prev, d_prev, lik_t, shift_t, act_t, bnd_t, st_t, ok_t = xs[:8]
+        prev = belief_from(b_prev, d_prev)
+        pred, p_hat = predict(prev, rows, act_t, bnd_t, st_t)
+        post, fut = smooth_step(fut, pred, _evidence(lik_t, xs[8] if ev_t is not None else None), ok_t, rows,
+                                act_t, bnd_t, st_t)
         m = ok_t & good
-        xi_low = ap_t[:, :, None, :] * A_low * w[:, None, :, :]                      # [u, z, z', N]
-        per_u = _s2(pi_low * w, 1)                                                  # [u', N]
-        xi_up = _s2(ap_t, 1)[:, None, :] * A_up * per_u[None]                          # [u, u', N]
-        acc = Counts(
-            pi_up=acc.pi_up + jnp.where(m & st_t, _s2(gamma, 1), 0.0),
-            A_up=acc.A_up + jnp.where(m & bnd_t & ~st_t, xi_up, 0.0),
-            pi_low=acc.pi_low + jnp.where(m & bnd_t, gamma, 0.0),
-            A_low=acc.A_low + jnp.where(m & ~bnd_t, xi_low, 0.0),
-            emission=acc.emission)
-        lower_b = _s2(A_low * w[:, None, :, :], 2)                                  # [u, z, N]
-        upper_b = _s2(A_up * per_u[None], 1)[:, None, :]                            # [u, 1, N]
-        restart = _s2(pi_up * per_u, 0)                                             # [N]
-        beta_prev = jnp.where(st_t, restart, jnp.where(bnd_t, upper_b, jnp.where(act_t, lower_b, w)))
-        return (beta_prev, acc), jnp.where(m, _s2(gamma, 0), 0.0)                     # [z, N]
+        acc = tuple(a + x for a, x in zip(acc, transition_counts(post, prev, p_hat, rows, bnd_t, st_t, m)))
+        gz = jnp.stack([jnp.where(m, post.gamma[0][z] + post.gamma[1][z], 0.0) for z in range(2)])
+        return (fut, acc), gz                                                        # [z, n]
 
-    zeros = Counts(jnp.zeros((2, N), dtype), jnp.zeros((2, 2, N), dtype), jnp.zeros((2, 2, N), dtype),
-                   jnp.zeros((2, 2, 2, N), dtype), None)
-    xs = (lik, act, bnd, st, c, ok, alphas, alpha_prev) + (() if ev_t is None else (ev_t,))
-    (_, acc), gz = jax.lax.scan(step, (jnp.ones((2, 2, N), dtype), zeros), xs, reverse=True)
+    zeros = jnp.zeros_like(ll)
+    xs = (prev_b, prev_d, lik, shift, act, bnd, st, ok) + (() if ev_t is None else (ev_t,))
+    (_, acc), gz = jax.lax.scan(step, (end_future(zeros), (zeros,) * 18), xs, reverse=True)
     return acc, gz, ll
 
 
@@ -169,9 +178,8 @@ def _chunked(fn, chunk: int, N: int, args, dtype):
             x = jnp.pad(x, widths, mode="constant" if is_mask else "edge")
         return jnp.moveaxis(x.reshape(x.shape[:-1] + (n_chunks, chunk)), -2, 0)
 
-    P, lik, act, bnd, st, ev_t, mask = args
-    xs = (tuple(split(p) for p in P), split(lik), split(act), split(bnd), split(st), split(ev_t),
-          split(mask, is_mask=True))
+    *data, mask = args
+    xs = (*jax.tree_util.tree_map(split, tuple(data)), split(mask, is_mask=True))
     out = jax.lax.map(lambda a: fn(*a, dtype), xs)
 
     def join(x):
@@ -194,13 +202,12 @@ def e_step(params: HHMMParams, batch: PlanBatch, ev, n_groups: int, dtype):
     """
     B, T, K, M, C = batch.shape
     N = B * M
-    P, lik, act, bnd, st, y = _inputs(params, batch, dtype)
+    rows, lik, shift, act, bnd, st, y = _inputs(params, batch, dtype)
     ev_t = _evidence_state_major(ev, T, N)
     mask = batch.model_mask.reshape(N)
     chunk = CHUNK_CHAINS if jax.default_backend() == "cpu" else GPU_CHUNK_CHAINS
-    acc, gz, ll = _chunked(_chain_pass, chunk, N, (P, lik, act, bnd, st, ev_t, mask), dtype)
-    per_model = Counts(*(jnp.moveaxis(x, -1, 0).reshape((B, M) + x.shape[:-1]) for x in acc[:4]),
-                       jnp.zeros((B, M, C, 2, 1), dtype))
+    acc, gz, ll = _chunked(_chain_pass, chunk, N, (rows, lik, shift, act, bnd, st, ev_t, mask), dtype)
+    per_model = Counts(*transition_fields(jnp.stack(acc, -1).reshape(B, M, 18)), jnp.zeros((B, M, C, 2, 1), dtype))
     counts = pool_by_group(per_model, batch.model_group, batch.model_mask, n_groups)
     # emission counts pooled straight into groups by one matrix product over (t, n)
     V = params.emission.shape[-1]
@@ -217,10 +224,10 @@ def log_likelihood(params: HHMMParams, batch: PlanBatch, ev, dtype) -> jax.Array
     """``[]`` total log-likelihood (forward pass only; jit-able)."""
     B, T, K, M, C = batch.shape
     N = B * M
-    P, lik, act, bnd, st, _ = _inputs(params, batch, dtype)
+    rows, lik, shift, act, bnd, st, _ = _inputs(params, batch, dtype)
     ev_t = _evidence_state_major(ev, T, N)
-    _, _, _, ll = forward(P, lik, act, bnd, st, ev_t, dtype)
+    _, _, _, ll = forward(rows, lik, shift, act, bnd, st, ev_t, dtype)
     return jnp.where(batch.model_mask.reshape(N), ll, 0.0).sum()
 
 
-__all__ = ["e_step", "forward", "log_likelihood"]
+__all__ = ["e_step", "forward", "log_likelihood", "transition_counts", "transition_fields"]

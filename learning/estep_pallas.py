@@ -8,20 +8,25 @@ recursions (see :mod:`learning.estep`), organised as the fast filter
 runs a block of plans, and
 
 1. a forward loop over ``t`` (the filter step of :mod:`hhmm_jax.fast`, masks
-   derived from ``step_action`` and the related-action bits) writes the
-   normalised ``alpha_t`` of its lanes to a scratch output ``[4, B, T, M]``;
-2. a backward loop ``t = T-1 .. 0`` reads ``alpha_{t-1}`` back (written by the
-   same program in the same layout), recomputes the step's prediction,
-   emission factor and normaliser from it, runs the scaled backward
-   recursion and accumulates every expected count of its lanes in registers;
+   derived from ``step_action`` and the related-action bits) writes each
+   step's filtered u-blocks and log-odds of ``u`` (:class:`~hhmm_jax.chain.Belief`
+   ``b`` and ``d``) of its lanes to a scratch output ``[5, B, T, M]``;
+2. a backward loop ``t = T-1 .. 0`` reads the belief at ``t - 1`` back
+   (written by the same program in the same layout), recomputes the step's
+   prediction, emission evidence and normaliser from it, runs the per-u-block
+   backward recursion (:func:`~hhmm_jax.chain.smooth_step`) and accumulates
+   every expected count of its lanes in registers
+   (:func:`learning.estep.transition_counts` and the emission counts);
 3. the per-lane counts ``[S, B, M]`` are pooled into groups by a segment sum
    in XLA.
 
 So the ``[T, ...]`` likelihood, normaliser and posterior arrays of the XLA
-E-step never exist; the only per-step traffic is the scratch (16 bytes per
+E-step never exist; the only per-step traffic is the scratch (20 bytes per
 lane and step, written once and read once). The batch runs in chunks of
-``chunk_plans`` plans (``lax.map``) so that the scratch stays small (4 GiB
-at 2^17 plans of T = 256, M = 8).
+``chunk_plans`` plans (``lax.map``) so that the scratch stays small (5 GiB
+at 2^17 plans of T = 256, M = 8). (The per-u-block recursions of issue 15
+replaced the joint normalisation here too; the kernel's GPU speed has to be
+measured again.)
 
 Per-lane statistics, in order (``S = 18 + 2 C V``): ``pi_up[u]`` (2),
 ``A_up[u, u']`` (4), ``pi_low[u, z]`` (4), ``A_low[u, z, z']`` (8),
@@ -36,15 +41,20 @@ import jax
 import jax.numpy as jnp
 
 from hhmm_jax.batch import PlanBatch
-from hhmm_jax.chain import absorbs_evidence
-from hhmm_jax.fast import (_emission_lanes, _predict_lanes, _step_math, _triton_params, block_size, check_unroll,
-                           fori_unrolled, kernel_in_specs, kernel_inputs, kernel_lanes, kernel_reciprocal,
-                           pad_to_blocks, symbols_at)
+from hhmm_jax.chain import (belief_from, block_normalisers, emission_evidence, emission_pairs, end_future, evidence_ok,
+                            predict, smooth_step)
+from hhmm_jax.fast import (_step_math, _triton_params, block_size, check_unroll, exact_reciprocal, fori_unrolled,
+                           kernel_in_specs, kernel_inputs, kernel_lanes, kernel_reciprocal, lane_masks, pad_to_blocks,
+                           symbols_at)
 from hhmm_jax.params import HHMMParams
+from learning.estep import transition_counts
 from learning.stats import Counts, pool_by_group
 
 DEFAULT_CHUNK_PLANS = 1 << 17
-"""Plans per kernel launch (the scratch of a launch is ``16 T M`` bytes per plan)."""
+"""Plans per kernel launch (the scratch of a launch is ``20 T M`` bytes per plan)."""
+
+N_SCRATCH = 5
+"""Floats of the scratch per lane and step: the filtered blocks ``b[u][z]`` (4) and the log-odds ``d``."""
 
 
 def n_stats(C: int, V: int) -> int:
@@ -52,93 +62,71 @@ def n_stats(C: int, V: int) -> int:
     return 18 + 2 * C * V
 
 
-def backward_step(beta, acc, ap, started, sa_t, sa_prev, ys, rel, prm, E, C, V, good, reciprocal=None):
-    """One step ``t`` of the scaled backward recursion with the expected counts, on lanes.
+def backward_step(fut, acc, prev, started, sa_t, sa_prev, ys, rel, rows, V, good, reciprocal=exact_reciprocal):
+    """One step ``t`` of the backward pass with the expected counts, on lanes.
 
-    ``beta``: 4 arrays ``beta_t``; ``acc``: the ``S`` per-lane statistics (module
-    docstring); ``ap``: 4 arrays ``alpha_{t-1}`` (the start state at ``t = 0``);
-    ``started``: the lane had its first boundary before ``t``; ``good``: the
-    lane's evidence is possible (its counts are kept). ``reciprocal``: ``None`` divides by the
-    normaliser 4 times; else one ``reciprocal(normaliser)`` (:mod:`hhmm_jax.fast`) and 4 products.
-    Returns ``(beta_{t-1}, acc)``.
+    ``fut``: the :class:`~hhmm_jax.chain.Future` message at ``t``; ``acc``: the ``S`` per-lane
+    statistics (module docstring); ``prev``: the filtered :class:`~hhmm_jax.chain.Belief` at ``t - 1``
+    (the start belief at ``t = 0``); ``started``: the lane had its first boundary before ``t``;
+    ``good``: the lane's evidence is possible (its counts are kept); ``reciprocal``: as the forward
+    pass's (:func:`hhmm_jax.fast.kernel_reciprocal`). Returns ``(Future at t - 1, acc)``.
     """
-    pi_up, A_up, pi_low, A_low = prm
-    pred, act, bnd, start, _ = _predict_lanes(ap, started, sa_t, sa_prev, rel, None, None, prm)
-    lik0, lik1 = _emission_lanes(ys, E, C, V)
-    e = (lik0, lik1, lik0, lik1)
-    cn = (pred[0] * e[0] + pred[1] * e[1]) + (pred[2] * e[2] + pred[3] * e[3])
-    ok = absorbs_evidence(act, cn)    # as the forward pass (_step_math)
-    safe = jnp.where(ok, cn, 1.0)
-    if reciprocal is None:
-        w = tuple(jnp.where(ok, beta[j] * e[j] / safe, beta[j]) for j in range(4))
-    else:
-        inv = reciprocal(safe)
-        w = tuple(jnp.where(ok, beta[j] * e[j] * inv, beta[j]) for j in range(4))
-    gamma = tuple(pred[j] * w[j] for j in range(4))              # alpha_t beta_t
+    act, bnd, start, _ = lane_masks(started, sa_t, sa_prev, rel)
+    pred, p_hat = predict(prev, rows, act, bnd, start)
+    lik, shift = emission_evidence(rows.log_emission, ys, V)
+    e = emission_pairs(lik)
+    ok, _ = evidence_ok(p_hat, block_normalisers(pred.b, e)[1], shift, act)    # as the forward pass
+    post, fut = smooth_step(fut, pred, e, ok, rows, act, bnd, start, reciprocal)
     m = ok & good
-    per_u = tuple(pi_low[v][0] * w[2 * v] + pi_low[v][1] * w[2 * v + 1] for v in range(2))
-    later = m & bnd & jnp.logical_not(start)
-    inside = m & jnp.logical_not(bnd)
-    add = lambda mask, x: jnp.where(mask, x, 0.0)
-    new = [add(m & start, gamma[2 * u] + gamma[2 * u + 1]) for u in range(2)]
-    new += [add(later, (ap[2 * u] + ap[2 * u + 1]) * A_up[u][v] * per_u[v]) for u in range(2) for v in range(2)]
-    new += [add(m & bnd, gamma[j]) for j in range(4)]
-    new += [add(inside, ap[2 * u + z] * A_low[u][z][z2] * w[2 * u + z2])
-            for u in range(2) for z in range(2) for z2 in range(2)]
-    for c in range(C):
+    new = list(transition_counts(post, prev, p_hat, rows, bnd, start, m))
+    for y in ys:
         for z in range(2):
-            gz = gamma[z] + gamma[2 + z]
-            new += [add(m & (ys[c] == v), gz) for v in range(V)]
-    acc = tuple(x + d for x, d in zip(acc, new))
-    upper_b = tuple(A_up[u][0] * per_u[0] + A_up[u][1] * per_u[1] for u in range(2))
-    restart = pi_up[0] * per_u[0] + pi_up[1] * per_u[1]
-    beta = tuple(jnp.where(start, restart, jnp.where(
-        bnd, upper_b[u], jnp.where(act, A_low[u][z][0] * w[2 * u] + A_low[u][z][1] * w[2 * u + 1],
-                                   w[2 * u + z])))
-        for u in range(2) for z in range(2))
-    return beta, acc
+            gz = post.gamma[0][z] + post.gamma[1][z]
+            new += [jnp.where(m & (y == v), gz, 0.0) for v in range(V)]
+    return fut, tuple(x + d for x, d in zip(acc, new))
 
 
-def _kernel(sym_ref, sa_ref, rel_ref, prm_ref, alpha_ref, cnt_ref, ll_ref, *, T, C, V, P, unroll=1,
+def _kernel(sym_ref, sa_ref, rel_ref, prm_ref, belief_ref, cnt_ref, ll_ref, *, T, C, V, P, unroll=1,
             fast_reciprocal=False, interpret=False):
-    mm, prm, E, rel, a0 = kernel_lanes(prm_ref, rel_ref, P, C, V)
+    mm, rows, rel, bel0 = kernel_lanes(prm_ref, rel_ref, P, C, V)
     BB, M = rel.shape
-    # fast_reciprocal: the normaliser's reciprocal by the GPU's instruction (a division in interpret
-    # mode), one a backward step instead of four divisions
+    # fast_reciprocal: the normalisers' reciprocals by the GPU's instruction (a division in interpret mode)
     reciprocal = kernel_reciprocal(fast_reciprocal, interpret)
 
-    # 1. forward: normalised alpha_t to the scratch; the step of each lane's first boundary
+    # 1. forward: the filtered blocks and log-odds to the scratch; the step of each lane's first boundary
     def forward(t, carry):
-        a, ll, started, sa_prev, first = carry
+        bel, ll, comp, started, sa_prev, first = carry
         sa_t = sa_ref[:, t][:, None]
         ys = symbols_at(sym_ref, t, C)
-        a, ll, now, _ = _step_math(a, ll, started, sa_t, sa_prev, rel, None, None, ys, prm, E, C, V,
-                                   reciprocal=reciprocal)
+        bel, ll, comp, now, _ = _step_math(bel, ll, comp, started, sa_t, sa_prev, rel, None, None, ys, rows, V,
+                                           reciprocal=reciprocal)
         for j in range(4):
-            alpha_ref[j, :, t, :] = a[j]
+            belief_ref[j, :, t, :] = bel.b[j // 2][j % 2]
+        belief_ref[4, :, t, :] = bel.d
         first = jnp.where(now & jnp.logical_not(started), t, first)
-        return a, ll, now, jnp.broadcast_to(sa_t, (BB, M)), first
+        return bel, ll, comp, now, jnp.broadcast_to(sa_t, (BB, M)), first
 
     zeros = jnp.zeros((BB, M), jnp.float32)
-    init = (a0, zeros, jnp.zeros((BB, M), jnp.bool_), jnp.full((BB, M), -1, jnp.int32),
+    init = (bel0, zeros, zeros, jnp.zeros((BB, M), jnp.bool_), jnp.full((BB, M), -1, jnp.int32),
             jnp.full((BB, M), T, jnp.int32))
-    _, ll, _, _, first = fori_unrolled(T, forward, init, unroll)
+    _, ll, _, _, _, first = fori_unrolled(T, forward, init, unroll)
     good = mm & (ll > -jnp.inf)
 
-    # 2. backward: scaled beta and the expected counts
+    # 2. backward: per-u-block messages and the expected counts
     def backward(i, carry):
-        beta, acc = carry
+        fut, acc = carry
         t = T - 1 - i
         tp = jnp.maximum(t - 1, 0)
         sa_t = sa_ref[:, t][:, None]
         sa_prev = jnp.where(t > 0, sa_ref[:, tp][:, None], -1)
-        ap = tuple(jnp.where(t > 0, alpha_ref[j, :, tp, :], a0[j]) for j in range(4))   # alpha_{t-1}
-        return backward_step(beta, acc, ap, t > first, sa_t, sa_prev, symbols_at(sym_ref, t, C), rel, prm, E,
-                             C, V, good, reciprocal if fast_reciprocal else None)
+        stored = belief_from(tuple(tuple(belief_ref[2 * u + z, :, tp, :] for z in range(2)) for u in range(2)),
+                             belief_ref[4, :, tp, :], reciprocal)
+        prev = jax.tree_util.tree_map(lambda x, x0: jnp.where(t > 0, x, x0), stored, bel0)   # belief at t - 1
+        return backward_step(fut, acc, prev, t > first, sa_t, sa_prev, symbols_at(sym_ref, t, C), rel, rows, V,
+                             good, reciprocal)
 
-    ones = jnp.ones((BB, M), jnp.float32)
     S = n_stats(C, V)
-    _, acc = fori_unrolled(T, backward, ((ones,) * 4, (zeros,) * S), unroll)
+    _, acc = fori_unrolled(T, backward, (end_future(zeros), (zeros,) * S), unroll)
     for s in range(S):
         cnt_ref[s, :, :] = acc[s]
     ll_ref[...] = jnp.where(mm, ll, 0.0)
@@ -153,10 +141,10 @@ def _launch(sym, sa, rel, lane, *, T, M, C, V, block_plans, num_warps, interpret
     BB = block_size(block_plans, B0)
     B, (sym, sa, rel, lane) = pad_to_blocks(BB, sym, sa, rel, lane)
     in_specs = kernel_in_specs(BB, T, M, C, P)
-    out_shape = [jax.ShapeDtypeStruct((4, B, T, M), jnp.float32),
+    out_shape = [jax.ShapeDtypeStruct((N_SCRATCH, B, T, M), jnp.float32),
                  jax.ShapeDtypeStruct((S, B, M), jnp.float32),
                  jax.ShapeDtypeStruct((B, M), jnp.float32)]
-    out_specs = [pl.BlockSpec((4, BB, T, M), lambda i: (0, i, 0, 0)),
+    out_specs = [pl.BlockSpec((N_SCRATCH, BB, T, M), lambda i: (0, i, 0, 0)),
                  pl.BlockSpec((S, BB, M), lambda i: (0, i, 0)),
                  pl.BlockSpec((BB, M), lambda i: (i, 0))]
     kw = {} if interpret else {"compiler_params": _triton_params(num_warps)}
@@ -184,10 +172,10 @@ def e_step_pallas(params: HHMMParams, batch: PlanBatch, n_groups: int, *, block_
     float32 rounding. Needs the batch invariants of :mod:`hhmm_jax.fast`
     (``masks="derive"``) and ``K <= 31``; ``interpret=True`` runs the kernel
     in Pallas' interpreter (tests on a CPU). ``unroll``: time steps a loop
-    iteration (both loops); ``fast_reciprocal``: normalise by the GPU's 1-ulp
-    reciprocal instruction, one a step in each loop instead of a division
-    forward and four backward (as :func:`hhmm_jax.fast.filter_fast`). Neither
-    changed the speed by more than 1% on an H200 (BENCHMARKS.md), hence off.
+    iteration (both loops); ``fast_reciprocal``: the normalisers' reciprocals by
+    the GPU's 1-ulp instruction instead of divisions (as
+    :func:`hhmm_jax.fast.filter_fast`). Neither changed the speed by more than 1%
+    on an H200 (BENCHMARKS.md, measured before the per-u-block recursions), hence off.
     """
     check_unroll(unroll)
     B, T, K, M, C = batch.shape

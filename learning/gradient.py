@@ -105,8 +105,8 @@ def isolation_cases(params: HHMMParams, batch: PlanBatch, labels: Labels, dtype=
       ``log sum_{true causes} q_m`` (0 off cases), the case mask, and whether
       the top-ranked related model is a true cause (module docstring).
     """
-    _, alphas, _, _ = _forward(params, batch, dtype)                     # [T, B, M, 2, 2]
-    p_up = jnp.moveaxis(alphas[..., 1, :].sum(-1), 0, 1)                 # [B, T, M]
+    _, beliefs, _, _ = _forward(params, batch, dtype)                    # Belief of [T, B, M] arrays
+    p_up = jnp.moveaxis(beliefs.p[1], 0, 1)                              # [B, T, M]
     T = p_up.shape[1]
     end = jnp.clip(batch.action_end - 1, 0, T - 1)
     p = jnp.take_along_axis(p_up, end[:, :, None], axis=1)               # [B, K, M]

@@ -51,15 +51,17 @@ def test_kernel_matches_xla_e_step(seed, zeros, kw):
 
 def test_loop_shape_gives_the_same_counts():
     # several steps a loop iteration (3 does not divide T: a remainder loop) changes when work happens,
-    # not the arithmetic; the one-reciprocal backward step is checked against float64 above
+    # not the arithmetic; the one-reciprocal backward step is checked against float64 above. In interpret
+    # mode XLA's CPU code for exp may differ by an ulp between the main and the remainder loop (vector
+    # widths), so counts agree to float32 rounding rather than to the bit.
     params, batch = _case(7, zeros=True)
     p32 = _as(params, jnp.float32)
     for fast in (False, True):
         ref, ll_ref = e_step_pallas(p32, batch, G, interpret=True, block_plans=4, fast_reciprocal=fast)
         got, ll = e_step_pallas(p32, batch, G, interpret=True, block_plans=4, fast_reciprocal=fast, unroll=3)
         for name, a, b in zip(ref._fields, got, ref):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
-        assert float(ll) == float(ll_ref)
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=3e-7, atol=0, err_msg=name)
+        np.testing.assert_allclose(float(ll), float(ll_ref), rtol=3e-7)
     with pytest.raises(ValueError, match="unroll"):
         e_step_pallas(p32, batch, G, interpret=True, unroll=0)
 
