@@ -199,7 +199,7 @@ def _cmd_isolate(a) -> int:
     params = load_params(a.params, spec)[0] if a.params else default_params(spec)
     b = traces.batch
     probs = (filter_exact(params, b).p_up_action_end if a.mode == "exact"
-             else paper_posterior(b, params).action_upper_faulty)
+             else paper_posterior(params, b).action_upper_faulty)
     ranking = rank_candidates(probs, b, at=a.at, theta=a.theta)
     posterior = None
     if a.mode == "exact" and a.at != "every":

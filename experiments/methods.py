@@ -85,7 +85,7 @@ def _at_cases(per_action: np.ndarray, cases: Cases) -> np.ndarray:
 
 def paper_mode(traces: Traces, cases: Cases, spec: Spec, params: HHMMParams) -> MethodOutput:
     """The paper's Algorithm 1 with the given (hand-set) CPTs."""
-    post = paper_posterior(traces.batch, params)
+    post = paper_posterior(params, traces.batch)
     scores = np.where(cases.candidates, _at_cases(post.action_upper_faulty, cases), 0.0)
     return MethodOutput(scores, cases.candidates, np.asarray(post.upper_faulty)[cases.plan], None)
 

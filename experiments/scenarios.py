@@ -74,7 +74,7 @@ def reproduce_paper(out_dir: str | Path, spec: Spec, learned: HHMMParams, seed: 
     if traces is None:
         traces = simulate_scenarios(spec, seed)
     hand = default_params(spec)
-    paper = paper_posterior(traces.batch, hand)
+    paper = paper_posterior(hand, traces.batch)
     exact = filter_exact(learned, traces.batch)
     counts = count_states(traces.batch, spec)
     rows, figures = [], {}

@@ -7,7 +7,7 @@ The public surface is small; everything else lives in its module:
 - parameters: :class:`HHMMParams`, :func:`default_params`, :func:`load_params`, :func:`save_params`
 - exact inference: :func:`filter_exact`, :func:`smooth_exact`, :func:`viterbi_exact`,
   online :func:`init_filter_state` / :func:`filter_update`
-- paper mode: :func:`paper_posterior`
+- paper mode: :func:`paper_posterior` (``params, batch``, as the exact functions)
 - isolation: :func:`rank_candidates`, :func:`condition_on_action`, :func:`isolation_records`
 - sampling: :func:`sample`; state counts (Table 2): :func:`count_states`
 """
@@ -15,11 +15,16 @@ The public surface is small; everything else lives in its module:
 from hhmm_jax.batch import Action, Plan, PlanBatch, build_batch, model_names
 from hhmm_jax.inference import (FilterResult, SmoothResult, ViterbiResult, filter_exact, filter_update,
                                 init_filter_state, smooth_exact, viterbi_exact)
+from hhmm_jax.isolation import condition_on_action, isolation_records, rank_candidates
+from hhmm_jax.paper import paper_posterior
 from hhmm_jax.params import HHMMParams, default_params, load_params, save_params
+from hhmm_jax.sampling import sample
 from hhmm_jax.spec import Spec, instantiate_models, paper_spec
+from hhmm_jax.state_counts import count_states
 from hhmm_jax.traces import Labels, Traces
 
 __all__ = ["Action", "Plan", "PlanBatch", "build_batch", "model_names", "FilterResult", "SmoothResult",
            "ViterbiResult", "filter_exact", "filter_update", "init_filter_state", "smooth_exact",
            "viterbi_exact", "HHMMParams", "default_params", "load_params", "save_params", "Spec",
-           "instantiate_models", "paper_spec", "Labels", "Traces"]
+           "instantiate_models", "paper_spec", "Labels", "Traces", "paper_posterior", "rank_candidates",
+           "condition_on_action", "isolation_records", "sample", "count_states"]

@@ -225,12 +225,14 @@ class Belief(NamedTuple):
     Attributes:
       b: ``b[u][z] = P(z | u, ...)``, each block summing to one.
       d: log-odds ``log P(u = 1 | ...) - log P(u = 0 | ...)`` (``+-inf`` where one branch is impossible).
+      dc: the rounding error of ``d``, summed with compensation over an action (:func:`kahan_add`).
       p: ``(P(u = 0), P(u = 1))`` from ``d``, each to full relative precision (:func:`odds_probs`).
       q: ``exp(-|d|)``, the smaller of the two branch weights relative to the larger.
     """
 
     b: Any
     d: Any
+    dc: Any
     p: Any
     q: Any
 
@@ -246,10 +248,10 @@ def odds_probs(d, reciprocal=divide):
     return (jnp.where(one, small, big), jnp.where(one, big, small)), q
 
 
-def belief_from(b, d, reciprocal=divide) -> Belief:
-    """The :class:`Belief` of blocks ``b`` and log-odds ``d``."""
+def belief_from(b, d, dc=None, reciprocal=divide) -> Belief:
+    """The :class:`Belief` of blocks ``b`` and log-odds ``d`` (compensation ``dc``, default 0)."""
     p, q = odds_probs(d, reciprocal)
-    return Belief(b, d, p, q)
+    return Belief(b, d, jnp.zeros_like(d) if dc is None else dc, p, q)
 
 
 def start_belief(rows: ChainRows) -> Belief:
@@ -287,7 +289,7 @@ def predict(bel: Belief, rows: ChainRows, act, bnd, start):
     :func:`mix_odds`), ``z`` restarts from ``pi_low``; start: ``pi_up x pi_low``. ``p_hat``: the
     predicted ``P(u)`` pair in the linear domain (``p @ A_up`` at a boundary), for the normaliser.
     """
-    b, d, p, q = bel
+    b, d, dc, p, q = bel
     A = rows.A_low
     low = tuple(tuple(b[u][0] * A[u][0][w] + b[u][1] * A[u][1][w] for w in range(2)) for u in range(2))
     sel = lambda s, x, lo, keep: jnp.where(start, s, jnp.where(bnd, x, jnp.where(act, lo, keep)))
@@ -296,9 +298,10 @@ def predict(bel: Belief, rows: ChainRows, act, bnd, start):
     d_bnd = mix_odds(d, q, rows.A_up, rows.log_A_up)
     p_bnd = tuple(p[0] * rows.A_up[0][v] + p[1] * rows.A_up[1][v] for v in range(2))
     d_hat = jnp.where(start, rows.start_odds, jnp.where(bnd, d_bnd, d))
+    dc_hat = jnp.where(bnd, 0.0, dc)
     p_hat = tuple(sel(rows.pi_up[v], p_bnd[v], p[v], p[v]) for v in range(2))
-    # q of the prediction is only needed where the belief is kept (impossible evidence): absorb recomputes it
-    return Belief(b_hat, d_hat, p_hat, q), p_hat
+    # p and q of the prediction are only needed where the belief is kept: absorb recomputes them from d
+    return Belief(b_hat, d_hat, dc_hat, p_hat, q), p_hat
 
 
 def block_normalisers(b, e):
@@ -323,16 +326,12 @@ def absorb(pred: Belief, p_hat, e, shift, act, reciprocal=divide):
     impossible: ``d = +-inf``). ``log_increment``: ``log P(y_t | y_<t)`` (``-inf`` for impossible
     evidence on an active step, where the prediction is kept; 0 on passive steps).
     """
-    tiny = jnp.finfo(pred.d.dtype).tiny
     j, c = block_normalisers(pred.b, e)
     ok, total = evidence_ok(p_hat, c, shift, act)
-    live = tuple(c[u] >= tiny for u in range(2))
-    inv = tuple(reciprocal(jnp.where(live[u], c[u], 1.0)) for u in range(2))
+    lr, live, inv = _block_ratio(c[0], c[1], reciprocal)
     b = tuple(tuple(jnp.where(ok & live[u], j[u][z] * inv[u], pred.b[u][z]) for z in range(2)) for u in range(2))
-    both = live[0] & live[1]
-    moved = jnp.where(both, pred.d + safe_log(jnp.where(both, c[1] * inv[0], 1.0)),
-                      jnp.where(live[1], jnp.inf, -jnp.inf))
-    new = belief_from(b, jnp.where(ok, moved, pred.d), reciprocal)
+    moved, mc = kahan_add(pred.d, pred.dc, lr)
+    new = belief_from(b, jnp.where(ok, moved, pred.d), jnp.where(ok, mc, pred.dc), reciprocal)
     inc = jnp.where(ok, shift + jnp.log(jnp.where(ok, total, 1.0)), jnp.where(act, -jnp.inf, 0.0))
     return new, inc, ok
 
@@ -356,16 +355,18 @@ class Future(NamedTuple):
     Attributes:
       v: ``v[u][z]``, each block scaled on its own.
       h: ``h(1) - h(0)``, the log-odds of the future evidence between the blocks.
+      hc: the rounding error of ``h``, summed with compensation over an action.
     """
 
     v: Any
     h: Any
+    hc: Any
 
 
 def end_future(like) -> Future:
     """The message after the last step: 1 everywhere (``like``: an array of the lane shape and dtype)."""
     one = jnp.ones_like(like)
-    return Future(((one, one), (one, one)), jnp.zeros_like(like))
+    return Future(((one, one), (one, one)), jnp.zeros_like(like), jnp.zeros_like(like))
 
 
 class Posterior(NamedTuple):
@@ -390,15 +391,14 @@ def smooth_step(fut: Future, pred: Belief, e, ok, rows: ChainRows, act, bnd, sta
     and ``ok`` as in :func:`absorb` (evidence not absorbed counts as 1). The posterior of ``u`` is
     ``sigmoid(d_hat + h + log(N[1] / N[0]))`` with ``N[u] = sum_z b_hat[u][z] e[u][z] v[u][z]``.
     """
-    tiny = jnp.finfo(pred.d.dtype).tiny
     ee = tuple(tuple(jnp.where(ok, e[u][z], 1.0) * fut.v[u][z] for z in range(2)) for u in range(2))
     _, n = block_normalisers(pred.b, ee)
-    live = tuple(n[u] >= tiny for u in range(2))
-    inv = tuple(reciprocal(jnp.where(live[u], n[u], 1.0)) for u in range(2))
-    both = live[0] & live[1]
-    total = pred.d + fut.h
-    dd = jnp.where(both, total + safe_log(jnp.where(both, n[1] * inv[0], 1.0)),
-                   jnp.where(live[1], jnp.inf, jnp.where(live[0], -jnp.inf, pred.d)))
+    lr, live, inv = _block_ratio(n[0], n[1], reciprocal)
+    # past and future log-odds, each with its compensation (they may nearly cancel)
+    total = (pred.d + fut.h) - jnp.where(jnp.abs(pred.d) < jnp.inf, pred.dc, 0.0) \
+        - jnp.where(jnp.abs(fut.h) < jnp.inf, fut.hc, 0.0)
+    dd = total + lr
+    dd = jnp.where(live[0] | live[1], dd, pred.d)
     dd = jnp.where(dd == dd, dd, pred.d)          # opposite infinities (no possible path): keep the filter's
     p_u, _ = odds_probs(dd, reciprocal)
     s = tuple(jnp.where(live[u], p_u[u] * inv[u], 0.0) for u in range(2))
@@ -407,14 +407,21 @@ def smooth_step(fut: Future, pred: Belief, e, ok, rows: ChainRows, act, bnd, sta
     return Posterior(p_u, gamma, w), pull_back(fut, ee, rows, act, bnd, start, reciprocal)
 
 
-def _block_odds(x0, x1, h, reciprocal):
-    """``h + log(x1 / x0)`` for two block sums (``+-inf`` where one is below the smallest normal number)."""
-    tiny = jnp.finfo(h.dtype).tiny
-    l0, l1 = x0 >= tiny, x1 >= tiny
-    both = l0 & l1
-    r = x1 * reciprocal(jnp.where(l0, x0, 1.0))
-    out = jnp.where(both, h + safe_log(jnp.where(both, r, 1.0)), jnp.where(l1, jnp.inf, -jnp.inf))
-    return jnp.where(out == out, out, h), l0, l1          # opposite infinities: keep h
+def _log_ratio(x0, x1, live0, live1, inv0):
+    """``log(x1 / x0)`` of two block sums, ``inv0 = 1 / x0``; ``+inf`` where only ``x1`` is live (at least
+    the smallest normal number: a smaller block sum counts as 0), ``-inf`` where only ``x0`` is, 0 where
+    neither."""
+    both = live0 & live1
+    r = safe_log(jnp.where(both, x1 * inv0, 1.0))
+    return jnp.where(both, r, jnp.where(live1, jnp.inf, jnp.where(live0, -jnp.inf, 0.0)))
+
+
+def _block_ratio(x0, x1, reciprocal):
+    """``(log(x1 / x0), (live0, live1), (1 / x0, 1 / x1))`` of two block sums (:func:`_log_ratio`)."""
+    tiny = jnp.finfo(x0.dtype).tiny
+    live = (x0 >= tiny, x1 >= tiny)
+    inv = tuple(reciprocal(jnp.where(l, x, 1.0)) for l, x in zip(live, (x0, x1)))
+    return _log_ratio(x0, x1, *live, inv[0]), live, inv
 
 
 def pull_back(fut: Future, ee, rows: ChainRows, act, bnd, start, reciprocal=divide) -> Future:
@@ -422,16 +429,16 @@ def pull_back(fut: Future, ee, rows: ChainRows, act, bnd, start, reciprocal=divi
     ``t``), through step ``t``'s transition (the transpose of :func:`predict`)."""
     A = rows.A_low
     low = tuple(tuple(A[u][z][0] * ee[u][0] + A[u][z][1] * ee[u][1] for z in range(2)) for u in range(2))
-    k = tuple(low[u][0] + low[u][1] for u in range(2))
-    h_low, l0, l1 = _block_odds(k[0], k[1], fut.h, reciprocal)
-    live = (l0, l1)
-    inv = tuple(reciprocal(jnp.where(live[u], k[u], 1.0)) for u in range(2))
+    lr, _, inv = _block_ratio(low[0][0] + low[0][1], low[1][0] + low[1][1], reciprocal)
     v_low = tuple(tuple(low[u][z] * inv[u] for z in range(2)) for u in range(2))
+    h_low, hc_low = kahan_add(fut.h, fut.hc, lr)
+    h_low = jnp.where(h_low == h_low, h_low, fut.h)                # opposite infinities: keep h
     g = tuple(rows.pi_low[v][0] * ee[v][0] + rows.pi_low[v][1] * ee[v][1] for v in range(2))
-    omega, _, _ = _block_odds(g[0], g[1], fut.h, reciprocal)
+    omega = fut.h + _block_ratio(g[0], g[1], reciprocal)[0]
+    omega = jnp.where(omega == omega, omega, fut.h)
     h_bnd = mix_odds(omega, jnp.exp(-jnp.abs(omega)), rows.A_up, rows.log_A_up, transpose=True)
     one = jnp.ones_like(fut.h)
     v = tuple(tuple(jnp.where(bnd, one, jnp.where(act, v_low[u][z], fut.v[u][z])) for z in range(2))
               for u in range(2))
     h = jnp.where(start, 0.0, jnp.where(bnd, h_bnd, jnp.where(act, h_low, fut.h)))
-    return Future(v, h)
+    return Future(v, h, jnp.where(bnd, 0.0, jnp.where(act, hc_low, fut.hc)))

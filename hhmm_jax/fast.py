@@ -606,7 +606,8 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
         full = filter_exact(params, batch, dtype=dtype)
         keep = {"p_up": "p_up" in outputs, "p_low": "p_low" in outputs,
                 "p_up_action_end": "p_up_action_end" in outputs,
-                "log_likelihood": "log_likelihood" in outputs, "model_log_likelihood": "log_likelihood" in outputs}
+                "log_likelihood": "log_likelihood" in outputs, "model_log_likelihood": "log_likelihood" in outputs,
+                "log_odds_action_end": "p_up_action_end" in outputs}
         return FilterResult(*(v if keep[k] else None for k, v in full._asdict().items()))
     if unroll is None:
         unroll = PALLAS_UNROLL if chosen == "pallas" else 1

@@ -48,6 +48,10 @@ class FilterResult(NamedTuple):
       p_up_action_end: ``[B, K, M]`` ``p_up`` at each action's last step.
       log_likelihood: ``[B]`` log P(y) of each plan (sum over its models).
       model_log_likelihood: ``[B, M]`` log P(y^m) of each model.
+      log_odds_action_end: ``[B, K, M]`` ``log P(u = faulty) - log P(u = ok)`` at each action's last
+        step, to full precision where ``p_up_action_end`` saturates at 0 or 1 (``+-inf``: certain);
+        0 on padding. For tie-breaking in :func:`~hhmm_jax.isolation.rank_candidates`.
+        ``None`` from :func:`~hhmm_jax.fast.filter_fast`'s fast engines.
     """
 
     p_up: jax.Array
@@ -55,6 +59,7 @@ class FilterResult(NamedTuple):
     p_up_action_end: jax.Array
     log_likelihood: jax.Array
     model_log_likelihood: jax.Array
+    log_odds_action_end: jax.Array | None = None
 
 
 class SmoothResult(NamedTuple):
@@ -308,11 +313,11 @@ def _gather_steps(x_btm: jax.Array, steps_bk: jax.Array) -> jax.Array:
 def _filter(params, batch, dtype):
     mp = gather_model_params(params, batch.model_group, dtype)
     final, beliefs, _, _ = forward_scan(mp, batch, dtype)
-    p_up, p_low = _per_step(batch, *marginals(beliefs))
-    end = _gather_steps(p_up, batch.action_end - 1)
-    end = jnp.where(batch.action_mask[:, :, None] & batch.model_mask[:, None, :], end, 0.0)
+    p_up, p_low, log_odds = _per_step(batch, *marginals(beliefs), beliefs.d)
+    amask = batch.action_mask[:, :, None] & batch.model_mask[:, None, :]
+    end, end_odds = (jnp.where(amask, _gather_steps(x, batch.action_end - 1), 0.0) for x in (p_up, log_odds))
     model_ll = jnp.where(batch.model_mask, final.log_likelihood, 0.0)
-    return FilterResult(p_up, p_low, end, model_ll.sum(-1), model_ll)
+    return FilterResult(p_up, p_low, end, model_ll.sum(-1), model_ll, end_odds)
 
 
 def filter_exact(params: HHMMParams, batch: PlanBatch, dtype=jnp.float32) -> FilterResult:

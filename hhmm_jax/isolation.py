@@ -6,8 +6,17 @@ mode's ``action_upper_faulty`` or the exact mode's per-action output).
 
 *Ranked list* (the paper's ``isolateModels``): at a failed action ``k*`` the
 models related to ``k*`` are the candidates; they are ranked by
-``p_i = probs[b, k*, i]`` (descending; ties by model index) and those with
-``p_i >= theta`` are listed.
+``p_i = probs[b, k*, i]`` (descending) and those with ``p_i >= theta`` are
+listed. Ties (equal ``p_i``: in float32 every ``P(u) > 1 - 6e-8`` reads as
+exactly 1, so strongly suspected models tie at 1.0) are broken by the
+log-odds of ``u`` where the caller passes them (``log_odds``, e.g.
+:attr:`~hhmm_jax.inference.FilterResult.log_odds_action_end`, which the filter
+carries to full precision), then by model index; ``tied_at_top`` counts the
+candidates that share the top rank's key.
+
+Probabilities within a few float rounding steps outside ``[0, 1]``
+(:data:`PROB_ULPS` ulps of their dtype) are clipped into it; NaN, infinities
+and anything further outside are refused with a ``ValueError``.
 
 *Noisy-OR posterior* (METHOD.md "Isolation"): the action's status is evidence
 about which related models are faulty::
@@ -39,6 +48,9 @@ from hhmm_jax.batch import PlanBatch
 from hhmm_jax.inference import resolve_dtype
 from hhmm_jax.params import HHMMParams
 from hhmm_jax.spec import STATUS_CODES
+
+PROB_ULPS = 4
+"""Probabilities up to this many ulps (of their dtype's epsilon) outside ``[0, 1]`` are clipped, not refused."""
 
 FAILURE = STATUS_CODES["failure"]
 SUCCESS = STATUS_CODES["success"]
@@ -119,8 +131,11 @@ class RankedCandidates(NamedTuple):
       found: ``L`` bool, a failed (or explicitly selected) action exists.
       probability: ``L + [M]`` ``p_i`` at that action (``0`` for non-candidates).
       candidate: ``L + [M]`` bool, model related to that action.
-      rank: ``L + [M]`` int32, ``0`` = most probable candidate; ``-1`` for non-candidates.
+      rank: ``L + [M]`` int32, ``0`` = most probable candidate; ``-1`` for non-candidates
+        (ties: module docstring).
       over_threshold: ``L + [M]`` bool, candidate with ``p_i >= theta``.
+      tied_at_top: ``L`` int32, candidates whose ranking key (``p_i``, and the log-odds where given)
+        equals the top candidate's (1: no tie; 0: no candidates).
       theta: the threshold used (a Python float).
     """
 
@@ -130,23 +145,43 @@ class RankedCandidates(NamedTuple):
     candidate: Any
     rank: Any
     over_threshold: Any
+    tied_at_top: Any
     theta: float
 
 
 @jax.jit
-def _rank_at(probs, related, action_index, theta):
-    """Candidates and ranks at ``action_index [B]`` (``-1`` = none): arrays ``[B, M]``."""
+def _rank_at(probs, log_odds, related, action_index, theta):
+    """Candidates and ranks at ``action_index [B]`` (``-1`` = none): arrays ``[B, M]`` and ties ``[B]``."""
     k = jnp.clip(action_index, 0, None)[:, None, None]
-    p = jnp.take_along_axis(probs, k, axis=1)[:, 0]
-    cand = jnp.take_along_axis(related, k, axis=1)[:, 0] & (action_index >= 0)[:, None]
+    at = lambda x: jnp.take_along_axis(x, k, axis=1)[:, 0]
+    p, lo = at(probs), at(log_odds)
+    cand = at(related) & (action_index >= 0)[:, None]
     p = jnp.where(cand, p, 0)
-    key = jnp.where(cand, -p, jnp.inf)
-    order = jnp.argsort(key, axis=1, stable=True)
+    key_p, key_lo = jnp.where(cand, -p, jnp.inf), jnp.where(cand, -lo, jnp.inf)
+    order = jnp.lexsort((key_lo, key_p), axis=1)               # stable: equal keys keep model order
     M = probs.shape[2]
-    rank = jnp.zeros_like(order).at[jnp.arange(order.shape[0])[:, None], order].set(
-        jnp.broadcast_to(jnp.arange(M), order.shape))
+    rows = jnp.arange(order.shape[0])[:, None]
+    rank = jnp.zeros_like(order).at[rows, order].set(jnp.broadcast_to(jnp.arange(M), order.shape))
     rank = jnp.where(cand, rank, -1).astype(jnp.int32)
-    return p, cand, rank, cand & (p >= theta)
+    top = order[:, :1]
+    same = (key_p == jnp.take_along_axis(key_p, top, 1)) & (key_lo == jnp.take_along_axis(key_lo, top, 1))
+    return p, cand, rank, cand & (p >= theta), (cand & same).sum(1).astype(jnp.int32)
+
+
+def clip_probabilities(x, name: str, where=None, what: str = "probabilities") -> np.ndarray:
+    """``x`` (a float array) clipped to ``[0, 1]`` where it lies within :data:`PROB_ULPS` ulps of it
+    (float32 rounding of saturated beliefs, e.g. ``1.0000001``); ``ValueError`` naming ``name`` if
+    any entry (of ``where``, a bool mask, if given) is NaN, infinite or further outside."""
+    x = np.asarray(x)
+    if x.dtype.kind != "f":
+        raise ValueError(f"{name}: expected floating-point {what}, got dtype {x.dtype}")
+    tol = PROB_ULPS * float(np.finfo(x.dtype).eps)
+    vals = x if where is None else x[where]
+    if vals.size and not (np.all(np.isfinite(vals)) and vals.min() >= -tol and vals.max() <= 1 + tol):
+        bad = vals[~(np.isfinite(vals) & (vals >= -tol) & (vals <= 1 + tol))][0]
+        raise ValueError(f"{name}: {what} must be finite and in [0, 1] (up to {PROB_ULPS} ulps of rounding), "
+                         f"got {bad!r}; pass P(u = faulty) from the filter or smoother")
+    return np.clip(x, 0, 1).astype(x.dtype, copy=False)
 
 
 def _check_probs(probs, a, name="probs"):
@@ -156,13 +191,20 @@ def _check_probs(probs, a, name="probs"):
     if probs.shape != (B, K, M):
         raise ValueError(f"{name}: shape {probs.shape}, expected [B, K, M] = {(B, K, M)} "
                          "(per-action P(u = faulty))")
-    if probs.dtype.kind != "f":
-        raise ValueError(f"{name}: expected floating-point probabilities, got dtype {probs.dtype}")
-    rel = a["related"]
-    vals = probs[rel]
-    if not np.all(np.isfinite(vals)) or np.any(vals < 0) or np.any(vals > 1):
-        raise ValueError(f"{name}: probabilities of related models must be finite and in [0, 1]")
-    return probs
+    return clip_probabilities(probs, name, a["related"], "probabilities of related models")
+
+
+def _check_log_odds(log_odds, shape):
+    """``[B, K, M]`` float log-odds for tie-breaking (zeros where not given); NaN is refused."""
+    if log_odds is None:
+        return np.zeros(shape, np.float32)
+    lo = np.asarray(log_odds)
+    if lo.shape != shape or lo.dtype.kind != "f":
+        raise ValueError(f"log_odds: shape {lo.shape}, dtype {lo.dtype}; expected float [B, K, M] = {shape} "
+                         "(e.g. FilterResult.log_odds_action_end)")
+    if np.isnan(lo).any():
+        raise ValueError("log_odds: contains NaN; pass the filter's log_odds_action_end")
+    return lo
 
 
 def _check_theta(theta):
@@ -175,7 +217,7 @@ def _check_theta(theta):
     return theta
 
 
-def rank_candidates(probs, batch: PlanBatch, at="last", theta: float = 0.5) -> RankedCandidates:
+def rank_candidates(probs, batch: PlanBatch, at="last", theta: float = 0.5, log_odds=None) -> RankedCandidates:
     """Rank the related models at a failed action by ``P(u = faulty)`` (the paper's list).
 
     Args:
@@ -183,22 +225,26 @@ def rank_candidates(probs, batch: PlanBatch, at="last", theta: float = 0.5) -> R
       batch: the plans (for ``related``, statuses and masks).
       at: ``"first"``, ``"last"``, ``"every"`` failed action, or explicit index(es).
       theta: list threshold in ``[0, 1]`` (``p >= theta`` is over it).
+      log_odds: optional ``[B, K, M]`` log-odds of the same beliefs (e.g.
+        ``FilterResult.log_odds_action_end``): breaks ties of ``probs`` (the higher first); then
+        model index.
     Returns:
       :class:`RankedCandidates` (leading shape ``[B]``, or ``[B, K]`` for ``"every"``).
     """
     a = _np_batch(batch)
     probs = _check_probs(probs, a)
+    lo = jnp.asarray(_check_log_odds(log_odds, probs.shape))
     theta = _check_theta(theta)
     related = jnp.asarray(a["related"])
     if isinstance(at, str) and at == "every":
         B, K = a["action_mask"].shape
         failed = a["action_mask"] & (a["action_status"] == FAILURE)
         idx = np.where(failed, np.arange(K)[None, :], -1).astype(np.int32)       # [B, K]
-        per_k = [_rank_at(probs, related, jnp.asarray(idx[:, k]), theta) for k in range(K)]
+        per_k = [_rank_at(probs, lo, related, jnp.asarray(idx[:, k]), theta) for k in range(K)]
         stacked = [jnp.stack(x, axis=1) for x in zip(*per_k)]
         return RankedCandidates(idx, failed, *stacked, theta=theta)
     sel = select_action(batch, at)
-    out = _rank_at(probs, related, jnp.asarray(sel.action_index), theta)
+    out = _rank_at(probs, lo, related, jnp.asarray(sel.action_index), theta)
     return RankedCandidates(sel.action_index, sel.found, *out, theta=theta)
 
 
@@ -330,19 +376,19 @@ def noisy_or_posterior(prior, candidate, status, strength, leak, r_max: int | No
     Returns:
       :class:`SubsetPosterior`.
     """
-    prior = np.asarray(prior, np.float64)
+    prior = np.asarray(prior)
     candidate = np.asarray(candidate, bool)
-    strength = np.broadcast_to(np.asarray(strength, np.float64), prior.shape)
     status = np.asarray(status)
     if prior.ndim != 2 or candidate.shape != prior.shape:
         raise ValueError(f"prior/candidate: expected matching [B, M] arrays, got {prior.shape} and "
                          f"{candidate.shape}")
     if status.shape != prior.shape[:1]:
         raise ValueError(f"status: shape {status.shape}, expected [B] = {prior.shape[:1]}")
-    for name, v in (("prior", prior), ("strength", strength)):
-        vv = v[candidate]
-        if not np.all(np.isfinite(vv)) or np.any(vv < 0) or np.any(vv > 1):
-            raise ValueError(f"{name}: candidate entries must be probabilities in [0, 1]")
+    prior = clip_probabilities(prior, "prior", candidate, "candidate entries").astype(np.float64)
+    strength = np.broadcast_to(np.asarray(strength, np.float64), prior.shape)
+    vv = strength[candidate]
+    if not np.all(np.isfinite(vv)) or np.any(vv < 0) or np.any(vv > 1):
+        raise ValueError("strength: candidate entries must be probabilities in [0, 1]")
     leak = float(leak)
     if not (0 <= leak <= 1):
         raise ValueError(f"leak: {leak} is outside [0, 1]")
@@ -448,13 +494,11 @@ def condition_sequentially(prior, batch: PlanBatch, params: HHMMParams, r_max: i
       :class:`SequentialPosterior`.
     """
     a = _np_batch(batch)
-    prior = np.asarray(prior, np.float64)
+    prior = np.asarray(prior)
     B, M = a["model_mask"].shape
     if prior.shape != (B, M):
         raise ValueError(f"prior: shape {prior.shape}, expected [B, M] = {(B, M)}")
-    vv = prior[a["model_mask"]]
-    if not np.all(np.isfinite(vv)) or np.any(vv < 0) or np.any(vv > 1):
-        raise ValueError("prior: entries of real models must be probabilities in [0, 1]")
+    prior = clip_probabilities(prior, "prior", a["model_mask"], "entries of real models").astype(np.float64)
     c, leak, G, r_max, dtype = _noisy_or_settings(a, params, r_max, dtype)
     status = a["action_status"].astype(np.int32)
     finished = a["action_mask"] & ((status == FAILURE) | (status == SUCCESS))
@@ -530,6 +574,7 @@ def isolation_records(ranking: RankedCandidates, plans=None, spec=None, *,
     return out
 
 
-__all__ = ["ActionSelection", "select_action", "RankedCandidates", "rank_candidates", "NoisyOrPosterior",
+__all__ = ["ActionSelection", "select_action", "RankedCandidates", "rank_candidates", "clip_probabilities", "PROB_ULPS",
+           "NoisyOrPosterior",
            "SubsetPosterior", "noisy_or_posterior", "condition_on_action", "SequentialPosterior",
            "condition_sequentially", "isolation_records"]

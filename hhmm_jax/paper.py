@@ -61,7 +61,7 @@ import numpy as np
 
 from hhmm_jax.batch import PlanBatch
 from hhmm_jax.chain import emission_likelihood
-from hhmm_jax.inference import resolve_dtype
+from hhmm_jax.inference import check_param_values, resolve_dtype
 from hhmm_jax.params import HHMMParams
 
 
@@ -320,7 +320,7 @@ def _upper_viterbi(tables: ModelTables, related, soft_evidence):
     return jnp.moveaxis(labels, 0, 1)
 
 
-def _paper_posterior(batch: PlanBatch, params: HHMMParams, dtype) -> PaperPosterior:
+def _paper_posterior(params: HHMMParams, batch: PlanBatch, dtype) -> PaperPosterior:
     tables = model_tables(params, batch.model_group, dtype)
     x = step_inputs(batch)
     _, out = jax.lax.scan(lambda c, xi: paper_step(tables, c, xi), init_carry(tables), x)
@@ -341,17 +341,23 @@ def _paper_posterior(batch: PlanBatch, params: HHMMParams, dtype) -> PaperPoster
 _paper_posterior_jit = jax.jit(_paper_posterior, static_argnums=(2,))
 
 
-def paper_posterior(batch: PlanBatch, params: HHMMParams, dtype=jnp.float32) -> PaperPosterior:
+def paper_posterior(params: HHMMParams, batch: PlanBatch, dtype=jnp.float32) -> PaperPosterior:
     """Paper-mode filtering, upper updates and Viterbi labels for a batch (jitted).
 
     Args:
-      batch: a :class:`PlanBatch` (``B`` plans, ``T`` steps, ``K`` actions, ``M`` models).
       params: :class:`HHMMParams` (any float arrays; cast to ``dtype``).
+      batch: a :class:`PlanBatch` (``B`` plans, ``T`` steps, ``K`` actions, ``M`` models).
       dtype: ``jnp.float32`` (default) or ``jnp.float64`` (needs ``jax_enable_x64``).
     Returns:
       :class:`PaperPosterior` with the documented shapes.
+
+    The arguments come in the order of :func:`~hhmm_jax.inference.filter_exact` (parameters first);
+    the old order ``(batch, params)`` is refused with a ``TypeError`` saying so.
     """
     dtype = resolve_dtype(dtype)
+    if isinstance(params, PlanBatch) and isinstance(batch, HHMMParams):
+        raise TypeError("paper_posterior(params, batch): the arguments are (params, batch), as for filter_exact; "
+                        "got (batch, params)")
     if not isinstance(batch, PlanBatch):
         raise TypeError(f"batch: expected a PlanBatch, got {type(batch).__name__}")
     B, T, K, M, C = batch.shape
@@ -364,7 +370,8 @@ def paper_posterior(batch: PlanBatch, params: HHMMParams, dtype=jnp.float32) -> 
     mm = np.asarray(batch.model_mask)
     if np.any(mm & ((g < 0) | (g >= G))):
         raise ValueError(f"batch.model_group: indices outside 0..{G - 1} of the parameter table")
-    return _paper_posterior_jit(batch, params, dtype)
+    check_param_values(params)
+    return _paper_posterior_jit(params, batch, dtype)
 
 
 __all__ = ["PaperPosterior", "PaperCarry", "ModelTables", "StepInput", "StepOutput", "paper_posterior",

@@ -120,7 +120,7 @@ def _kernel(sym_ref, sa_ref, rel_ref, prm_ref, belief_ref, cnt_ref, ll_ref, *, T
         sa_t = sa_ref[:, t][:, None]
         sa_prev = jnp.where(t > 0, sa_ref[:, tp][:, None], -1)
         stored = belief_from(tuple(tuple(belief_ref[2 * u + z, :, tp, :] for z in range(2)) for u in range(2)),
-                             belief_ref[4, :, tp, :], reciprocal)
+                             belief_ref[4, :, tp, :], reciprocal=reciprocal)
         prev = jax.tree_util.tree_map(lambda x, x0: jnp.where(t > 0, x, x0), stored, bel0)   # belief at t - 1
         return backward_step(fut, acc, prev, t > first, sa_t, sa_prev, symbols_at(sym_ref, t, C), rel, rows, V,
                              good, reciprocal)

@@ -136,7 +136,7 @@ params = default_params(spec)
 filt = filter_exact(params, batch)
 smooth = smooth_exact(params, batch)
 vit = viterbi_exact(params, batch)
-paper = paper_posterior(batch, params)
+paper = paper_posterior(params, batch)
 
 def show(title, x):
     x = np.asarray(x)[0, :T, :M]

@@ -94,3 +94,17 @@ def many_actions_case(spec: Spec, seed: int = 6):
     params = random_params(rng, spec)
     plans = [random_plan(rng, spec, max_objects=2, max_actions=40, max_len=2) for _ in range(3)]
     return params, plans, build_batch(plans, spec, shape=(4, 128, 64, 8))
+
+
+def cycling_plan(rng: np.random.Generator, T: int, n_actions: int, objects=(("A", "pin"),), n_models: int = 4) -> Plan:
+    """A long plan: ``n_actions`` equal actions cycling through move_to_obj, pick_up, move_to_loc and
+    put_down on the first object, random nominal/slightly-off symbols (0/1) on every model's first
+    channel and on the first model's second."""
+    bounds = np.linspace(0, T, n_actions + 1).astype(int)
+    types = ["move_to_obj", "pick_up", "move_to_loc", "put_down"]
+    target = objects[0][0]
+    actions = tuple(Action(types[k % 4], "dest" if types[k % 4] == "move_to_loc" else target,
+                           int(bounds[k]), int(bounds[k + 1])) for k in range(n_actions))
+    sym = rng.integers(0, 2, size=(T, n_models, 2))
+    sym[:, len(objects):, 1] = -1
+    return Plan(tuple(objects), actions, sym)

@@ -11,7 +11,7 @@ from hhmm_jax.inference import filter_exact, smooth_exact, viterbi_exact
 from hhmm_jax.params import HHMMParams, default_params
 from hhmm_jax.spec import ChannelSpec, FailureTypeSpec, Spec, paper_spec
 from tests.brute_force import brute_force
-from tests.helpers import random_params, random_plan, without_low_similarity
+from tests.helpers import cycling_plan, random_params, random_plan, without_low_similarity
 from tests.reference_exact import exact_reference, path_log_prob
 
 SPEC = paper_spec()
@@ -114,17 +114,10 @@ def test_padding_and_permutation_invariance(seed):
 
 
 def test_long_plan_is_stable_float32():
-    rng = np.random.default_rng(1)
     params = default_params(SPEC)
     T = 100_000
     n_act = 1000
-    bounds = np.linspace(0, T, n_act + 1).astype(int)
-    types = ["move_to_obj", "pick_up", "move_to_loc", "put_down"]
-    actions = tuple(Action(types[k % 4], "dest" if types[k % 4] == "move_to_loc" else "A",
-                           int(bounds[k]), int(bounds[k + 1])) for k in range(n_act))
-    sym = rng.integers(0, 2, size=(T, 5, 2))
-    sym[:, 2:, 1] = -1
-    plan = Plan((("A", "pin"), ("B", "small_ball")), actions, sym)
+    plan = cycling_plan(np.random.default_rng(1), T, n_act, (("A", "pin"), ("B", "small_ball")), n_models=5)
     batch = build_batch([plan], SPEC, shape=(1, T, n_act, 8))
     f = filter_exact(params, batch)
     s = smooth_exact(params, batch)

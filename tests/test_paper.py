@@ -109,7 +109,7 @@ def make_case(seed, zero_frac=0.0, n_plans=3):
 def test_matches_reference_float64(seed, zeros):
     plans, params = make_case(seed, zeros)
     batch = build_batch(plans, SPEC, shape=SHAPE)
-    out = paper_posterior(batch, params, dtype=jnp.float64)
+    out = paper_posterior(params, batch, dtype=jnp.float64)
     compare(out, reference_paper(batch, params), atol=1e-10)
 
 
@@ -118,7 +118,7 @@ def test_matches_reference_float64(seed, zeros):
 def test_matches_reference_float32(seed):
     plans, params = make_case(seed)
     batch = build_batch(plans, SPEC, shape=SHAPE)
-    out = paper_posterior(batch, params)
+    out = paper_posterior(params, batch)
     assert out.upper_faulty.dtype == jnp.float32
     compare(out, reference_paper(batch, params), atol=1e-5, label_tol=1e-4)
 
@@ -146,18 +146,18 @@ def test_structural_zeros_never_nan():
     batch = build_batch(plans, SPEC, shape=SHAPE)
     ref = reference_paper(batch, params)
     for dt in (jnp.float32, jnp.float64):
-        out = paper_posterior(batch, params, dtype=dt)
+        out = paper_posterior(params, batch, dtype=dt)
         for f in FIELDS:
             v = np.asarray(getattr(out, f))
             assert np.all(np.isfinite(v)) and v.min() >= 0 and v.max() <= 1, f
-    compare(paper_posterior(batch, params, dtype=jnp.float64), ref, atol=1e-10)
+    compare(paper_posterior(params, batch, dtype=jnp.float64), ref, atol=1e-10)
 
 
 def test_padding_does_not_change_answers():
     plans, params = make_case(11)
-    small = paper_posterior(build_batch(plans, SPEC, shape=SHAPE), params, dtype=jnp.float64)
+    small = paper_posterior(params, build_batch(plans, SPEC, shape=SHAPE), dtype=jnp.float64)
     # Pad plans, steps, actions and models; add a fourth (padded-shape) plan.
-    big = paper_posterior(build_batch(plans + plans[:1], SPEC, shape=BIG_SHAPE), params, dtype=jnp.float64)
+    big = paper_posterior(params, build_batch(plans + plans[:1], SPEC, shape=BIG_SHAPE), dtype=jnp.float64)
     B, T, K, M = SHAPE
     for f in small._fields:
         a, b = np.asarray(getattr(small, f)), np.asarray(getattr(big, f))
@@ -173,8 +173,8 @@ def test_padding_does_not_change_answers():
 def test_permuting_plans_permutes_answers():
     plans, params = make_case(5)
     perm = [2, 0, 1]
-    out = paper_posterior(build_batch(plans, SPEC, shape=SHAPE), params, dtype=jnp.float64)
-    outp = paper_posterior(build_batch([plans[i] for i in perm], SPEC, shape=SHAPE), params,
+    out = paper_posterior(params, build_batch(plans, SPEC, shape=SHAPE), dtype=jnp.float64)
+    outp = paper_posterior(params, build_batch([plans[i] for i in perm], SPEC, shape=SHAPE),
                            dtype=jnp.float64)
     for f in out._fields:
         np.testing.assert_allclose(np.asarray(getattr(outp, f)), np.asarray(getattr(out, f))[perm[:3]],
@@ -187,7 +187,7 @@ def test_paper_semantics_by_hand():
     plan = Plan((("A", "pin"),), (Action("move_to_loc", "dest", 0, 1, "failure"),),
                 np.full((1, 4, SPEC.n_channels), -1, np.int8))
     batch = build_batch([plan], SPEC)
-    out = paper_posterior(batch, params, dtype=jnp.float64)
+    out = paper_posterior(params, batch, dtype=jnp.float64)
     m = list(m.name for m in plan.models(SPEC)).index("localization")
     g = SPEC.groups.index("localization")
     pred = params.pi_up[g]
@@ -221,7 +221,7 @@ def test_long_plan_is_stable():
     sym = np.where(nsym[None] > 0, rng.integers(0, 2, size=(T, len(models), SPEC.n_channels)), -1)
     plan = Plan(objects, tuple(actions), sym.astype(np.int8))
     batch = build_batch([plan], SPEC)
-    out = paper_posterior(batch, default_params(SPEC))
+    out = paper_posterior(default_params(SPEC), batch)
     for f in FIELDS:
         v = np.asarray(getattr(out, f))
         assert np.all(np.isfinite(v)) and v.min() >= 0 and v.max() <= 1, f
@@ -232,13 +232,15 @@ def test_boundary_errors():
     plans, params = make_case(1)
     batch = build_batch(plans, SPEC, shape=SHAPE)
     with pytest.raises(ValueError, match="dtype"):
-        paper_posterior(batch, params, dtype=jnp.int32)
+        paper_posterior(params, batch, dtype=jnp.int32)
     bad = params._replace(emission=np.asarray(params.emission)[:, :1])
     with pytest.raises(ValueError, match="params.emission"):
-        paper_posterior(batch, bad)
+        paper_posterior(bad, batch)
+    with pytest.raises(TypeError, match=r"arguments are \(params, batch\)"):
+        paper_posterior(batch, params)                  # the order before issue 15
     with pytest.raises(ValueError, match="batch.model_group"):
-        paper_posterior(batch, params._replace(pi_up=np.asarray(params.pi_up)[:1],
-                                               emission=np.asarray(params.emission)[:1]))
+        paper_posterior(params._replace(pi_up=np.asarray(params.pi_up)[:1],
+                                        emission=np.asarray(params.emission)[:1]), batch)
 
 
 def test_online_step_form_matches_batch():
@@ -246,7 +248,7 @@ def test_online_step_form_matches_batch():
     from hhmm_jax.paper import init_carry, model_tables, paper_step, step_inputs, StepInput
     plans, params = make_case(21)
     batch = build_batch(plans, SPEC, shape=SHAPE)
-    full = paper_posterior(batch, params, dtype=jnp.float64)
+    full = paper_posterior(params, batch, dtype=jnp.float64)
     tables = model_tables(params, batch.model_group, jnp.float64)
     xs = step_inputs(batch)
     step = jax.jit(paper_step)
