@@ -20,8 +20,16 @@ throughput:
   and ``active``/``boundary`` equal :func:`~hhmm_jax.batch.derive_masks`.
   ``masks="given"`` reads the batch's ``active``/``boundary`` instead.
 - **Per-model parameters** are gathered once per lane (no one-hot einsum over
-  symbols): the emission factor of a channel is a select over its ``V``
+  symbols): the log-emission of a channel is a select over its ``V``
   symbols.
+- **Numerics.** The step is :func:`hhmm_jax.chain.filter_step`, the reference's
+  own: beliefs per u-block with the log-odds of ``u`` carried (compensated)
+  beside them, emissions combined in the log domain, the log-likelihood summed
+  with compensation (issue 15). That costs more special-function instructions
+  a lane step than the earlier joint normalisation (three reciprocals, four
+  logarithms and two exponentials instead of one reciprocal and one
+  logarithm): the speeds quoted here and in BENCHMARKS.md were measured before
+  the change and have to be measured again on a GPU.
 - **Reduced outputs** on request: ``outputs=`` names the fields to compute
   (the others are ``None``), ``out_dtype=jnp.bfloat16`` halves the per-step
   output bytes.
