@@ -19,6 +19,9 @@ Choices (METHOD.md leaves them open):
   filter keeps its prediction for that step instead of producing NaN.
 - Computation runs in ``dtype`` (float32 by default). float64 needs
   ``jax.config.update("jax_enable_x64", True)``.
+- Parameters are checked at every entry point (:func:`check_param_values`:
+  finite, non-negative, stochastic rows), outside ``jit``; traced values (a
+  caller's own ``jit``) are not checked.
 """
 
 from __future__ import annotations

@@ -34,7 +34,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from hhmm_jax.batch import PlanBatch
-from hhmm_jax.inference import filter_exact, smooth_exact, viterbi_exact
+from hhmm_jax.inference import check_param_values, filter_exact, smooth_exact, viterbi_exact
 from hhmm_jax.params import HHMMParams
 
 AXIS = "batch"
@@ -152,6 +152,7 @@ def _cached(name, mesh, kwargs):
 
 def _call(name, params: HHMMParams, batch: PlanBatch, mesh, **kwargs):
     mesh = batch_mesh() if mesh is None else mesh
+    check_param_values(params)                    # inside shard_map the values are traced, so check here
     params = HHMMParams(*(jnp.asarray(x) for x in params))
     return _cached(name, mesh, tuple(sorted(kwargs.items())))(params, batch)
 

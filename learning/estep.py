@@ -106,7 +106,8 @@ def transition_counts(post, prev: Belief, p_hat, rows, bnd, start, m) -> tuple:
         lighter = prev.d >= 0 if u == 0 else prev.d < 0
         for v in range(2):
             reach = p_hat[v] >= tiny
-            cond = jnp.where(reach, prev.p[u] * rows.A_up[u][v] / jnp.where(reach, p_hat[v], 1.0), lighter)
+            cond = jnp.where(reach, prev.p[u] * rows.A_up[u][v] / jnp.where(reach, p_hat[v], 1.0),
+                             jnp.where(lighter, 1.0, 0.0))
             out.append(add(later, post.p_u[v] * cond))
     out += [add(m & bnd, g[u][z]) for u in range(2) for z in range(2)]
     out += [add(inside, prev.b[u][z] * rows.A_low[u][z][w] * post.w[u][w])
@@ -121,7 +122,7 @@ On a GPU small chunks would serialise the work; see :data:`GPU_CHUNK_CHAINS`."""
 
 GPU_CHUNK_CHAINS = 1 << 17
 """Chains per chunk on an accelerator: large enough to fill the device, small enough that a chunk's
-forward messages (``[T, 2, 2, chunk]``, 512 MiB at T = 256 in float32) fit. Without chunks the
+forward messages (blocks and log-odds, ``[T, 5, chunk]``, 640 MiB at T = 256 in float32) fit. Without chunks the
 E-step over 1e6 plans x 8 models at T = 256 asked for a 61 GiB buffer and ran out of memory on an
 H200. (Chosen, not yet measured on a GPU.)"""
 

@@ -22,6 +22,7 @@ from hhmm_jax.isolation import condition_on_action, noisy_or_posterior, rank_can
 from hhmm_jax.paper import paper_posterior
 from hhmm_jax.params import HHMMParams, default_params
 from hhmm_jax.sampling import sample
+from hhmm_jax.sharding import batch_mesh, filter_exact_sharded
 from hhmm_jax.spec import paper_spec
 from learning.estep import e_step
 from learning.estep_pallas import e_step_pallas
@@ -329,6 +330,7 @@ def _entry_points():
         "init_filter_state": lambda p: init_filter_state(p, jnp.asarray(batch.model_group)),
         "filter_update": lambda p: filter_update(p, state, batch.model_group, batch.symbols[:, 0],
                                                  batch.active[:, 0], batch.boundary[:, 0]),
+        "filter_exact_sharded": lambda p: filter_exact_sharded(p, batch, batch_mesh(jax.devices()[:2])),
     }
 
 
