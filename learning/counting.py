@@ -40,9 +40,9 @@ from hhmm_jax.params import HHMMParams
 from hhmm_jax.spec import Spec
 from hhmm_jax.traces import Labels, Traces
 from learning.inputs import check_batch, check_labels
-from learning.stats import (Counts, check_counts, check_group_coverage, check_has_plans, check_params_for,
+from learning.stats import (Counts, DirichletPrior, check_counts, check_group_coverage, check_has_plans, check_params_for,
                             check_structure, models_per_group, normalise, observations_per_group, pool_by_group,
-                            pseudo_counts, structure_mask)
+                            resolve_prior, structure_mask)
 
 
 def _onehot(x, n, dtype):
@@ -103,7 +103,8 @@ class SupervisedFit(NamedTuple):
     n_models: np.ndarray
 
 
-def fit_supervised(traces: Traces, spec: Spec, init: HHMMParams, *, prior: float | Counts | None = None,
+def fit_supervised(traces: Traces, spec: Spec, init: HHMMParams, *,
+                   prior: float | Counts | DirichletPrior | None = None,
                    structure: Counts | None = None, on_empty: str = "keep",
                    noisy_or: bool = False) -> SupervisedFit:
     """ML (``prior=None``) or Dirichlet-MAP estimates of every CPT from labelled traces.
@@ -114,7 +115,8 @@ def fit_supervised(traces: Traces, spec: Spec, init: HHMMParams, *, prior: float
       init: initial/prior parameters: rows without data keep these; their
         zeros are the structural zeros unless ``structure`` is given.
       prior: pseudo-counts per allowed entry (scalar) or per entry
-        (:class:`Counts`); MAP under ``Dirichlet(1 + prior)``.
+        (:class:`Counts`), MAP under ``Dirichlet(1 + prior)``; or a
+        :class:`~learning.stats.DirichletPrior` (``centre=None``: ``init``).
       structure: bool masks (default :func:`structure_mask` of ``init``).
       on_empty: ``"keep"`` (a group without labelled observations keeps
         ``init``, prior or not) or ``"error"`` (raise if a group has none).
@@ -125,7 +127,7 @@ def fit_supervised(traces: Traces, spec: Spec, init: HHMMParams, *, prior: float
     check_labels(traces.batch, traces.labels)
     structure = structure_mask(init, spec) if structure is None else structure
     check_structure(structure, spec)
-    a = None if prior is None else pseudo_counts(structure, prior)
+    a = resolve_prior(prior, structure, init)
     check_has_plans(traces.batch, "traces.batch")
     n_models = models_per_group(traces.batch.model_group, traces.batch.model_mask, len(spec.groups))
     check_group_coverage(spec, observations_per_group(traces.batch, len(spec.groups), traces.labels), on_empty)
@@ -155,31 +157,78 @@ def estimate_noisy_or(traces: Traces, spec: Spec, init: HHMMParams, n_iter: int 
                       tol: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:
     """ML noisy-OR ``(cause_strength [G], leak [])`` from statuses and true ``u_action`` (EM; module docstring)."""
     b = traces.batch
-    status = np.asarray(b.action_status).astype(np.int64)                    # [B, K]
-    finished = np.asarray(b.action_mask) & ((status == 0) | (status == 1))
-    fail = finished & (status == 1)
     ua = np.asarray(traces.labels.u_action)
-    G = len(spec.groups)
-    group = np.clip(np.asarray(b.model_group), 0, G - 1)                      # [B, M]
-    cause = (ua == 1) & np.asarray(b.related) & finished[:, :, None]          # [B, K, M]
+    finished = _finished(b)
     if np.any(np.asarray(b.related) & finished[:, :, None] & (ua < 0)):
         raise ValueError("traces.labels.u_action: unknown (-1) on a related finished action; "
                          "the noisy-OR estimator needs the true upper state of every related model")
-    onehot = (group[:, None, :, None] == np.arange(G)) & cause[..., None]    # [B, K, M, G]
-    n_pairs = onehot.sum((0, 1, 2)).astype(np.float64)                        # [G]
+    return estimate_noisy_or_soft(b, (ua == 1).astype(np.float64), spec, init, n_iter, tol)
+
+
+def _finished(b: PlanBatch) -> np.ndarray:
+    status = np.asarray(b.action_status).astype(np.int64)                    # [B, K]
+    return np.asarray(b.action_mask) & ((status == 0) | (status == 1))
+
+
+def estimate_noisy_or_soft(batch: PlanBatch, p_fault, spec: Spec, init: HHMMParams, n_iter: int = 200,
+                           tol: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:
+    """ML noisy-OR ``(cause_strength [G], leak [])`` from statuses when the upper states are uncertain.
+
+    ``p_fault [B, K, M]``: ``P(u_{m,k} = faulty)`` of each related model at each
+    action from other evidence (the HHMM's smoothed beliefs from the symbols;
+    0 or 1 where the state is known). Each finished action's status is the OR
+    of activations ``a_i = u_i x_i``, ``x_i ~ Bernoulli(c_{g_i})``, over its
+    related models (``u_i ~ Bernoulli(p_i)``, independent) and a leak
+    ``a_0 ~ Bernoulli(leak)``. EM on ``(u_i, a_i)``, with
+    ``K_-i = (1 - leak) prod_{j != i} (1 - p_j c_j)`` and ``P(fail) = 1 - K_-i (1 - p_i c_i)``:
+
+    - failure: ``E[a_i] = p_i c_i / P(fail)``, ``E[u_i] = p_i (1 - (1 - c_i) K_-i) / P(fail)``,
+      ``E[a_0] = leak / P(fail)``;
+    - success: ``E[a_i] = E[a_0] = 0``, ``E[u_i] = p_i (1 - c_i) / (1 - p_i c_i)``;
+    - M-step: ``c_g = sum E[a_i] / sum E[u_i]`` over the (action, model of group ``g``)
+      pairs, ``leak`` = mean ``E[a_0]`` over finished actions.
+
+    Each action is a separate term (a composite likelihood: the persistence of
+    ``u`` across actions enters through ``p``). With ``p`` in {0, 1} this is the
+    supervised :func:`estimate_noisy_or`. A group with no probable fault at a
+    finished action keeps its initial strength; a failure impossible under the
+    current values (no cause, no leak) is skipped.
+    """
+    b = batch
+    fail = _finished(b) & (np.asarray(b.action_status).astype(np.int64) == 1)
+    finished = _finished(b)
+    p = np.asarray(p_fault, np.float64)
+    if p.shape != np.shape(b.related):
+        raise ValueError(f"p_fault: shape {p.shape}, expected {np.shape(b.related)} [B, K, M]")
+    if not np.all(np.isfinite(p)) or np.any((p < 0) | (p > 1)):
+        raise ValueError("p_fault: probabilities must be finite and in [0, 1]")
+    G = len(spec.groups)
+    group = np.clip(np.asarray(b.model_group), 0, G - 1)                      # [B, M]
+    pair = np.asarray(b.related) & np.asarray(b.model_mask)[:, None, :] & finished[:, :, None]   # [B, K, M]
+    p = np.where(pair, p, 0.0)
+    onehot = ((group[:, None, :, None] == np.arange(G)) & pair[..., None]).astype(np.float64)   # [B, K, M, G]
+    M = p.shape[-1]
+    others = ~np.eye(M, dtype=bool)                                            # [i, j]: j != i
     c = np.asarray(init.cause_strength, np.float64).copy()
     leak = float(np.asarray(init.leak, np.float64))
     n_actions = finished.sum()
     if n_actions == 0:
         return c, np.asarray(leak)
     for _ in range(int(n_iter)):
-        cs = c[group]                                                          # [B, M]
-        keep = np.prod(np.where(cause, 1 - cs[:, None, :], 1.0), axis=-1) * (1 - leak)   # [B, K]
-        p_fail = np.where(fail, 1 - keep, 1.0)
-        inv = np.where(fail & (p_fail > 0), 1 / np.where(p_fail > 0, p_fail, 1), 0.0)
-        e_cause = np.where(cause, cs[:, None, :] * inv[..., None], 0.0)        # [B, K, M]
-        num = np.einsum("bkm,bkmg->g", e_cause, onehot.astype(np.float64))
-        new_c = np.where(n_pairs > 0, num / np.maximum(n_pairs, 1), c)
+        pc = p * c[group][:, None, :]                                          # [B, K, M]
+        keep_j = 1 - pc
+        k_minus = (1 - leak) * np.prod(np.where(others, keep_j[..., None, :], 1.0), axis=-1)   # [B, K, M]
+        p_fail = 1 - (1 - leak) * np.prod(keep_j, axis=-1)                     # [B, K]
+        ok = fail & (p_fail > 0)
+        inv = np.where(ok, 1 / np.where(p_fail > 0, p_fail, 1), 0.0)
+        e_a = pc * inv[..., None]
+        cs = c[group][:, None, :]
+        e_u_fail = p * (1 - (1 - cs) * k_minus) * inv[..., None]
+        e_u_ok = np.where(keep_j > 0, p * (1 - cs) / np.where(keep_j > 0, keep_j, 1), 0.0)
+        e_u = np.where(fail[..., None], e_u_fail, np.where(finished[..., None], e_u_ok, 0.0))
+        num = np.einsum("bkm,bkmg->g", e_a, onehot)
+        den = np.einsum("bkm,bkmg->g", e_u, onehot)
+        new_c = np.where(den > 0, num / np.where(den > 0, den, 1), c)
         new_leak = float((leak * inv).sum() / n_actions)
         done = np.max(np.abs(new_c - c)) < tol and abs(new_leak - leak) < tol
         c, leak = np.clip(new_c, 0, 1), min(max(new_leak, 0.0), 1.0)
@@ -189,4 +238,4 @@ def estimate_noisy_or(traces: Traces, spec: Spec, init: HHMMParams, n_iter: int 
 
 
 __all__ = ["per_model_label_counts", "label_counts", "fit_supervised", "fit_from_counts", "SupervisedFit",
-           "estimate_noisy_or"]
+           "estimate_noisy_or", "estimate_noisy_or_soft"]

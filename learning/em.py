@@ -24,7 +24,11 @@ parameters (log-likelihood ``-inf``) contributes no counts.
 
 M-step: :func:`learning.stats.normalise` with the structure mask and the
 optional Dirichlet pseudo-counts (then EM climbs the log *posterior*; the
-reported history is always the log-likelihood). Rows without expected counts
+reported history is always the log-likelihood). The pseudo-counts are flat
+(``prior=<number>``), per entry (``prior=Counts``), or centred on given
+parameters with a strength per row (``prior=DirichletPrior(strength, centre)``,
+MAP ``theta = (n + s m) / (N + s)``, see :class:`learning.stats.DirichletPrior`).
+``tie`` pools chosen fields' counts over the groups before the M-step. Rows without expected counts
 (a group with no active step in the data) keep their current value, hence
 the initial one, even with a prior, so the log-likelihood never decreases
 (for ML) and no NaN appears. A batch without plans is refused.
@@ -33,7 +37,11 @@ Semi-supervised: where a label is known (``labels.u`` / ``labels.z`` >= 0 on
 an active step) the evidence of that step is multiplied by the indicator of
 the labelled state (:func:`clamp_from_labels`); the statuses are not used as
 evidence by EM (the noisy-OR parameters are estimated separately, see
-:func:`learning.counting.estimate_noisy_or`).
+:func:`learning.counting.estimate_noisy_or`, or after EM from the statuses
+and the smoothed beliefs with ``noisy_or=True``, :func:`fit_noisy_or`).
+
+Restarts (``restarts=R``, ``key``): EM from ``init`` and from ``R`` random
+starts around it (:func:`restart_inits`); the fit of highest log posterior wins.
 
 The loop (:func:`fit_em`) is one ``jax.lax.while_loop`` inside one ``jit``:
 it stops when the relative log-likelihood change ``|l_k - l_{k-1}| / |l_{k-1}|``
@@ -44,11 +52,13 @@ same shapes, dtypes and ``max_iter`` reuses the compiled loop.
 from __future__ import annotations
 
 import functools
+import math
 import warnings
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from hhmm_jax.batch import PlanBatch
 from hhmm_jax.inference import resolve_dtype
@@ -59,8 +69,9 @@ from learning.estep import e_step, log_likelihood
 from learning.estep_pallas import e_step_pallas
 from learning.inputs import check_batch, check_labels, check_loop_settings, checked_fit_inputs
 from learning.order import canonical_order
-from learning.stats import (Counts, check_group_coverage, check_has_plans, check_params_for, normalise,
-                            observations_per_group, pseudo_counts, structure_mask)
+from learning.stats import (CPT_FIELDS, Counts, DirichletPrior, check_group_coverage, check_has_plans,
+                            check_params_for, check_tie, log_prior, normalise, observations_per_group,
+                            resolve_prior, structure_mask, tie_groups)
 
 TRACE_COUNT = {"fit_em": 0, "expected_counts": 0}
 """How often the jitted functions were traced (a test checks that a second call does not retrace)."""
@@ -76,6 +87,11 @@ class EMResult(NamedTuple):
       n_iter: ``[]`` int, iterations run (M-steps applied).
       converged: ``[]`` bool, the tolerance was met before ``max_iter``.
       final_log_likelihood: ``[]`` log-likelihood of the returned ``params``.
+      final_log_posterior: ``[]`` ``final_log_likelihood`` plus the log prior
+        density (:func:`learning.stats.log_prior`, up to a constant; equal
+        without a prior): the objective restarts compare.
+      restart_log_posteriors: ``[R + 1]`` ``final_log_posterior`` of every start
+        (entry 0: ``init`` itself) with ``restarts = R``; None without restarts.
     """
 
     params: HHMMParams
@@ -83,6 +99,8 @@ class EMResult(NamedTuple):
     n_iter: jax.Array
     converged: jax.Array
     final_log_likelihood: jax.Array
+    final_log_posterior: Any = None
+    restart_log_posteriors: Any = None
 
 
 def clamp_from_labels(batch: PlanBatch, labels: Labels, dtype=jnp.float32) -> jax.Array:
@@ -169,8 +187,8 @@ def expected_counts(params: HHMMParams, batch: PlanBatch, spec: Spec, labels: La
     return _expected_counts_jit(params, batch, clamp, len(spec.groups), dtype, engine)
 
 
-@functools.partial(jax.jit, static_argnames=("n_groups", "max_iter", "dtype", "engine"))
-def _fit_em_jit(params0, batch, clamp, structure, prior, tol, n_groups, max_iter, dtype, engine):
+@functools.partial(jax.jit, static_argnames=("n_groups", "max_iter", "dtype", "engine", "tie"))
+def _fit_em_jit(params0, batch, clamp, structure, prior, tol, n_groups, max_iter, dtype, engine, tie=()):
     TRACE_COUNT["fit_em"] += 1
     params0 = HHMMParams(*(jnp.asarray(x, dtype) for x in params0))
     tol = jnp.asarray(tol, dtype)
@@ -182,7 +200,7 @@ def _fit_em_jit(params0, batch, clamp, structure, prior, tol, n_groups, max_iter
     def body(state):
         p, it, hist, _ = state
         counts, ll = _e_step(p, batch, clamp, n_groups, dtype, engine)
-        new = normalise(counts, structure, p, prior)
+        new = normalise(tie_groups(counts, tie), structure, p, prior)
         prev = hist[jnp.maximum(it - 1, 0)]
         rel = jnp.abs(ll - prev) / jnp.maximum(jnp.abs(prev), jnp.finfo(dtype).tiny)
         done = (it > 0) & jnp.isfinite(ll) & jnp.isfinite(prev) & (rel < tol)
@@ -192,26 +210,33 @@ def _fit_em_jit(params0, batch, clamp, structure, prior, tol, n_groups, max_iter
     params, n_iter, hist, done = jax.lax.while_loop(cond, body, (params0, jnp.asarray(0), hist0,
                                                                  jnp.asarray(False)))
     final_ll = _log_likelihood(params, batch, clamp, dtype, engine)
-    return EMResult(params, hist, n_iter, done, final_ll)
+    return EMResult(params, hist, n_iter, done, final_ll, final_ll + log_prior(params, prior))
 
 
 def fit_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels | None = None,
-           tol: float = 1e-6, max_iter: int = 100, prior: float | Counts | None = None,
+           tol: float = 1e-6, max_iter: int = 100, prior: float | Counts | DirichletPrior | None = None,
            structure: Counts | None = None, on_empty: str = "keep", reorder: bool = True,
-           dtype=None, engine: str = "auto") -> EMResult:
+           dtype=None, engine: str = "auto", tie: tuple[str, ...] = (), restarts: int = 0,
+           key: jax.Array | None = None, restart_concentration: float = 30.0,
+           noisy_or: bool = False) -> EMResult:
     """Fit the CPTs by EM from ``init`` (unsupervised, or semi-supervised with ``labels``).
 
     Args:
       init: starting parameters; their zeros are the structural zeros unless
-        ``structure`` is given; ``cause_strength`` / ``leak`` are kept.
+        ``structure`` is given; ``cause_strength`` / ``leak`` are kept unless ``noisy_or``.
       batch: the observations ``[B, T, K, M, C]``.
       spec: their specification (the batch and ``init`` are checked against it).
       labels: optional known labels (``-1`` = unknown); the evidence is
-        clamped where they are given (module docstring).
+        clamped where they are given (module docstring); :func:`label_fraction`
+        keeps the labels of a random fraction of the plans.
       tol: relative log-likelihood change that stops the loop, in ``[0, 1)``
         (0 runs ``max_iter`` iterations unless the change is exactly 0).
       max_iter: the most iterations (static: it sizes the history).
-      prior: Dirichlet pseudo-counts (scalar or :class:`Counts`), or None (ML).
+      prior: ``None`` (ML); a number or :class:`Counts`: flat / per-entry
+        Dirichlet pseudo-counts (MAP under ``Dirichlet(1 + a)``); or a
+        :class:`~learning.stats.DirichletPrior` centred on given parameters
+        (``centre=None``: ``init``) with a pseudo-count total per row. EM then
+        climbs the log posterior.
       structure: bool masks of allowed entries (default: ``init > 0``).
       on_empty: a group without observations (no active step) keeps its
         initial CPTs (``"keep"``) or is refused (``"error"``).
@@ -220,14 +245,29 @@ def fit_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels | N
       engine: the E-step (:data:`ENGINES`): ``"auto"`` runs the Pallas kernel on a
         GPU for float32 fits without labels, else the XLA E-step; if the kernel
         fails (compilation or run), ``"auto"`` warns and reruns with the XLA E-step.
+      tie: fields of :data:`~learning.stats.TIEABLE` whose expected counts are
+        pooled over all groups, so every group shares one row set (and one prior row).
+      restarts: ``R`` >= 0 extra starts drawn around ``init``
+        (:func:`restart_inits`); the fit of best ``final_log_posterior`` over
+        ``init`` and the ``R`` draws is returned. Needs ``key``.
+      key: PRNG key of the restarts.
+      restart_concentration: ``kappa`` > 0 of the restarts' ``Dirichlet(kappa m)``
+        draws around each row ``m`` of ``init`` (small: far from ``init``).
+      noisy_or: also estimate ``cause_strength`` / ``leak`` from the action
+        statuses with the fitted CPTs' smoothed beliefs (:func:`fit_noisy_or`).
     Returns:
       :class:`EMResult`.
     """
+    restarts = _check_restarts(restarts, key, restart_concentration)
+    if not isinstance(noisy_or, bool):
+        raise ValueError(f"noisy_or: expected True or False, got {noisy_or!r}")
     kw = dict(labels=labels, tol=tol, max_iter=max_iter, prior=prior, structure=structure, on_empty=on_empty,
-              dtype=dtype)
+              dtype=dtype, tie=tie)
     prepared = prepare_em(init, batch, spec, engine=engine, **kw)
+    starts = [None] + (restart_inits(key, init, prepared.structure, restarts, restart_concentration)
+                       if restarts else [])
     try:
-        res = run_prepared(prepared)
+        fits = [run_prepared(prepared if s is None else prepared._replace(init=s)) for s in starts]
     except Exception as e:  # noqa: BLE001 -- only the automatic choice of the kernel falls back
         if engine != "auto" or prepared.engine == "xla":
             raise
@@ -235,10 +275,101 @@ def fit_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels | N
                       f"XLA E-step instead (pass engine='xla' to skip the kernel, engine='pallas' to see the "
                       f"error)", RuntimeWarning, stacklevel=2)
         prepared = prepare_em(init, batch, spec, engine="xla", **kw)
-        res = run_prepared(prepared)
+        fits = [run_prepared(prepared if s is None else prepared._replace(init=s)) for s in starts]
+    res = fits[0]
+    if restarts:
+        lp = np.array([float(f.final_log_posterior) for f in fits])
+        best = int(np.argmax(np.where(np.isfinite(lp), lp, -np.inf)))
+        res = fits[best]._replace(restart_log_posteriors=jnp.asarray(lp))
     if reorder:
         res = res._replace(params=canonical_order(res.params, prepared.structure))
+    if noisy_or:
+        c, leak = fit_noisy_or(res.params, batch, spec, labels)
+        res = res._replace(params=res.params._replace(cause_strength=jnp.asarray(c, res.params.pi_up.dtype),
+                                                      leak=jnp.asarray(leak, res.params.pi_up.dtype)))
     return res
+
+
+def _check_restarts(restarts, key, concentration) -> int:
+    if isinstance(restarts, bool) or not isinstance(restarts, (int, np.integer)) or restarts < 0:
+        raise ValueError(f"restarts: {restarts!r} must be an int >= 0")
+    if restarts and key is None:
+        raise ValueError("restarts: random starts need key=jax.random.key(seed)")
+    try:
+        kappa = float(concentration)
+    except (TypeError, ValueError):
+        raise ValueError(f"restart_concentration: expected a number, got {concentration!r}") from None
+    if not math.isfinite(kappa) or kappa <= 0:
+        raise ValueError(f"restart_concentration: {concentration!r} must be finite and > 0")
+    return int(restarts)
+
+
+def restart_inits(key: jax.Array, init: HHMMParams, structure: Counts, n: int,
+                  concentration: float = 30.0) -> list[HHMMParams]:
+    """``n`` random starts: each CPT row drawn from ``Dirichlet(kappa m + 0.01)`` around ``init``'s row ``m``.
+
+    Entries the structure rules out stay 0; ``cause_strength`` / ``leak`` are
+    ``init``'s. The same key gives the same starts (host NumPy float64).
+    """
+    out = []
+    for k in jax.random.split(key, n):
+        fields = {}
+        for f, kf in zip(CPT_FIELDS, jax.random.split(k, len(CPT_FIELDS))):
+            s = np.asarray(getattr(structure, f), bool)
+            m = np.where(s, np.asarray(getattr(init, f), np.float64), 0.0)
+            m = m / np.where(m.sum(-1, keepdims=True) > 0, m.sum(-1, keepdims=True), 1.0)
+            alpha = np.where(s, concentration * m + 0.01, 1.0)
+            g = np.where(s, np.asarray(jax.random.gamma(kf, jnp.asarray(alpha), dtype=jnp.float32), np.float64), 0.0)
+            g = np.where(s, np.maximum(g, 1e-12), 0.0)
+            tot = g.sum(-1, keepdims=True)
+            ref = np.asarray(getattr(init, f))
+            fields[f] = np.where(tot > 0, g / np.where(tot > 0, tot, 1.0), ref).astype(ref.dtype)
+        out.append(HHMMParams(**fields, cause_strength=np.asarray(init.cause_strength),
+                              leak=np.asarray(init.leak)))
+    return out
+
+
+def label_fraction(labels: Labels, fraction: float, key: jax.Array) -> tuple[Labels, np.ndarray]:
+    """Keep the labels of a random ``fraction`` of the labelled plans, ``-1`` elsewhere (semi-supervised EM).
+
+    Of the ``n`` plans with any known label (padding plans have none),
+    ``ceil(fraction n)`` are drawn without replacement with ``key``.
+    Returns ``(labels, chosen [B] bool)``.
+    """
+    try:
+        f = float(fraction)
+    except (TypeError, ValueError):
+        raise ValueError(f"fraction: expected a number, got {fraction!r}") from None
+    if not 0.0 <= f <= 1.0:
+        raise ValueError(f"fraction: {fraction!r} is outside [0, 1]")
+    B = int(np.shape(labels.u)[0])
+    known = np.flatnonzero((np.asarray(labels.u) >= 0).reshape(B, -1).any(1)
+                           | (np.asarray(labels.z) >= 0).reshape(B, -1).any(1)
+                           | (np.asarray(labels.u_action) >= 0).reshape(B, -1).any(1))
+    n = min(len(known), math.ceil(f * len(known) - 1e-9))
+    chosen = np.zeros(B, bool)
+    chosen[known[np.asarray(jax.random.permutation(key, len(known)))[:n]]] = True
+    keep = lambda x: np.where(chosen.reshape((B,) + (1,) * (np.ndim(x) - 1)), np.asarray(x), -1).astype(
+        np.asarray(x).dtype)
+    return Labels(*(keep(x) for x in labels)), chosen
+
+
+def fit_noisy_or(params: HHMMParams, batch: PlanBatch, spec: Spec,
+                 labels: Labels | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Noisy-OR ``(cause_strength [G], leak [])`` from the action statuses, the upper states unobserved.
+
+    The beliefs ``P(u_{m,k} = faulty | symbols)`` come from
+    :func:`~hhmm_jax.inference.smooth_exact` under ``params`` (where
+    ``labels.u_action`` is known it replaces them), then
+    :func:`learning.counting.estimate_noisy_or_soft` starts from ``params``' own values.
+    """
+    from hhmm_jax.inference import smooth_exact
+    from learning.counting import estimate_noisy_or_soft
+    p = np.asarray(smooth_exact(params, batch, dtype=jnp.asarray(params.pi_up).dtype).p_up_action, np.float64)
+    if labels is not None:
+        ua = np.asarray(labels.u_action)
+        p = np.where(ua >= 0, (ua == 1).astype(np.float64), p)
+    return estimate_noisy_or_soft(batch, np.clip(p, 0.0, 1.0), spec, params)
 
 
 class PreparedEM(NamedTuple):
@@ -254,18 +385,20 @@ class PreparedEM(NamedTuple):
     max_iter: int
     dtype: object
     engine: str
+    tie: tuple[str, ...] = ()
 
 
 def prepare_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels | None = None,
-               tol: float = 1e-6, max_iter: int = 100, prior: float | Counts | None = None,
+               tol: float = 1e-6, max_iter: int = 100, prior: float | Counts | DirichletPrior | None = None,
                structure: Counts | None = None, on_empty: str = "keep", dtype=None, engine: str = "auto",
-               validate: bool = True) -> PreparedEM:
+               validate: bool = True, tie: tuple[str, ...] = ()) -> PreparedEM:
     """The host-side half of :func:`fit_em` (same arguments): checks, masks, engine choice, device transfer.
 
     ``validate=False`` skips the checks of the batch, labels and ``init``
     against ``spec`` (for benchmarks on batches known to be valid); the
     loop settings, group coverage and engine are always checked. The Pallas
     engine does not read the ``[B, T, M]`` masks, so they are not sent to the device.
+    A tied field's pseudo-counts are the mean over groups (one row's prior).
     """
     tol, max_iter = check_loop_settings(tol, max_iter)
     dtype = resolve_dtype(dtype)
@@ -273,8 +406,10 @@ def prepare_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels
         structure = checked_fit_inputs(init, batch, spec, labels, structure)
     elif structure is None:
         structure = structure_mask(init, spec)
+    tie = check_tie(tie, structure)
     engine, _ = choose_engine(batch, labels, dtype, engine)
-    a = None if prior is None else pseudo_counts(structure, prior)
+    a = resolve_prior(prior, structure, init)
+    a = None if a is None else tie_groups(a, tie, xp=np, mean=True)
     check_has_plans(batch)
     check_group_coverage(spec, observations_per_group(batch, len(spec.groups)), on_empty)
     clamp = None if labels is None else clamp_from_labels(batch, labels, dtype)
@@ -283,14 +418,15 @@ def prepare_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels
     if engine != "xla":
         batch = batch._replace(active=None, boundary=None, step_mask=None)
     batch = PlanBatch(*(None if x is None else jnp.asarray(x) for x in batch))
-    return PreparedEM(init, batch, clamp, structure, a, tol, len(spec.groups), max_iter, dtype, engine)
+    return PreparedEM(init, batch, clamp, structure, a, tol, len(spec.groups), max_iter, dtype, engine, tie)
 
 
 def run_prepared(p: PreparedEM) -> EMResult:
     """Run the compiled EM loop on a :class:`PreparedEM` (no reordering; see :func:`fit_em`)."""
     return _fit_em_jit(p.init, p.batch, p.clamp, p.structure, p.prior, p.tol, p.n_groups, p.max_iter, p.dtype,
-                       p.engine)
+                       p.engine, p.tie)
 
 
 __all__ = ["EMResult", "fit_em", "prepare_em", "run_prepared", "PreparedEM", "expected_counts", "clamp_from_labels",
-           "choose_engine", "ENGINES", "TRACE_COUNT"]
+           "choose_engine", "ENGINES", "TRACE_COUNT", "DirichletPrior", "restart_inits", "label_fraction",
+           "fit_noisy_or"]

@@ -15,10 +15,17 @@ row (the caller's initial or prior parameters) whatever the pseudo-counts:
 they smooth the rows the data reach and never replace an initial row by the
 flat prior mean, and an empty group never yields NaN. Pseudo-counts never
 fill a structural zero: they are masked by the structure.
+
+A :class:`DirichletPrior` centres the pseudo-counts on given parameters (by
+default the fit's initial ones) with a strength, the pseudo-count total of
+each row; :func:`resolve_prior` turns every accepted ``prior`` argument into
+pseudo-counts. :func:`tie_groups` pools chosen fields over groups (one shared
+row set).
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 import jax
@@ -94,6 +101,147 @@ def pseudo_counts(structure: Counts, concentration: float | Counts = 1.0) -> Cou
     if not np.isfinite(a) or a < 0:
         raise ValueError(f"prior: pseudo-count {concentration!r} must be finite and >= 0")
     return Counts(*(np.where(s, a, 0.0) for s in structure))
+
+
+class DirichletPrior(NamedTuple):
+    """A Dirichlet prior on every CPT row, centred on given parameters.
+
+    A row ``r`` of field ``f`` with centre ``m_r`` (the centre's row, renormalised
+    over the entries the structure allows) gets the pseudo-counts
+    ``a_r = s_f m_r + flat``. The M-step is then the MAP estimate under
+    ``Dirichlet(1 + a_r)``, which is also the posterior mean under ``Dirichlet(a_r)``:
+
+        theta_r = (n_r + s_f m_r + flat) / (N_r + s_f + flat * J_r)
+
+    (``n_r`` the expected counts, ``N_r`` their sum, ``J_r`` the allowed entries).
+    ``s_f`` is the weight of the centre in counts: the row stays near ``m_r``
+    while ``N_r << s_f`` and follows the data once ``N_r >> s_f``.
+
+    Attributes:
+      strength: ``s`` >= 0, the pseudo-count total per row: one number for every
+        field, or a mapping ``{field: s}`` over :data:`CPT_FIELDS` (fields not named get 0).
+      centre: the parameters the prior is centred on; ``None``: the fit's initial parameters.
+      flat: an extra pseudo-count on every allowed entry (what ``prior=<float>`` means), >= 0.
+    """
+
+    strength: float | Mapping[str, float] = 1.0
+    centre: HHMMParams | None = None
+    flat: float = 0.0
+
+
+def _nonneg(x, name: str) -> float:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a number, got {x!r}") from None
+    if not np.isfinite(v) or v < 0:
+        raise ValueError(f"{name}: {x!r} must be finite and >= 0")
+    return v
+
+
+def prior_strengths(strength) -> dict[str, float]:
+    """``{field: s}`` for every CPT field from a number or a mapping (validated, see :class:`DirichletPrior`)."""
+    if isinstance(strength, Mapping):
+        bad = sorted(set(strength) - set(CPT_FIELDS))
+        if bad:
+            raise ValueError(f"prior.strength: unknown field(s) {bad}; use {list(CPT_FIELDS)}")
+        return {f: _nonneg(strength.get(f, 0.0), f"prior.strength[{f!r}]") for f in CPT_FIELDS}
+    s = _nonneg(strength, "prior.strength")
+    return {f: s for f in CPT_FIELDS}
+
+
+def centred_pseudo_counts(structure: Counts, prior: DirichletPrior, default_centre: HHMMParams) -> Counts:
+    """Pseudo-counts ``s_f m_r + flat`` of a :class:`DirichletPrior` (host NumPy, zero off the structure).
+
+    Raises ``ValueError`` if the centre puts no mass on a row's allowed entries.
+    """
+    strengths = prior_strengths(prior.strength)
+    flat = _nonneg(prior.flat, "prior.flat")
+    centre = default_centre if prior.centre is None else prior.centre
+    if not isinstance(centre, HHMMParams):
+        raise ValueError(f"prior.centre: expected HHMMParams or None, got {type(centre).__name__}")
+    out = []
+    for f, s in zip(CPT_FIELDS, structure):
+        s = np.asarray(s, bool)
+        m = np.asarray(getattr(centre, f), np.float64)
+        if m.shape != s.shape:
+            raise ValueError(f"prior.centre.{f}: shape {m.shape}, expected {s.shape}")
+        if not np.all(np.isfinite(m)) or np.any(m < 0):
+            raise ValueError(f"prior.centre.{f}: entries must be finite and >= 0")
+        m = np.where(s, m, 0.0)
+        tot = m.sum(-1, keepdims=True)
+        empty = s.any(-1, keepdims=True) & (tot <= 0)
+        if strengths[f] > 0 and empty.any():
+            idx = tuple(int(i) for i in np.argwhere(empty[..., 0])[0])
+            raise ValueError(f"prior.centre.{f}{list(idx)}: no mass on the entries the structure allows; "
+                             "centre the prior on parameters with the same structure")
+        m = m / np.where(tot > 0, tot, 1.0)
+        out.append(np.where(s, strengths[f] * m + flat, 0.0))
+    return Counts(*out)
+
+
+def resolve_prior(prior, structure: Counts, default_centre: HHMMParams) -> Counts | None:
+    """The pseudo-counts of a fit's ``prior`` argument (host NumPy), or ``None`` for maximum likelihood.
+
+    ``prior``: ``None`` (ML); a number (flat pseudo-count on every allowed
+    entry, :func:`pseudo_counts`); a :class:`Counts` of per-entry pseudo-counts;
+    or a :class:`DirichletPrior` (centred; its ``centre=None`` is ``default_centre``).
+    """
+    if prior is None:
+        return None
+    if isinstance(prior, DirichletPrior):
+        return centred_pseudo_counts(structure, prior, default_centre)
+    if isinstance(prior, (Counts, int, float, np.integer, np.floating)) and not isinstance(prior, bool):
+        return pseudo_counts(structure, prior)
+    raise ValueError(f"prior: expected None, a number, Counts or DirichletPrior, got {type(prior).__name__}")
+
+
+def log_prior(params: HHMMParams, prior: Counts | None, xp=jnp):
+    """``sum a log theta`` over every CPT entry with a pseudo-count ``a > 0``: the log density of the
+    ``Dirichlet(1 + a)`` prior up to its normalising constant (0 without a prior); jit-able."""
+    if prior is None:
+        return xp.asarray(0.0)
+    tot = 0.0
+    for f, a in zip(CPT_FIELDS, prior):
+        th = xp.asarray(getattr(params, f))
+        a = xp.asarray(a, th.dtype)
+        tot = tot + xp.where(a > 0, a * xp.log(xp.where(a > 0, th, 1.0)), 0.0).sum()
+    return tot
+
+
+TIEABLE: tuple[str, ...] = ("pi_up", "A_up", "pi_low", "A_low")
+"""Fields that :func:`tie_groups` can share across groups (emissions differ in their channels)."""
+
+
+def check_tie(tie, structure: Counts) -> tuple[str, ...]:
+    """Validate a ``tie`` argument: a tuple of :data:`TIEABLE` fields with one structure across groups."""
+    if isinstance(tie, str) or not all(isinstance(f, str) for f in tie):
+        raise ValueError(f"tie: expected a tuple of field names from {list(TIEABLE)}, got {tie!r}")
+    tie = tuple(dict.fromkeys(tie))
+    bad = [f for f in tie if f not in TIEABLE]
+    if bad:
+        raise ValueError(f"tie: {bad} cannot be tied; choose from {list(TIEABLE)}")
+    for f in tie:
+        s = np.asarray(getattr(structure, f))
+        if not (s == s[:1]).all():
+            raise ValueError(f"tie: {f} has different structural zeros in different groups; tie only fields "
+                             "whose structure every group shares")
+    return tie
+
+
+def tie_groups(counts: Counts, tie: tuple[str, ...], xp=jnp, mean: bool = False) -> Counts:
+    """Counts with each ``tie`` field pooled over the group axis and shared by every group (jit-able).
+
+    ``mean=True`` averages instead of summing (for pseudo-counts, so that a tied row keeps one row's prior).
+    """
+    if not tie:
+        return counts
+    out = {}
+    for f in tie:
+        c = xp.asarray(getattr(counts, f))
+        pooled = c.mean(0, keepdims=True) if mean else c.sum(0, keepdims=True)
+        out[f] = xp.broadcast_to(pooled, c.shape)
+    return counts._replace(**out)
 
 
 def check_counts(counts: Counts, name: str = "counts") -> None:
@@ -217,6 +365,7 @@ def check_group_coverage(spec: Spec, n_observations: np.ndarray, on_empty: str) 
                          "parameters")
 
 
-__all__ = ["Counts", "CPT_FIELDS", "structure_mask", "full_structure", "emission_support", "pseudo_counts",
+__all__ = ["Counts", "CPT_FIELDS", "DirichletPrior", "prior_strengths", "centred_pseudo_counts", "resolve_prior",
+           "log_prior", "TIEABLE", "check_tie", "tie_groups", "structure_mask", "full_structure", "emission_support", "pseudo_counts",
            "check_counts", "check_structure", "normalise", "pool_by_group", "models_per_group",
            "observations_per_group", "check_has_plans", "check_params_for", "check_group_coverage"]

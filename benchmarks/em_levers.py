@@ -1,0 +1,334 @@
+"""EM levers against counted and hand-set CPTs on the fleet's held-out failures (issue 16, item 2).
+
+For each fleet (a run folder of ``hhmm-fi run``: its ``traces_train.npz``,
+``traces_heldout.npz`` and ``traces_labelled.npz``), every lever setting of
+:data:`SETTINGS` learns CPTs by EM on the *unlabelled* training plans (from
+the hand-set CPTs), the held-out failures are isolated with the exact method
+(``experiments.methods``), and its top-1 is compared with counted CPTs
+(supervised, on the labelled fleet, as the main job) and the hand-set CPTs:
+paired differences over the same cases with percentile-bootstrap intervals.
+Semi-supervised EM labels a random 1 %, 10 % or 100 % of the training plans.
+
+The best setting is chosen on training data only, by two criteria: the
+top-1 on the labelled fleet's failures (the labelled fleet is the main job's
+training data for counting; its plans are not held out) and the log-likelihood
+of a quarter of the training plans held back from a fit on the other three
+quarters (unsupervised). The held-out failures never choose.
+
+Usage::
+
+    PYTHONPATH=$PWD python benchmarks/em_levers.py --runs runs/mjx0 runs/mjx1 ... \\
+        --out benchmarks/results/em_levers_cpu
+    PYTHONPATH=$PWD python benchmarks/em_levers.py --model-seeds 0 1 --out /tmp/em_levers_model
+
+``--model-seeds`` simulates cpu-preset fleets from the model's own sampler
+instead (for development). Writes ``OUT.json`` (schema ``em_levers``, version 1)
+and ``OUT.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import numpy as np
+
+from experiments import metrics as M
+from experiments.methods import METHODS, evaluation_cases
+from experiments.pipeline import RunConfig, learn_counts, simulate_traces
+from hhmm_jax.fileio import atomic_write_json, atomic_write_text
+from hhmm_jax.inference import filter_exact
+from hhmm_jax.params import HHMMParams, default_params
+from hhmm_jax.provenance import environment_info
+from hhmm_jax.spec import paper_spec
+from hhmm_jax.traces import Traces, load_traces
+from learning.em import DirichletPrior, fit_em, label_fraction
+from learning.stats import CPT_FIELDS
+
+SCHEMA, VERSION = "em_levers", 1
+MAX_ITER, TOL = 40, 1e-5          # the cpu preset's EM iterations and the main job's tolerance
+FLAT = 1.0                         # the main job's flat pseudo-count (prior=1.0)
+UPPER = ("pi_up", "A_up")
+
+
+class Setting(NamedTuple):
+    """One lever setting: ``fit_em`` keyword arguments, and the labelled fraction of the training plans."""
+
+    name: str
+    kwargs: dict
+    fraction: float = 0.0
+    note: str = ""
+
+
+def _centred(s, **strength):
+    return DirichletPrior(strength=strength or s, flat=FLAT)
+
+
+SETTINGS: tuple[Setting, ...] = (
+    Setting("em_flat1", {"prior": FLAT}, note="the main job today: flat pseudo-count 1"),
+    Setting("em_ml", {"prior": None}, note="maximum likelihood"),
+    *(Setting(f"centred_{s:g}", {"prior": _centred(float(s))}, note=f"Dirichlet centred on the hand-set "
+              f"CPTs, {s:g} pseudo-counts per row (+1 flat)") for s in (10, 100, 1000, 10000)),
+    *(Setting(f"centred_upper_{s:g}", {"prior": _centred(None, pi_up=float(s), A_up=float(s))},
+              note=f"centred prior on pi_up and A_up only, {s:g} per row") for s in (100, 1000, 10000)),
+    Setting("centred_emission_1000", {"prior": _centred(None, emission=1000.0)},
+            note="centred prior on the emissions only, 1000 per row"),
+    Setting("tie_lower", {"prior": FLAT, "tie": ("pi_low", "A_low")}, note="pi_low and A_low shared by all groups"),
+    Setting("tie_lower_centred_100", {"prior": _centred(100.0), "tie": ("pi_low", "A_low")}),
+    Setting("restarts_4", {"prior": FLAT, "restarts": 4}, note="best log posterior of the init and 4 draws"),
+    Setting("restarts_4_centred_100", {"prior": _centred(100.0), "restarts": 4}),
+    Setting("noisy_or", {"prior": FLAT, "noisy_or": True},
+            note="cause strengths and leak from the statuses (changes exact+detection only)"),
+    *(Setting(f"semi_{int(f * 100)}pct", {"prior": FLAT}, fraction=f, note=f"{f:.0%} of the training plans "
+              "labelled (clamped)") for f in (0.01, 0.1, 1.0)),
+    *(Setting(f"semi_{int(f * 100)}pct_centred_100", {"prior": _centred(100.0)}, fraction=f)
+      for f in (0.01, 0.1)),
+)
+"""The lever settings measured (every EM starts from the hand-set CPTs)."""
+
+METRIC_METHODS = ("exact", "exact_detection")
+
+
+# ---- data ------------------------------------------------------------------------------------
+
+def load_run(folder: str | Path, spec) -> dict[str, Traces]:
+    """The training, held-out and labelled traces of a run folder."""
+    folder = Path(folder)
+    out = {}
+    for which in ("train", "heldout", "labelled"):
+        path = folder / f"traces_{which}.npz"
+        if not path.exists():
+            raise SystemExit(f"--runs {folder}: {path.name} is missing (run hhmm-fi run --out {folder} first)")
+        out[which] = load_traces(path, spec)[0]
+    return out
+
+
+def model_fleet(seed: int, spec) -> dict[str, Traces]:
+    """cpu-preset fleets from the model's sampler (the pipeline's ``--source model``)."""
+    cfg = RunConfig(seed=seed, scale="cpu", source="model", scenarios=False)
+    n_train, n_held, n_lab = cfg.sizes[:3]
+    return {w: simulate_traces(cfg, w, n, spec) for w, n in (("train", n_train), ("heldout", n_held),
+                                                           ("labelled", n_lab))}
+
+
+def subset(tr: Traces, plans: np.ndarray) -> Traces:
+    """The plans ``plans`` of ``tr`` (extras dropped)."""
+    return Traces(type(tr.batch)(*(np.asarray(x)[plans] for x in tr.batch)),
+                  type(tr.labels)(*(np.asarray(x)[plans] for x in tr.labels)), {})
+
+
+# ---- learning and scoring --------------------------------------------------------------------
+
+def fit(setting: Setting, train: Traces, spec, hand: HHMMParams, key) -> tuple[HHMMParams, dict]:
+    """EM of one setting on ``train`` (labels kept on ``setting.fraction`` of the plans)."""
+    k_lab, k_rs = jax.random.split(key)
+    kw = dict(setting.kwargs)
+    if kw.get("restarts"):
+        kw["key"] = k_rs
+    labels, n_lab = None, 0
+    if setting.fraction > 0:
+        labels, chosen = label_fraction(train.labels, setting.fraction, k_lab)
+        n_lab = int(chosen.sum())
+    res = fit_em(hand, train.batch, spec, labels=labels, max_iter=MAX_ITER, tol=TOL, **kw)
+    params = HHMMParams(*(np.asarray(x, np.float64) for x in res.params))
+    info = {"iterations": int(res.n_iter), "final_log_likelihood": float(res.final_log_likelihood),
+            "labelled_plans": n_lab}
+    if res.restart_log_posteriors is not None:
+        info["restart_log_posteriors"] = [float(x) for x in np.asarray(res.restart_log_posteriors)]
+    return params, info
+
+
+def case_hits(traces: Traces, spec, params: HHMMParams, method: str) -> dict[str, np.ndarray]:
+    """Per evaluable case: top-1 hit (ties: expected), plan index, and P(true cause) share."""
+    cases = evaluation_cases(traces, at="first")
+    res = METHODS[method](traces, cases, spec, params)
+    truth = cases.truth & res.candidates
+    hits = M.topk_hits(res.scores, res.candidates, truth, 1, "expected")
+    ev = truth.any(1)
+    return {"hit": hits[ev], "plan": np.asarray(cases.plan)[ev]}
+
+
+def loglik(params: HHMMParams, traces: Traces) -> float:
+    """Total log-likelihood of the traces' symbols (exact filter)."""
+    return float(np.asarray(filter_exact(params, traces.batch).log_likelihood).sum())
+
+
+def row_l1(a: HHMMParams, b: HHMMParams, spec) -> list[dict]:
+    """L1 distance between the rows of two parameter sets, one record per row."""
+    out = []
+    for f in CPT_FIELDS:
+        x, y = np.asarray(getattr(a, f)), np.asarray(getattr(b, f))
+        for idx in np.ndindex(x.shape[:-1]):
+            if x[idx].sum() > 0:
+                out.append({"field": f, "group": spec.groups[idx[0]], "row": [int(i) for i in idx[1:]],
+                            "l1": float(np.abs(x[idx] - y[idx]).sum()), "a": x[idx].round(4).tolist(),
+                            "b": y[idx].round(4).tolist()})
+    return out
+
+
+def paired(a: np.ndarray, b: np.ndarray, seed: int, n: int = 4000) -> dict:
+    """Mean paired difference ``a - b`` over the same cases with a 95% percentile-bootstrap interval."""
+    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    bi = M.bootstrap_interval(lambda i: d[i].mean(), len(d), n_resamples=n, seed=seed)
+    return {"diff": bi["estimate"], "low": bi["low"], "high": bi["high"], "n": int(len(d))}
+
+
+# ---- one fleet ---------------------------------------------------------------------------------
+
+def study_fleet(fleet: dict[str, Traces], spec, seed: int, log=print) -> dict[str, Any]:
+    """Every setting on one fleet: per-case hits on held-out and labelled failures, validation LL."""
+    hand = default_params(spec)
+    train, held, lab = fleet["train"], fleet["heldout"], fleet["labelled"]
+    counted, _ = learn_counts(lab, spec, hand)
+    B = train.batch.symbols.shape[0]
+    perm = np.asarray(jax.random.permutation(jax.random.key(1000 + seed), B))
+    fit_part, val_part = subset(train, np.sort(perm[B // 4:])), subset(train, np.sort(perm[:B // 4]))
+    base = {"hand": (hand, {}), "counted": (counted, {})}
+    # diagnostic only (uses the labels): EM started from the counted CPTs
+    em_c = fit_em(counted, train.batch, spec, max_iter=MAX_ITER, tol=TOL, prior=FLAT)
+    base["em_from_counted"] = (HHMMParams(*(np.asarray(x, np.float64) for x in em_c.params)), {})
+    out = {"seed": seed, "train_plans": int(B), "settings": {}}
+    key = jax.random.key(seed)
+    learned = dict(base)
+    for i, s in enumerate(SETTINGS):
+        t0 = time.perf_counter()
+        learned[s.name] = fit(s, train, spec, hand, jax.random.fold_in(key, i))
+        val = None
+        if s.fraction == 0:
+            p_fit, _ = fit(s, fit_part, spec, hand, jax.random.fold_in(key, i))
+            val = loglik(p_fit, val_part)
+        learned[s.name][1]["val_loglik"] = val
+        log(f"  seed {seed} {s.name}: {time.perf_counter() - t0:.1f} s")
+    for name, (params, info) in learned.items():
+        rec = {"info": info, "train_loglik": loglik(params, train),
+               "p_fault_first": dict(zip(spec.groups, np.asarray(params.pi_up)[:, 1].round(4).tolist())),
+               "cause_strength": dict(zip(spec.groups, np.asarray(params.cause_strength).round(4).tolist())),
+               "leak": float(params.leak)}
+        for meth in METRIC_METHODS:
+            rec[f"heldout_{meth}"] = case_hits(held, spec, params, meth)
+            rec[f"labelled_{meth}"] = case_hits(lab, spec, params, meth)
+        out["settings"][name] = rec
+    out["l1_em_vs_counted"] = row_l1(learned["em_flat1"][0], counted, spec)
+    out["l1_em_from_counted_vs_counted"] = row_l1(learned["em_from_counted"][0], counted, spec)
+    return out
+
+
+# ---- pooling and the report --------------------------------------------------------------------
+
+def pooled(fleets: list[dict], name: str, key: str) -> np.ndarray:
+    """Per-case hits of one setting, concatenated over the fleets."""
+    return np.concatenate([f["settings"][name][key]["hit"] for f in fleets])
+
+
+def summarise(fleets: list[dict]) -> dict[str, Any]:
+    names = list(fleets[0]["settings"])
+    rows = {}
+    for n in names:
+        r = {}
+        for meth in METRIC_METHODS:
+            k = f"heldout_{meth}"
+            h = pooled(fleets, n, k)
+            lo, hi = M.wilson_interval(float(h.sum()), len(h))
+            r[meth] = {"top1": float(h.mean()), "ci": [lo, hi], "n": int(len(h)),
+                       "labelled_top1": float(pooled(fleets, n, f"labelled_{meth}").mean()),
+                       "vs_counted": paired(h, pooled(fleets, "counted", k), seed=1),
+                       "vs_hand": paired(h, pooled(fleets, "hand", k), seed=2),
+                       "vs_em_flat1": paired(h, pooled(fleets, "em_flat1", k), seed=3)}
+        vals = [f["settings"][n]["info"].get("val_loglik") for f in fleets]
+        r["val_loglik"] = None if any(v is None for v in vals) else float(np.sum(vals))
+        r["train_loglik"] = float(np.sum([f["settings"][n]["train_loglik"] for f in fleets]))
+        r["p_fault_first"] = {g: [f["settings"][n]["p_fault_first"][g] for f in fleets]
+                              for g in fleets[0]["settings"][n]["p_fault_first"]}
+        rows[n] = r
+    eligible = [s.name for s in SETTINGS if s.fraction == 0]
+    by_lab = max(eligible, key=lambda n: (rows[n]["exact"]["labelled_top1"], rows[n]["val_loglik"] or -math.inf))
+    by_val = max(eligible, key=lambda n: rows[n]["val_loglik"])
+    l1 = {}
+    for f in fleets:
+        for r in f["l1_em_vs_counted"]:
+            l1.setdefault((r["field"], r["group"], tuple(r["row"])), []).append(r["l1"])
+    worst = sorted(({"field": k[0], "group": k[1], "row": list(k[2]), "mean_l1": float(np.mean(v))}
+                    for k, v in l1.items()), key=lambda r: -r["mean_l1"])[:12]
+    return {"rows": rows, "chosen_by_labelled_fleet": by_lab, "chosen_by_validation_loglik": by_val,
+            "worst_rows_em_flat1_vs_counted": worst}
+
+
+def _fmt_pair(p):
+    return f"{100 * p['diff']:+.1f} [{100 * p['low']:+.1f}, {100 * p['high']:+.1f}]"
+
+
+def markdown(summary: dict, fleets: list[dict], sources: list[str]) -> str:
+    rows = summary["rows"]
+    n = rows["counted"]["exact"]["n"]
+    lines = [f"# EM levers, exact method, top-1 on held-out failures ({len(fleets)} fleets pooled, {n} cases)", "",
+             f"Fleets: {', '.join(sources)}. Paired differences in points with 95% percentile-bootstrap "
+             "intervals over the pooled cases (the fits are not resampled). 'lab. top-1' is on the labelled "
+             "fleet's failures (training data, used for choosing); 'val LL' the log-likelihood of a held-back "
+             "quarter of the training plans (fit on the rest).", "",
+             "| setting | top-1 | 95% CI | vs counted | vs hand-set | lab. top-1 | val LL | P(u=faulty) gripper |",
+             "|---|---|---|---|---|---|---|---|"]
+    notes = {s.name: s.note for s in SETTINGS}
+    for name, r in rows.items():
+        e = r["exact"]
+        grip = r["p_fault_first"].get("gripper", [])
+        val = "" if r["val_loglik"] is None else f"{r['val_loglik']:.0f}"
+        lines.append(f"| {name} | {e['top1']:.3f} | [{e['ci'][0]:.3f}, {e['ci'][1]:.3f}] | {_fmt_pair(e['vs_counted'])} "
+                     f"| {_fmt_pair(e['vs_hand'])} | {e['labelled_top1']:.3f} | {val} | "
+                     f"{min(grip):.3f}-{max(grip):.3f} |")
+    lines += ["", "Exact + detection (noisy-OR; EM settings keep the hand-set strengths unless `noisy_or`):", "",
+              "| setting | top-1 | vs counted | vs hand-set |", "|---|---|---|---|"]
+    for name, r in rows.items():
+        if name in ("hand", "counted", "em_flat1", "noisy_or", "semi_100pct"):
+            e = r["exact_detection"]
+            lines.append(f"| {name} | {e['top1']:.3f} | {_fmt_pair(e['vs_counted'])} | {_fmt_pair(e['vs_hand'])} |")
+    lines += ["", "Top-1 against the labelled fraction of the training plans (semi-supervised EM, flat prior):", "",
+              "| labelled | top-1 | vs counted | vs hand-set |", "|---|---|---|---|"]
+    for frac, name in (("0 %", "em_flat1"), ("1 %", "semi_1pct"), ("10 %", "semi_10pct"), ("100 %", "semi_100pct")):
+        e = rows[name]["exact"]
+        lines.append(f"| {frac} | {e['top1']:.3f} | {_fmt_pair(e['vs_counted'])} | {_fmt_pair(e['vs_hand'])} |")
+    lines += ["", f"Chosen on training data: by the labelled fleet's top-1: **{summary['chosen_by_labelled_fleet']}**; "
+              f"by the validation log-likelihood: **{summary['chosen_by_validation_loglik']}**.", "",
+              "CPT rows where EM (flat prior) and counted CPTs differ most (L1, mean over fleets):", "",
+              "| field | group | row | L1 |", "|---|---|---|---|"]
+    for w in summary["worst_rows_em_flat1_vs_counted"]:
+        lines.append(f"| {w['field']} | {w['group']} | {w['row']} | {w['mean_l1']:.3f} |")
+    lines += ["", "Settings:", ""] + [f"- `{k}`: {v}" for k, v in notes.items() if v]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--runs", nargs="+", help="run folders of hhmm-fi run (traces_*.npz)")
+    src.add_argument("--model-seeds", nargs="+", type=int, help="simulate model-sampler fleets with these seeds")
+    ap.add_argument("--out", required=True, help="output path without suffix (.json and .md are written)")
+    a = ap.parse_args(argv)
+    spec = paper_spec()
+    fleets, sources = [], []
+    for i, src_ in enumerate(a.runs or a.model_seeds):
+        fleet = load_run(src_, spec) if a.runs else model_fleet(src_, spec)
+        print(f"fleet {src_}: {fleet['train'].batch.symbols.shape[0]} training plans", flush=True)
+        fleets.append(study_fleet(fleet, spec, seed=i, log=lambda m: print(m, flush=True)))
+        sources.append(str(src_) if a.runs else f"model seed {src_}")
+    summary = summarise(fleets)
+    doc = {"schema": SCHEMA, "schema_version": VERSION, "sources": sources,
+           "settings": {s.name: {"kwargs": repr(s.kwargs), "fraction": s.fraction, "note": s.note} for s in SETTINGS},
+           "summary": summary,
+           "fleets": [{k: v for k, v in f.items() if k != "settings"} | {"settings": {
+               n: {k: v for k, v in r.items() if not k.startswith(("heldout_", "labelled_"))}
+               for n, r in f["settings"].items()}} for f in fleets],
+           "written_by": environment_info()}
+    out = Path(a.out)
+    atomic_write_json(out.with_suffix(".json"), M.to_jsonable(doc))
+    atomic_write_text(out.with_suffix(".md"), markdown(summary, fleets, sources))
+    print(markdown(summary, fleets, sources))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,306 @@
+"""EM levers: centred Dirichlet MAP (brute-force oracle), tying, restarts, semi-supervised labels, noisy-OR."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from hhmm_jax.params import default_params
+from hhmm_jax.sampling import reference_spec, sample
+from learning.counting import estimate_noisy_or, estimate_noisy_or_soft, fit_supervised, label_counts
+from learning.em import DirichletPrior, fit_em, label_fraction, restart_inits
+from learning.flat import flat_batch, flat_params, flat_spec, flat_view
+from learning.stats import CPT_FIELDS, Counts, pseudo_counts, structure_mask
+
+FLAT = flat_spec(3)
+REF = reference_spec()
+
+
+def _np(tr):
+    return tr._replace(batch=type(tr.batch)(*(np.asarray(x) for x in tr.batch)),
+                       labels=type(tr.labels)(*(np.asarray(x) for x in tr.labels)))
+
+
+def _brute_loglik(start, trans, emis, y):
+    """log P(y) of a 2-state HMM by enumerating every hidden path (NumPy)."""
+    tot = 0.0
+    for seq in y:
+        p = 0.0
+        for z in itertools.product((0, 1), repeat=len(seq)):
+            q = start[z[0]] * emis[z[0], seq[0]]
+            for t in range(1, len(seq)):
+                q *= trans[z[t - 1], z[t]] * emis[z[t], seq[t]]
+            p += q
+        tot += np.log(p)
+    return tot
+
+
+def _brute_log_posterior(start, trans, emis, y, centre, s):
+    """Log-likelihood plus ``sum_rows s m_r log theta_r`` (the Dirichlet(1 + s m) log density, no constant)."""
+    c_start, c_trans, c_emis = centre
+    lp = (s * c_start * np.log(start)).sum() + (s * c_trans * np.log(trans)).sum() + (s * c_emis * np.log(emis)).sum()
+    return _brute_loglik(start, trans, emis, y) + lp
+
+
+def _softmax(x):
+    e = np.exp(x - x.max(-1, keepdims=True))
+    return e / e.sum(-1, keepdims=True)
+
+
+def test_centred_map_em_is_a_maximum_of_the_brute_force_posterior():
+    rng = np.random.default_rng(0)
+    y = rng.integers(0, 3, size=(5, 4))
+    centre = (np.array([0.8, 0.2]), np.array([[0.9, 0.1], [0.3, 0.7]]), np.array([[0.7, 0.2, 0.1], [0.2, 0.3, 0.5]]))
+    s = 6.0
+    init = flat_params(*centre)
+    res = fit_em(init, flat_batch(y, spec=FLAT), FLAT, tol=0.0, max_iter=400, reorder=False, dtype=jnp.float64,
+                 prior=DirichletPrior(strength=s))
+    got = flat_view(res.params)
+    want_lp = _brute_log_posterior(*got, y, centre, s)
+    # the rows the data never reach (u = faulty) and pi_up / A_up add a constant to the reported objective
+    const = float(res.final_log_posterior) - want_lp
+    np.testing.assert_allclose(float(res.final_log_likelihood), _brute_loglik(*got, y), atol=1e-8)
+
+    def neg(x):
+        st, tr, em = _softmax(x[:2]), _softmax(x[2:6].reshape(2, 2)), _softmax(x[6:].reshape(2, 3))
+        return -_brute_log_posterior(st, tr, em, y, centre, s)
+
+    x0 = np.concatenate([np.log(got[0]), np.log(got[1]).ravel(), np.log(got[2]).ravel()])
+    opt = minimize(neg, x0, method="BFGS", options={"gtol": 1e-9})
+    assert -opt.fun <= want_lp + 1e-6            # EM's fixed point: no better posterior nearby
+    for a, b in zip(got, (_softmax(opt.x[:2]), _softmax(opt.x[2:6].reshape(2, 2)), _softmax(opt.x[6:].reshape(2, 3)))):
+        np.testing.assert_allclose(a, b, atol=1e-4)
+    # the constant is the log prior of the fixed rows: pi_up = [1, 0], A_up = I (log 1 = 0) and u = faulty rows
+    fixed = s * 0.5 * np.log(0.5) * 2 + s * 0.5 * np.log(0.5) * 4
+    np.testing.assert_allclose(const, fixed, atol=1e-8)
+
+
+def test_centred_prior_closed_form_on_labelled_data():
+    """Fully clamped EM and counting both give (n + s m) / (N + s) per row, m the centre's row."""
+    tr = _np(sample(jax.random.key(3), REF, default_params(REF), 30))
+    hand = default_params(REF)
+    centre = hand._replace(pi_up=np.tile([0.6, 0.4], (len(REF.groups), 1)))
+    prior = DirichletPrior(strength={"pi_up": 20.0, "emission": 7.0}, centre=centre, flat=0.5)
+    n = label_counts(tr, REF, dtype=jnp.float64)
+    st = structure_mask(hand, REF)
+    sup = fit_supervised(tr, REF, hand, prior=prior).params
+    em = fit_em(hand, tr.batch, REF, labels=tr.labels, prior=prior, max_iter=1, tol=0.0, reorder=False,
+                dtype=jnp.float64).params
+    for f in CPT_FIELDS:
+        s = {"pi_up": 20.0, "emission": 7.0}.get(f, 0.0)
+        m = np.where(getattr(st, f), getattr(centre, f), 0.0)
+        m = m / np.maximum(m.sum(-1, keepdims=True), 1e-300)
+        c = np.where(getattr(st, f), np.asarray(getattr(n, f)), 0.0)
+        a = np.where(getattr(st, f), s * m + 0.5, 0.0)
+        seen = c.sum(-1, keepdims=True) > 0
+        want = np.where(seen, (c + a) / np.maximum((c + a).sum(-1, keepdims=True), 1e-300), getattr(hand, f))
+        np.testing.assert_allclose(np.asarray(getattr(sup, f)), want, atol=1e-10, err_msg=f)
+        np.testing.assert_allclose(np.asarray(getattr(em, f)), want, atol=1e-9, err_msg=f)
+
+
+def test_flat_number_prior_is_unchanged_and_equals_its_explicit_forms():
+    tr = _np(sample(jax.random.key(4), REF, default_params(REF), 12))
+    hand = default_params(REF)
+    kw = dict(max_iter=4, tol=0.0, dtype=jnp.float64)
+    a = fit_em(hand, tr.batch, REF, prior=1.0, **kw).params
+    b = fit_em(hand, tr.batch, REF, prior=DirichletPrior(strength=0.0, flat=1.0), **kw).params
+    c = fit_em(hand, tr.batch, REF, prior=pseudo_counts(structure_mask(hand, REF), 1.0), **kw).params
+    for f in CPT_FIELDS:
+        np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)))
+        np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(c, f)))
+
+
+def test_strong_prior_on_one_field_pins_it_to_the_centre():
+    tr = _np(sample(jax.random.key(5), REF, default_params(REF), 20))
+    init = default_params(REF)._replace(pi_up=np.tile([0.7, 0.3], (len(REF.groups), 1)))
+    res = fit_em(init, tr.batch, REF, prior=DirichletPrior({"pi_up": 1e9}), max_iter=5, tol=0.0, reorder=False,
+                 dtype=jnp.float64)
+    np.testing.assert_allclose(np.asarray(res.params.pi_up), init.pi_up, atol=1e-6)
+    assert np.abs(np.asarray(res.params.emission) - init.emission).max() > 1e-3     # the rest still learns
+
+
+def test_tied_fields_pool_counts_over_groups():
+    tr = _np(sample(jax.random.key(6), REF, default_params(REF), 30))
+    hand = default_params(REF)
+    em = fit_em(hand, tr.batch, REF, labels=tr.labels, tie=("A_low",), max_iter=1, tol=0.0, reorder=False,
+                dtype=jnp.float64).params
+    n = np.asarray(label_counts(tr, REF, dtype=jnp.float64).A_low).sum(0)
+    want = n / n.sum(-1, keepdims=True)
+    for g in range(len(REF.groups)):
+        np.testing.assert_allclose(np.asarray(em.A_low)[g], want, atol=1e-9)
+    # untied fields keep their own rows
+    assert np.abs(np.diff(np.asarray(em.pi_up), axis=0)).max() > 1e-6
+
+
+def test_restarts_pick_the_best_log_posterior_and_are_reproducible():
+    tr = _np(sample(jax.random.key(7), REF, default_params(REF), 12))
+    hand = default_params(REF)
+    kw = dict(max_iter=6, tol=0.0, dtype=jnp.float64, prior=1.0, reorder=False)
+    r1 = fit_em(hand, tr.batch, REF, restarts=3, key=jax.random.key(0), **kw)
+    r2 = fit_em(hand, tr.batch, REF, restarts=3, key=jax.random.key(0), **kw)
+    lp = np.asarray(r1.restart_log_posteriors)
+    assert lp.shape == (4,) and float(r1.final_log_posterior) == lp.max()
+    np.testing.assert_array_equal(lp, np.asarray(r2.restart_log_posteriors))
+    plain = fit_em(hand, tr.batch, REF, **kw)
+    np.testing.assert_allclose(lp[0], float(plain.final_log_posterior), rtol=1e-12)
+    assert plain.restart_log_posteriors is None
+    # the starts differ from init, keep the structure's zeros and are stochastic rows
+    init = hand._replace(A_up=np.tile([[1.0, 0.0], [0.02, 0.98]], (len(REF.groups), 1, 1)))
+    starts = restart_inits(jax.random.key(1), init, structure_mask(init, REF), 2)
+    for s in starts:
+        assert np.all(s.A_up[:, 0, 1] == 0) and np.abs(s.emission - init.emission).max() > 1e-3
+        for f in CPT_FIELDS:
+            rows = np.asarray(getattr(s, f)).sum(-1)
+            np.testing.assert_allclose(rows[rows > 0], 1.0, atol=1e-9)
+
+
+def test_label_fraction_keeps_whole_plans():
+    tr = _np(sample(jax.random.key(8), REF, default_params(REF), 50))
+    lab, chosen = label_fraction(tr.labels, 0.1, jax.random.key(0))
+    assert chosen.sum() == 5
+    for f, x in zip(lab._fields, lab):
+        full = np.asarray(getattr(tr.labels, f))
+        np.testing.assert_array_equal(x[chosen], full[chosen])
+        assert np.all(x[~chosen] == -1) and x.dtype == full.dtype
+    assert label_fraction(tr.labels, 0.01, jax.random.key(0))[1].sum() == 1     # at least one plan
+    assert label_fraction(tr.labels, 0.0, jax.random.key(0))[1].sum() == 0
+
+
+def test_semi_supervised_em_with_every_plan_labelled_is_counting():
+    tr = _np(sample(jax.random.key(9), REF, default_params(REF), 25))
+    hand = default_params(REF)
+    lab, _ = label_fraction(tr.labels, 1.0, jax.random.key(0))
+    em = fit_em(hand, tr.batch, REF, labels=lab, prior=1.0, max_iter=5, tol=0.0, reorder=False,
+                dtype=jnp.float64).params
+    sup = fit_supervised(tr, REF, hand, prior=1.0).params
+    for f in CPT_FIELDS:
+        np.testing.assert_allclose(np.asarray(getattr(em, f)), np.asarray(getattr(sup, f)), atol=1e-9)
+
+
+def _brute_noisy_or_step(p, related, finished, fail, group, c, leak, G):
+    """One EM step of the soft noisy-OR by enumerating (u, x, leak) for each finished action."""
+    num, den, e_leak, n_act = np.zeros(G), np.zeros(G), 0.0, 0
+    B, K, M = p.shape
+    for b, k in itertools.product(range(B), range(K)):
+        if not finished[b, k]:
+            continue
+        n_act += 1
+        idx = [m for m in range(M) if related[b, k, m]]
+        post, ea, eu, e0 = 0.0, np.zeros(M), np.zeros(M), 0.0
+        for u in itertools.product((0, 1), repeat=len(idx)):
+            for x in itertools.product((0, 1), repeat=len(idx)):
+                if any(xi and not ui for ui, xi in zip(u, x)):
+                    continue
+                for x0 in (0, 1):
+                    w = leak if x0 else 1 - leak
+                    for m, ui, xi in zip(idx, u, x):
+                        pm, cm = p[b, k, m], c[group[b, m]]
+                        w *= (pm if ui else 1 - pm) * ((cm if xi else 1 - cm) if ui else 1.0)
+                    if (x0 or any(x)) != bool(fail[b, k]):
+                        continue
+                    post += w
+                    e0 += w * x0
+                    for m, ui, xi in zip(idx, u, x):
+                        ea[m] += w * xi
+                        eu[m] += w * ui
+        if post == 0:
+            continue
+        e_leak += e0 / post
+        for m in idx:
+            num[group[b, m]] += ea[m] / post
+            den[group[b, m]] += eu[m] / post
+    return np.where(den > 0, num / np.where(den > 0, den, 1), c), e_leak / n_act
+
+
+def test_soft_noisy_or_step_matches_enumeration():
+    tr = _np(sample(jax.random.key(10), REF, default_params(REF), 6))
+    b = tr.batch
+    rng = np.random.default_rng(0)
+    p = np.where(b.related, rng.random(b.related.shape), 0.0)
+    status = np.where(b.action_mask, (rng.random(b.action_mask.shape) < 0.4).astype(np.int8), -1)
+    b = b._replace(action_status=status)
+    init = default_params(REF)._replace(cause_strength=np.array([0.7, 0.5, 0.9, 0.3]), leak=np.asarray(0.1))
+    c, leak = estimate_noisy_or_soft(b, p, REF, init, n_iter=1)
+    finished = np.asarray(b.action_mask) & (status >= 0)
+    wc, wl = _brute_noisy_or_step(p, np.asarray(b.related) & np.asarray(b.model_mask)[:, None, :], finished,
+                                  status == 1, np.asarray(b.model_group), init.cause_strength, 0.1, len(REF.groups))
+    np.testing.assert_allclose(c, wc, atol=1e-10)
+    np.testing.assert_allclose(float(leak), wl, atol=1e-12)
+    # known states (p in {0, 1}): the supervised estimator takes the same step
+    u = np.where(b.related, rng.random(p.shape) < 0.3, -1).astype(np.int8)
+    hard = tr._replace(batch=b, labels=tr.labels._replace(u_action=u))
+    c, leak = estimate_noisy_or(hard, REF, init, n_iter=1)
+    wc, wl = _brute_noisy_or_step((u == 1).astype(float), np.asarray(b.related) & np.asarray(b.model_mask)[:, None, :],
+                                  finished, status == 1, np.asarray(b.model_group), init.cause_strength, 0.1,
+                                  len(REF.groups))
+    np.testing.assert_allclose(c, wc, atol=1e-10)
+    np.testing.assert_allclose(float(leak), wl, atol=1e-12)
+
+
+def test_soft_noisy_or_recovers_strengths_from_uncertain_states():
+    """Statuses drawn from the noisy-OR with u ~ Bernoulli(p); the estimator sees p, not u."""
+    tr = _np(sample(jax.random.key(11), REF, default_params(REF), 3000))
+    b = tr.batch
+    rng = np.random.default_rng(1)
+    p = np.where(b.related, rng.beta(0.5, 2.0, size=b.related.shape), 0.0)
+    u = rng.random(p.shape) < p
+    c_true, leak_true = np.array([0.9, 0.6, 0.8, 0.5]), 0.05
+    keep = (1 - leak_true) * np.prod(np.where(u & b.related, 1 - c_true[b.model_group][:, None, :], 1), -1)
+    status = np.where(b.action_mask, (rng.random(keep.shape) < 1 - keep).astype(np.int8), -1)
+    c, leak = estimate_noisy_or_soft(b._replace(action_status=status), p, REF, default_params(REF), n_iter=500)
+    np.testing.assert_allclose(c, c_true, atol=0.12)
+    assert abs(float(leak) - leak_true) < 0.03
+
+
+def test_fit_em_noisy_or_learns_strengths():
+    tr = _np(sample(jax.random.key(12), REF, default_params(REF), 40))
+    hand = default_params(REF)
+    res = fit_em(hand, tr.batch, REF, prior=1.0, max_iter=3, noisy_or=True, dtype=jnp.float64)
+    assert np.abs(np.asarray(res.params.cause_strength) - hand.cause_strength).max() > 1e-3
+    assert np.all((np.asarray(res.params.cause_strength) >= 0) & (np.asarray(res.params.cause_strength) <= 1))
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(prior=DirichletPrior(-1.0)), "prior.strength"),
+    (dict(prior=DirichletPrior(float("nan"))), "prior.strength"),
+    (dict(prior=DirichletPrior({"pi_upp": 1.0})), "unknown field"),
+    (dict(prior=DirichletPrior(1.0, flat=-2)), "prior.flat"),
+    (dict(prior=DirichletPrior(1.0, centre="hand")), "prior.centre"),
+    (dict(prior="strong"), "prior:"),
+    (dict(tie=("emission",)), "tie"),
+    (dict(tie="A_low"), "tie"),
+    (dict(restarts=-1), "restarts"),
+    (dict(restarts=2), "key"),
+    (dict(restarts=1, key=jax.random.key(0), restart_concentration=0.0), "restart_concentration"),
+    (dict(noisy_or="yes"), "noisy_or"),
+])
+def test_bad_lever_settings_name_the_option(kw, match):
+    tr = _np(sample(jax.random.key(13), REF, default_params(REF), 3))
+    with pytest.raises(ValueError, match=match):
+        fit_em(default_params(REF), tr.batch, REF, max_iter=1, **kw)
+
+
+def test_bad_centre_and_fraction_name_the_field():
+    tr = _np(sample(jax.random.key(14), REF, default_params(REF), 3))
+    hand = default_params(REF)
+    bad = hand._replace(A_low=hand.A_low[:1])
+    with pytest.raises(ValueError, match="prior.centre.A_low"):
+        fit_em(hand, tr.batch, REF, max_iter=1, prior=DirichletPrior(1.0, centre=bad))
+    zero = hand._replace(pi_up=np.zeros_like(hand.pi_up))
+    with pytest.raises(ValueError, match=r"prior.centre.pi_up\[0\]"):
+        fit_em(hand, tr.batch, REF, max_iter=1, prior=DirichletPrior(1.0, centre=zero))
+    with pytest.raises(ValueError, match="fraction"):
+        label_fraction(tr.labels, 1.5, jax.random.key(0))
+    with pytest.raises(ValueError, match="tie: A_up has different structural zeros"):
+        init = hand._replace(A_up=np.concatenate([[[[1.0, 0.0], [0.02, 0.98]]], hand.A_up[1:]]))
+        fit_em(init, tr.batch, REF, max_iter=1, tie=("A_up",))
+
+
+def test_counts_prior_still_accepted():
+    st = structure_mask(default_params(REF), REF)
+    a = Counts(*(np.where(s, 2.0, 0.0) for s in st))
+    tr = _np(sample(jax.random.key(15), REF, default_params(REF), 3))
+    fit_em(default_params(REF), tr.batch, REF, max_iter=1, prior=a)
