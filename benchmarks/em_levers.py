@@ -22,14 +22,16 @@ Usage::
     PYTHONPATH=$PWD python benchmarks/em_levers.py --model-seeds 0 1 --out /tmp/em_levers_model
 
 ``--model-seeds`` simulates cpu-preset fleets from the model's own sampler
-instead (for development). Writes ``OUT.json`` (schema ``em_levers``, version 1)
-and ``OUT.md``.
+instead (for development). ``--cache DIR`` keeps each fleet's results (per-case
+hits included) so that adding fleets refits only the new ones. Writes
+``OUT.json`` (schema ``em_levers``, version 1; per-case hits of every setting
+included) and ``OUT.md``.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
+import json
 import sys
 import time
 from pathlib import Path
@@ -143,14 +145,34 @@ def fit(setting: Setting, train: Traces, spec, hand: HHMMParams, key) -> tuple[H
     return params, info
 
 
+def _filter_clipped(params, batch, *args, **kw):
+    """:func:`filter_exact` with its beliefs clipped to [0, 1].
+
+    Workaround: in float32 the filter can return ``p_up_action_end = 1.0000001``
+    (seen with centred priors on the MJX fleet), which
+    :func:`hhmm_jax.isolation.condition_on_action` refuses, so the exact +
+    detection method raised on valid parameters. The clip moves a belief by at most a few ulps.
+    """
+    import jax.numpy as jnp
+    f = filter_exact(params, batch, *args, **kw)
+    return f._replace(p_up=jnp.clip(f.p_up, 0, 1), p_up_action_end=jnp.clip(f.p_up_action_end, 0, 1))
+
+
 def case_hits(traces: Traces, spec, params: HHMMParams, method: str) -> dict[str, np.ndarray]:
-    """Per evaluable case: top-1 hit (ties: expected), plan index, and P(true cause) share."""
+    """Per evaluable case: top-1 hit (ties: expected), plan index, Brier score over the candidates."""
+    import experiments.methods as methods
     cases = evaluation_cases(traces, at="first")
-    res = METHODS[method](traces, cases, spec, params)
+    saved, methods.filter_exact = methods.filter_exact, _filter_clipped
+    try:
+        res = METHODS[method](traces, cases, spec, params)
+    finally:
+        methods.filter_exact = saved
     truth = cases.truth & res.candidates
     hits = M.topk_hits(res.scores, res.candidates, truth, 1, "expected")
+    sq = np.where(res.candidates, (np.asarray(res.scores) - truth) ** 2, 0.0)
+    brier = sq.sum(1) / np.maximum(res.candidates.sum(1), 1)
     ev = truth.any(1)
-    return {"hit": hits[ev], "plan": np.asarray(cases.plan)[ev]}
+    return {"hit": hits[ev], "plan": np.asarray(cases.plan)[ev], "brier": brier[ev]}
 
 
 def loglik(params: HHMMParams, traces: Traces) -> float:
@@ -171,11 +193,18 @@ def row_l1(a: HHMMParams, b: HHMMParams, spec) -> list[dict]:
     return out
 
 
-def paired(a: np.ndarray, b: np.ndarray, seed: int, n: int = 4000) -> dict:
-    """Mean paired difference ``a - b`` over the same cases with a 95% percentile-bootstrap interval."""
-    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
-    bi = M.bootstrap_interval(lambda i: d[i].mean(), len(d), n_resamples=n, seed=seed)
-    return {"diff": bi["estimate"], "low": bi["low"], "high": bi["high"], "n": int(len(d))}
+def paired(a: list[np.ndarray], b: list[np.ndarray], seed: int, n: int = 4000) -> dict:
+    """Mean paired difference ``a - b`` over the same cases (one array per fleet), 95% percentile bootstraps.
+
+    ``low, high``: cases resampled (the fits held fixed); ``fleet_low, fleet_high``: whole fleets
+    resampled (a cluster bootstrap: it also carries the fits' variation; coarse with few fleets).
+    """
+    d = [np.asarray(x, np.float64) - np.asarray(y, np.float64) for x, y in zip(a, b)]
+    flat = np.concatenate(d)
+    bi = M.bootstrap_interval(lambda i: flat[i].mean(), len(flat), n_resamples=n, seed=seed)
+    bf = M.bootstrap_interval(lambda i: np.concatenate([d[j] for j in i]).mean(), len(d), n_resamples=n, seed=seed)
+    return {"diff": bi["estimate"], "low": bi["low"], "high": bi["high"], "fleet_low": bf["low"],
+            "fleet_high": bf["high"], "n": int(len(flat)), "fleets": len(d)}
 
 
 # ---- one fleet ---------------------------------------------------------------------------------
@@ -220,9 +249,14 @@ def study_fleet(fleet: dict[str, Traces], spec, seed: int, log=print) -> dict[st
 
 # ---- pooling and the report --------------------------------------------------------------------
 
-def pooled(fleets: list[dict], name: str, key: str) -> np.ndarray:
-    """Per-case hits of one setting, concatenated over the fleets."""
-    return np.concatenate([f["settings"][name][key]["hit"] for f in fleets])
+def per_fleet(fleets: list[dict], name: str, key: str, what: str = "hit") -> list[np.ndarray]:
+    """Per-case hits (or Brier scores) of one setting, one array per fleet."""
+    return [f["settings"][name][key][what] for f in fleets]
+
+
+def pooled(fleets: list[dict], name: str, key: str, what: str = "hit") -> np.ndarray:
+    """:func:`per_fleet` concatenated."""
+    return np.concatenate(per_fleet(fleets, name, key, what))
 
 
 def summarise(fleets: list[dict]) -> dict[str, Any]:
@@ -236,9 +270,10 @@ def summarise(fleets: list[dict]) -> dict[str, Any]:
             lo, hi = M.wilson_interval(float(h.sum()), len(h))
             r[meth] = {"top1": float(h.mean()), "ci": [lo, hi], "n": int(len(h)),
                        "labelled_top1": float(pooled(fleets, n, f"labelled_{meth}").mean()),
-                       "vs_counted": paired(h, pooled(fleets, "counted", k), seed=1),
-                       "vs_hand": paired(h, pooled(fleets, "hand", k), seed=2),
-                       "vs_em_flat1": paired(h, pooled(fleets, "em_flat1", k), seed=3)}
+                       "labelled_brier": float(pooled(fleets, n, f"labelled_{meth}", "brier").mean()),
+                       "brier": float(pooled(fleets, n, k, "brier").mean()),
+                       **{f"vs_{ref}": paired(per_fleet(fleets, n, k), per_fleet(fleets, ref, k), seed=i)
+                          for i, ref in enumerate(("counted", "hand", "em_flat1"))}}
         vals = [f["settings"][n]["info"].get("val_loglik") for f in fleets]
         r["val_loglik"] = None if any(v is None for v in vals) else float(np.sum(vals))
         r["train_loglik"] = float(np.sum([f["settings"][n]["train_loglik"] for f in fleets]))
@@ -246,7 +281,7 @@ def summarise(fleets: list[dict]) -> dict[str, Any]:
                               for g in fleets[0]["settings"][n]["p_fault_first"]}
         rows[n] = r
     eligible = [s.name for s in SETTINGS if s.fraction == 0]
-    by_lab = max(eligible, key=lambda n: (rows[n]["exact"]["labelled_top1"], rows[n]["val_loglik"] or -math.inf))
+    by_lab = max(eligible, key=lambda n: (rows[n]["exact"]["labelled_top1"], -rows[n]["exact"]["labelled_brier"]))
     by_val = max(eligible, key=lambda n: rows[n]["val_loglik"])
     l1 = {}
     for f in fleets:
@@ -258,8 +293,9 @@ def summarise(fleets: list[dict]) -> dict[str, Any]:
             "worst_rows_em_flat1_vs_counted": worst}
 
 
-def _fmt_pair(p):
-    return f"{100 * p['diff']:+.1f} [{100 * p['low']:+.1f}, {100 * p['high']:+.1f}]"
+def _fmt_pair(p, fleet: bool = False):
+    out = f"{100 * p['diff']:+.1f} [{100 * p['low']:+.1f}, {100 * p['high']:+.1f}]"
+    return out + (f" ({100 * p['fleet_low']:+.1f}, {100 * p['fleet_high']:+.1f})" if fleet else "")
 
 
 def markdown(summary: dict, fleets: list[dict], sources: list[str]) -> str:
@@ -267,18 +303,22 @@ def markdown(summary: dict, fleets: list[dict], sources: list[str]) -> str:
     n = rows["counted"]["exact"]["n"]
     lines = [f"# EM levers, exact method, top-1 on held-out failures ({len(fleets)} fleets pooled, {n} cases)", "",
              f"Fleets: {', '.join(sources)}. Paired differences in points with 95% percentile-bootstrap "
-             "intervals over the pooled cases (the fits are not resampled). 'lab. top-1' is on the labelled "
-             "fleet's failures (training data, used for choosing); 'val LL' the log-likelihood of a held-back "
+             "intervals over the pooled cases (the fits are not resampled; in parentheses for 'vs counted': whole fleets "
+             "resampled, which also carries the fits' variation). Top-1 CI: Wilson. 'lab. top-1' is on the labelled "
+             "fleet's failures (training data, used for choosing; ties broken by its Brier score over the candidates); "
+             "'val LL' the log-likelihood of a held-back "
              "quarter of the training plans (fit on the rest).", "",
-             "| setting | top-1 | 95% CI | vs counted | vs hand-set | lab. top-1 | val LL | P(u=faulty) gripper |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| setting | top-1 | 95% CI | vs counted | vs hand-set | vs EM today | Brier | lab. top-1 | lab. Brier "
+             "| val LL | gripper pi_up faulty |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     notes = {s.name: s.note for s in SETTINGS}
     for name, r in rows.items():
         e = r["exact"]
         grip = r["p_fault_first"].get("gripper", [])
         val = "" if r["val_loglik"] is None else f"{r['val_loglik']:.0f}"
-        lines.append(f"| {name} | {e['top1']:.3f} | [{e['ci'][0]:.3f}, {e['ci'][1]:.3f}] | {_fmt_pair(e['vs_counted'])} "
-                     f"| {_fmt_pair(e['vs_hand'])} | {e['labelled_top1']:.3f} | {val} | "
+        lines.append(f"| {name} | {e['top1']:.3f} | [{e['ci'][0]:.3f}, {e['ci'][1]:.3f}] | {_fmt_pair(e['vs_counted'], True)} "
+                     f"| {_fmt_pair(e['vs_hand'])} | {_fmt_pair(e['vs_em_flat1'])} | {e['brier']:.4f} "
+                     f"| {e['labelled_top1']:.3f} | {e['labelled_brier']:.4f} | {val} | "
                      f"{min(grip):.3f}-{max(grip):.3f} |")
     lines += ["", "Exact + detection (noisy-OR; EM settings keep the hand-set strengths unless `noisy_or`):", "",
               "| setting | top-1 | vs counted | vs hand-set |", "|---|---|---|---|"]
@@ -292,7 +332,8 @@ def markdown(summary: dict, fleets: list[dict], sources: list[str]) -> str:
         e = rows[name]["exact"]
         lines.append(f"| {frac} | {e['top1']:.3f} | {_fmt_pair(e['vs_counted'])} | {_fmt_pair(e['vs_hand'])} |")
     lines += ["", f"Chosen on training data: by the labelled fleet's top-1: **{summary['chosen_by_labelled_fleet']}**; "
-              f"by the validation log-likelihood: **{summary['chosen_by_validation_loglik']}**.", "",
+              f"by the validation log-likelihood: **{summary['chosen_by_validation_loglik']}** "
+              "(semi-supervised settings are not eligible: they need labels on the training plans).", "",
               "CPT rows where EM (flat prior) and counted CPTs differ most (L1, mean over fleets):", "",
               "| field | group | row | L1 |", "|---|---|---|---|"]
     for w in summary["worst_rows_em_flat1_vs_counted"]:
@@ -301,28 +342,48 @@ def markdown(summary: dict, fleets: list[dict], sources: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _settings_key() -> str:
+    """What a cached fleet result depends on besides its traces: the settings and the loop."""
+    return repr((SETTINGS, MAX_ITER, TOL, FLAT, VERSION))
+
+
+def _arrays(fleet: dict) -> dict:
+    """A cached fleet result with its per-case lists back as arrays."""
+    for rec in fleet["settings"].values():
+        for k, v in rec.items():
+            if k.startswith(("heldout_", "labelled_")):
+                rec[k] = {kk: np.asarray(vv) for kk, vv in v.items()}
+    return fleet
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--runs", nargs="+", help="run folders of hhmm-fi run (traces_*.npz)")
     src.add_argument("--model-seeds", nargs="+", type=int, help="simulate model-sampler fleets with these seeds")
     ap.add_argument("--out", required=True, help="output path without suffix (.json and .md are written)")
+    ap.add_argument("--cache", help="folder of per-fleet results: a fleet found there is not refitted")
     a = ap.parse_args(argv)
     spec = paper_spec()
     fleets, sources = [], []
     for i, src_ in enumerate(a.runs or a.model_seeds):
-        fleet = load_run(src_, spec) if a.runs else model_fleet(src_, spec)
-        print(f"fleet {src_}: {fleet['train'].batch.symbols.shape[0]} training plans", flush=True)
-        fleets.append(study_fleet(fleet, spec, seed=i, log=lambda m: print(m, flush=True)))
-        sources.append(str(src_) if a.runs else f"model seed {src_}")
+        name = str(src_) if a.runs else f"model seed {src_}"
+        cached = Path(a.cache) / (name.replace("/", "_").replace(" ", "_") + ".json") if a.cache else None
+        if cached is not None and cached.exists() and _settings_key() == json.loads(cached.read_text())["key"]:
+            fleets.append(_arrays(json.loads(cached.read_text())["fleet"]))
+            print(f"fleet {name}: from {cached}", flush=True)
+        else:
+            fleet = load_run(src_, spec) if a.runs else model_fleet(src_, spec)
+            print(f"fleet {name}: {fleet['train'].batch.symbols.shape[0]} training plans", flush=True)
+            fleets.append(study_fleet(fleet, spec, seed=i, log=lambda m: print(m, flush=True)))
+            if cached is not None:
+                cached.parent.mkdir(parents=True, exist_ok=True)
+                atomic_write_json(cached, M.to_jsonable({"key": _settings_key(), "fleet": fleets[-1]}))
+        sources.append(name)
     summary = summarise(fleets)
     doc = {"schema": SCHEMA, "schema_version": VERSION, "sources": sources,
            "settings": {s.name: {"kwargs": repr(s.kwargs), "fraction": s.fraction, "note": s.note} for s in SETTINGS},
-           "summary": summary,
-           "fleets": [{k: v for k, v in f.items() if k != "settings"} | {"settings": {
-               n: {k: v for k, v in r.items() if not k.startswith(("heldout_", "labelled_"))}
-               for n, r in f["settings"].items()}} for f in fleets],
-           "written_by": environment_info()}
+           "summary": summary, "fleets": fleets, "written_by": environment_info()}
     out = Path(a.out)
     atomic_write_json(out.with_suffix(".json"), M.to_jsonable(doc))
     atomic_write_text(out.with_suffix(".md"), markdown(summary, fleets, sources))

@@ -311,16 +311,17 @@ def restart_inits(key: jax.Array, init: HHMMParams, structure: Counts, n: int,
     Entries the structure rules out stay 0; ``cause_strength`` / ``leak`` are
     ``init``'s. The same key gives the same starts (host NumPy float64).
     """
+    from hhmm_jax.sampling import _host_rng      # NumPy draws: no compilation of a gamma sampler
+    rng = _host_rng(key)
     out = []
-    for k in jax.random.split(key, n):
+    for _ in range(n):
         fields = {}
-        for f, kf in zip(CPT_FIELDS, jax.random.split(k, len(CPT_FIELDS))):
+        for f in CPT_FIELDS:
             s = np.asarray(getattr(structure, f), bool)
             m = np.where(s, np.asarray(getattr(init, f), np.float64), 0.0)
             m = m / np.where(m.sum(-1, keepdims=True) > 0, m.sum(-1, keepdims=True), 1.0)
             alpha = np.where(s, concentration * m + 0.01, 1.0)
-            g = np.where(s, np.asarray(jax.random.gamma(kf, jnp.asarray(alpha), dtype=jnp.float32), np.float64), 0.0)
-            g = np.where(s, np.maximum(g, 1e-12), 0.0)
+            g = np.where(s, np.maximum(rng.gamma(alpha), 1e-12), 0.0)
             tot = g.sum(-1, keepdims=True)
             ref = np.asarray(getattr(init, f))
             fields[f] = np.where(tot > 0, g / np.where(tot > 0, tot, 1.0), ref).astype(ref.dtype)
