@@ -23,9 +23,9 @@ Usage::
 
 ``--model-seeds`` simulates cpu-preset fleets from the model's own sampler
 instead (for development). ``--cache DIR`` keeps each fleet's results (per-case
-hits included) so that adding fleets refits only the new ones. Writes
-``OUT.json`` (schema ``em_levers``, version 1; per-case hits of every setting
-included) and ``OUT.md``.
+hits and CPT rows included) so that adding fleets refits only the new ones.
+Writes ``OUT.json`` (schema ``em_levers``, version 1: the summary and each
+fleet's figures) and ``OUT.md``.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ from learning.stats import CPT_FIELDS
 SCHEMA, VERSION = "em_levers", 1
 MAX_ITER, TOL = 40, 1e-5          # the cpu preset's EM iterations and the main job's tolerance
 FLAT = 1.0                         # the main job's flat pseudo-count (prior=1.0)
-UPPER = ("pi_up", "A_up")
+LOWER = ("pi_low", "A_low")
 
 
 class Setting(NamedTuple):
@@ -80,20 +80,26 @@ SETTINGS: tuple[Setting, ...] = (
               note=f"centred prior on pi_up and A_up only, {s:g} per row") for s in (100, 1000, 10000)),
     Setting("centred_emission_1000", {"prior": _centred(None, emission=1000.0)},
             note="centred prior on the emissions only, 1000 per row"),
-    Setting("tie_lower", {"prior": FLAT, "tie": ("pi_low", "A_low")}, note="pi_low and A_low shared by all groups"),
-    Setting("tie_lower_centred_100", {"prior": _centred(100.0), "tie": ("pi_low", "A_low")}),
+    *(Setting(f"centred_{s:g}", {"prior": _centred(float(s))}) for s in (30, 300)),
+    Setting("tie_lower", {"prior": FLAT, "tie": LOWER}, note="pi_low and A_low shared by all groups"),
+    *(Setting(f"tie_lower_centred_{s:g}", {"prior": _centred(float(s)), "tie": LOWER},
+              note=f"pi_low, A_low shared; centred prior, {s:g} per row (+1 flat)") for s in (10, 30, 100, 300)),
+    Setting("tie_transitions_centred_100", {"prior": _centred(100.0), "tie": ("A_up",) + LOWER},
+            note="A_up, pi_low, A_low shared; centred prior, 100 per row"),
     Setting("restarts_4", {"prior": FLAT, "restarts": 4}, note="best log posterior of the init and 4 draws"),
     Setting("restarts_4_centred_100", {"prior": _centred(100.0), "restarts": 4}),
     Setting("noisy_or", {"prior": FLAT, "noisy_or": True},
             note="cause strengths and leak from the statuses (changes exact+detection only)"),
     *(Setting(f"semi_{int(f * 100)}pct", {"prior": FLAT}, fraction=f, note=f"{f:.0%} of the training plans "
               "labelled (clamped)") for f in (0.01, 0.1, 1.0)),
-    *(Setting(f"semi_{int(f * 100)}pct_centred_100", {"prior": _centred(100.0)}, fraction=f)
-      for f in (0.01, 0.1)),
+    *(Setting(f"semi_{int(f * 100)}pct_tie_lower_centred_100", {"prior": _centred(100.0), "tie": LOWER}, fraction=f)
+      for f in (0.01, 0.1, 1.0)),
 )
 """The lever settings measured (every EM starts from the hand-set CPTs)."""
 
 METRIC_METHODS = ("exact", "exact_detection")
+UNLABELLED = tuple(s.name for s in SETTINGS if s.fraction == 0)
+"""Settings that learn from unlabelled plans only: the candidates for the default."""
 
 
 # ---- data ------------------------------------------------------------------------------------
@@ -242,8 +248,7 @@ def study_fleet(fleet: dict[str, Traces], spec, seed: int, log=print) -> dict[st
             rec[f"heldout_{meth}"] = case_hits(held, spec, params, meth)
             rec[f"labelled_{meth}"] = case_hits(lab, spec, params, meth)
         out["settings"][name] = rec
-    out["l1_em_vs_counted"] = row_l1(learned["em_flat1"][0], counted, spec)
-    out["l1_em_from_counted_vs_counted"] = row_l1(learned["em_from_counted"][0], counted, spec)
+    out["l1_vs_counted"] = {n: row_l1(p, counted, spec) for n, (p, _) in learned.items() if n != "counted"}
     return out
 
 
@@ -275,22 +280,30 @@ def summarise(fleets: list[dict]) -> dict[str, Any]:
                        **{f"vs_{ref}": paired(per_fleet(fleets, n, k), per_fleet(fleets, ref, k), seed=i)
                           for i, ref in enumerate(("counted", "hand", "em_flat1"))}}
         vals = [f["settings"][n]["info"].get("val_loglik") for f in fleets]
-        r["val_loglik"] = None if any(v is None for v in vals) else float(np.sum(vals))
+        # a cached -inf comes back as None (JSON has no inf); settings with labels have no validation
+        r["val_loglik"] = (None if n not in UNLABELLED else
+                           float(np.sum([-np.inf if v is None else v for v in vals])))
         r["train_loglik"] = float(np.sum([f["settings"][n]["train_loglik"] for f in fleets]))
         r["p_fault_first"] = {g: [f["settings"][n]["p_fault_first"][g] for f in fleets]
                               for g in fleets[0]["settings"][n]["p_fault_first"]}
         rows[n] = r
-    eligible = [s.name for s in SETTINGS if s.fraction == 0]
+    eligible = list(UNLABELLED)
     by_lab = max(eligible, key=lambda n: (rows[n]["exact"]["labelled_top1"], -rows[n]["exact"]["labelled_brier"]))
     by_val = max(eligible, key=lambda n: rows[n]["val_loglik"])
+    worst = {n: worst_rows(fleets, n) for n in ("em_flat1", "em_from_counted", "hand", by_lab)}
+    return {"rows": rows, "chosen_by_labelled_fleet": by_lab, "chosen_by_validation_loglik": by_val,
+            "worst_rows_vs_counted": worst}
+
+
+def worst_rows(fleets: list[dict], name: str, n: int = 12) -> list[dict]:
+    """The CPT rows of setting ``name`` farthest from the counted CPTs (L1, mean over fleets), and the total."""
     l1 = {}
     for f in fleets:
-        for r in f["l1_em_vs_counted"]:
+        for r in f["l1_vs_counted"][name]:
             l1.setdefault((r["field"], r["group"], tuple(r["row"])), []).append(r["l1"])
-    worst = sorted(({"field": k[0], "group": k[1], "row": list(k[2]), "mean_l1": float(np.mean(v))}
-                    for k, v in l1.items()), key=lambda r: -r["mean_l1"])[:12]
-    return {"rows": rows, "chosen_by_labelled_fleet": by_lab, "chosen_by_validation_loglik": by_val,
-            "worst_rows_em_flat1_vs_counted": worst}
+    rows = sorted(({"field": k[0], "group": k[1], "row": list(k[2]), "mean_l1": float(np.mean(v))}
+                   for k, v in l1.items()), key=lambda r: -r["mean_l1"])
+    return rows[:n] + [{"field": "all", "group": "all", "row": [], "mean_l1": float(sum(r["mean_l1"] for r in rows))}]
 
 
 def _fmt_pair(p, fleet: bool = False):
@@ -298,7 +311,18 @@ def _fmt_pair(p, fleet: bool = False):
     return out + (f" ({100 * p['fleet_low']:+.1f}, {100 * p['fleet_high']:+.1f})" if fleet else "")
 
 
-def markdown(summary: dict, fleets: list[dict], sources: list[str]) -> str:
+CAVEATS = (
+    "Caveats: the fleets come from the MJX simulator as it is in this tree (another branch changes its "
+    "faults); each cpu-preset fleet has only 30-47 held-out failures, so one fleet's interval is about "
+    "+-10 points and only pooling narrows it. The case bootstrap holds each fleet's fits fixed; the fleet "
+    "bootstrap (in parentheses) resamples whole fleets. The grid was widened (centred 30/300, tied 10/30/300, "
+    "tied transitions) after a first look at fleets 0-4, whose held-out results were seen; "
+    "tie_lower_centred_100 was in the first grid and chosen there by the same training-data rules, "
+    "and fleets 5-9 were simulated and studied after that choice.")
+
+
+def markdown(summary: dict, fleets: list[dict], sources: list[str], commit: str = "") -> str:
+    """The report: one table row per setting, detection, labelled fractions, the choice, CPT rows."""
     rows = summary["rows"]
     n = rows["counted"]["exact"]["n"]
     lines = [f"# EM levers, exact method, top-1 on held-out failures ({len(fleets)} fleets pooled, {n} cases)", "",
@@ -308,9 +332,10 @@ def markdown(summary: dict, fleets: list[dict], sources: list[str]) -> str:
              "fleet's failures (training data, used for choosing; ties broken by its Brier score over the candidates); "
              "'val LL' the log-likelihood of a held-back "
              "quarter of the training plans (fit on the rest).", "",
+             CAVEATS + (f" Tree: {commit}." if commit else ""), "",
              "| setting | top-1 | 95% CI | vs counted | vs hand-set | vs EM today | Brier | lab. top-1 | lab. Brier "
-             "| val LL | gripper pi_up faulty |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| val LL | train LL | gripper pi_up faulty |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     notes = {s.name: s.note for s in SETTINGS}
     for name, r in rows.items():
         e = r["exact"]
@@ -318,7 +343,7 @@ def markdown(summary: dict, fleets: list[dict], sources: list[str]) -> str:
         val = "" if r["val_loglik"] is None else f"{r['val_loglik']:.0f}"
         lines.append(f"| {name} | {e['top1']:.3f} | [{e['ci'][0]:.3f}, {e['ci'][1]:.3f}] | {_fmt_pair(e['vs_counted'], True)} "
                      f"| {_fmt_pair(e['vs_hand'])} | {_fmt_pair(e['vs_em_flat1'])} | {e['brier']:.4f} "
-                     f"| {e['labelled_top1']:.3f} | {e['labelled_brier']:.4f} | {val} | "
+                     f"| {e['labelled_top1']:.3f} | {e['labelled_brier']:.4f} | {val} | {r['train_loglik']:.0f} | "
                      f"{min(grip):.3f}-{max(grip):.3f} |")
     lines += ["", "Exact + detection (noisy-OR; EM settings keep the hand-set strengths unless `noisy_or`):", "",
               "| setting | top-1 | vs counted | vs hand-set |", "|---|---|---|---|"]
@@ -326,20 +351,51 @@ def markdown(summary: dict, fleets: list[dict], sources: list[str]) -> str:
         if name in ("hand", "counted", "em_flat1", "noisy_or", "semi_100pct"):
             e = r["exact_detection"]
             lines.append(f"| {name} | {e['top1']:.3f} | {_fmt_pair(e['vs_counted'])} | {_fmt_pair(e['vs_hand'])} |")
-    lines += ["", "Top-1 against the labelled fraction of the training plans (semi-supervised EM, flat prior):", "",
+    lines += ["", "Top-1 against the labelled fraction of the training plans (semi-supervised EM):", "",
               "| labelled | top-1 | vs counted | vs hand-set |", "|---|---|---|---|"]
-    for frac, name in (("0 %", "em_flat1"), ("1 %", "semi_1pct"), ("10 %", "semi_10pct"), ("100 %", "semi_100pct")):
-        e = rows[name]["exact"]
-        lines.append(f"| {frac} | {e['top1']:.3f} | {_fmt_pair(e['vs_counted'])} | {_fmt_pair(e['vs_hand'])} |")
+    for prefix, base in (("semi_{}pct", "em_flat1"), ("semi_{}pct_tie_lower_centred_100", "tie_lower_centred_100")):
+        lines.append(f"| **{base}** | | | |")
+        for pct in (0, 1, 10, 100):
+            e = rows[base if pct == 0 else prefix.format(pct)]["exact"]
+            lines.append(f"| {pct} % | {e['top1']:.3f} | {_fmt_pair(e['vs_counted'])} | {_fmt_pair(e['vs_hand'])} |")
     lines += ["", f"Chosen on training data: by the labelled fleet's top-1: **{summary['chosen_by_labelled_fleet']}**; "
               f"by the validation log-likelihood: **{summary['chosen_by_validation_loglik']}** "
               "(semi-supervised settings are not eligible: they need labels on the training plans).", "",
-              "CPT rows where EM (flat prior) and counted CPTs differ most (L1, mean over fleets):", "",
-              "| field | group | row | L1 |", "|---|---|---|---|"]
-    for w in summary["worst_rows_em_flat1_vs_counted"]:
-        lines.append(f"| {w['field']} | {w['group']} | {w['row']} | {w['mean_l1']:.3f} |")
+              "CPT rows farthest from the counted CPTs (L1 per row, mean over fleets; the last line sums all rows). "
+              "Rows are `[u]`, `[u, z]` or `[channel, z]`:", ""]
+    worst = summary["worst_rows_vs_counted"]
+    names = list(worst)
+    lines += ["| " + " | ".join(f"{n}: row | L1" for n in names) + " |", "|---" * (2 * len(names)) + "|"]
+    for i in range(len(worst[names[0]])):
+        cells = []
+        for n in names:
+            w = worst[n][i]
+            cells += [f"{w['field']} {w['group']} {w['row']}", f"{w['mean_l1']:.3f}"]
+        lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "Settings:", ""] + [f"- `{k}`: {v}" for k, v in notes.items() if v]
     return "\n".join(lines) + "\n"
+
+
+def compact(fleet: dict) -> dict:
+    """A fleet's results for the JSON: per setting its figures and top-1s (per-case hits stay in the cache)."""
+    out = {k: v for k, v in fleet.items() if k not in ("settings", "l1_vs_counted")}
+    out["settings"] = {}
+    for n, rec in fleet["settings"].items():
+        r = {k: v for k, v in rec.items() if not k.startswith(("heldout_", "labelled_"))}
+        for k in (k for k in rec if k.startswith(("heldout_", "labelled_"))):
+            r[k] = {"top1": float(np.mean(rec[k]["hit"])), "n": int(len(rec[k]["hit"]))}
+        out["settings"][n] = r
+    return out
+
+
+def _commit() -> str:
+    """``git describe`` of the tree the study ran from ('' outside a checkout)."""
+    import subprocess
+    try:
+        return subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True, text=True,
+                              cwd=Path(__file__).parent, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
 
 
 def _settings_key() -> str:
@@ -383,11 +439,13 @@ def main(argv=None) -> int:
     summary = summarise(fleets)
     doc = {"schema": SCHEMA, "schema_version": VERSION, "sources": sources,
            "settings": {s.name: {"kwargs": repr(s.kwargs), "fraction": s.fraction, "note": s.note} for s in SETTINGS},
-           "summary": summary, "fleets": fleets, "written_by": environment_info()}
+           "summary": summary, "fleets": [compact(f) for f in fleets], "written_by": environment_info()}
+    commit = _commit()
+    doc["commit"] = commit
     out = Path(a.out)
     atomic_write_json(out.with_suffix(".json"), M.to_jsonable(doc))
-    atomic_write_text(out.with_suffix(".md"), markdown(summary, fleets, sources))
-    print(markdown(summary, fleets, sources))
+    atomic_write_text(out.with_suffix(".md"), markdown(summary, fleets, sources, commit))
+    print(markdown(summary, fleets, sources, commit))
     return 0
 
 

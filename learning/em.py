@@ -373,6 +373,32 @@ def fit_noisy_or(params: HHMMParams, batch: PlanBatch, spec: Spec,
     return estimate_noisy_or_soft(batch, np.clip(p, 0.0, 1.0), spec, params)
 
 
+EM_SETTINGS: dict[str, dict] = {
+    "flat": {"prior": 1.0},
+    "centred": {"prior": DirichletPrior(strength=100.0, flat=1.0)},
+    "centred_tied": {"prior": DirichletPrior(strength=100.0, flat=1.0), "tie": ("pi_low", "A_low")},
+}
+"""Named :func:`fit_em` settings (keyword arguments; a centre of ``None`` is the fit's ``init``):
+
+- ``"flat"``: one pseudo-count on every entry (the main job before issue 16);
+- ``"centred"``: a Dirichlet prior centred on ``init`` with 100 pseudo-counts per row (+1 flat);
+- ``"centred_tied"``: that prior, and ``pi_low`` / ``A_low`` shared by all groups.
+
+``benchmarks/em_levers.py`` chose :data:`DEFAULT_EM_SETTING` on training data
+only (the labelled fleet's top-1 and a held-back quarter of the training
+plans' log-likelihood); its results are in ``benchmarks/results/em_levers_cpu.md``."""
+
+DEFAULT_EM_SETTING = "centred_tied"
+"""The setting the main job should use (see :data:`EM_SETTINGS`)."""
+
+
+def em_settings(name: str = DEFAULT_EM_SETTING) -> dict:
+    """The :func:`fit_em` keyword arguments of a named setting of :data:`EM_SETTINGS` (a fresh dict)."""
+    if name not in EM_SETTINGS:
+        raise ValueError(f"EM setting {name!r}: choose from {sorted(EM_SETTINGS)}")
+    return dict(EM_SETTINGS[name])
+
+
 class PreparedEM(NamedTuple):
     """A validated EM problem on the device, ready for :func:`run_prepared` (see :func:`prepare_em`)."""
 
@@ -430,4 +456,4 @@ def run_prepared(p: PreparedEM) -> EMResult:
 
 __all__ = ["EMResult", "fit_em", "prepare_em", "run_prepared", "PreparedEM", "expected_counts", "clamp_from_labels",
            "choose_engine", "ENGINES", "TRACE_COUNT", "DirichletPrior", "restart_inits", "label_fraction",
-           "fit_noisy_or"]
+           "fit_noisy_or", "EM_SETTINGS", "DEFAULT_EM_SETTING", "em_settings"]

@@ -11,7 +11,8 @@ from scipy.optimize import minimize
 from hhmm_jax.params import default_params
 from hhmm_jax.sampling import reference_spec, sample
 from learning.counting import estimate_noisy_or, estimate_noisy_or_soft, fit_supervised, label_counts
-from learning.em import DirichletPrior, fit_em, label_fraction, restart_inits
+from learning.em import (DEFAULT_EM_SETTING, EM_SETTINGS, DirichletPrior, em_settings, fit_em, label_fraction,
+                         restart_inits)
 from learning.flat import flat_batch, flat_params, flat_spec, flat_view
 from learning.stats import CPT_FIELDS, Counts, pseudo_counts, structure_mask
 
@@ -304,3 +305,15 @@ def test_counts_prior_still_accepted():
     a = Counts(*(np.where(s, 2.0, 0.0) for s in st))
     tr = _np(sample(jax.random.key(15), REF, default_params(REF), 3))
     fit_em(default_params(REF), tr.batch, REF, max_iter=1, prior=a)
+
+
+def test_named_settings():
+    assert DEFAULT_EM_SETTING in EM_SETTINGS and em_settings()["prior"] == EM_SETTINGS[DEFAULT_EM_SETTING]["prior"]
+    em_settings("flat")["prior"] = 5.0                         # a fresh dict: the table is not changed
+    assert EM_SETTINGS["flat"]["prior"] == 1.0
+    with pytest.raises(ValueError, match="EM setting 'strong': choose from"):
+        em_settings("strong")
+    tr = _np(sample(jax.random.key(16), REF, default_params(REF), 6))
+    for name in EM_SETTINGS:
+        res = fit_em(default_params(REF), tr.batch, REF, max_iter=2, **em_settings(name))
+        assert all(np.all(np.isfinite(np.asarray(x))) for x in res.params)
