@@ -173,6 +173,10 @@ def _add_learning_settings(p, max_iter_default, max_iter_help):
     p.add_argument("--prior", type=_prior, default=1.0,
                    help="Dirichlet pseudo-count added to every allowed CPT entry by EM and counting "
                         "(default 1; 0 = maximum likelihood)")
+    p.add_argument("--em-setting", choices=["centred_tied", "centred", "flat"], default="centred_tied",
+                   help="EM's prior and tying (learning.em.EM_SETTINGS): centred_tied (default: a Dirichlet prior "
+                        "centred on the initial CPTs, 100 pseudo-counts a row, lower-level CPTs shared by the "
+                        "groups), centred (no sharing) or flat (--prior alone, the main job before issue 16)")
     p.add_argument("--tol", type=_tolerance, default=1e-5,
                    help="EM relative log-likelihood tolerance, in [0, 1) (default 1e-5)")
     p.add_argument("--max-iter", type=_positive_int, default=max_iter_default, help=max_iter_help)
@@ -243,7 +247,8 @@ def _cmd_run(a) -> int:
                     scenarios=not a.no_scenarios and a.traces is None,
                     traces=str(a.traces) if a.traces else None,
                     heldout_traces=str(a.heldout_traces) if a.heldout_traces else None,
-                    prior=a.prior, tol=a.tol, max_iter=a.max_iter, train=a.train, heldout=a.heldout,
+                    prior=a.prior, em_setting=a.em_setting, tol=a.tol, max_iter=a.max_iter, train=a.train,
+                    heldout=a.heldout,
                     labelled=a.labelled, seeds=a.seeds if a.seeds and len(a.seeds) > 1 else None,
                     uci_repeats=a.uci_repeats)
     report = run_pipeline(cfg, a.out, overwrite=a.overwrite, resume=a.resume)
@@ -346,10 +351,14 @@ def _cmd_learn(a) -> int:
     n_obs = observations_per_group(traces.batch, len(spec.groups), traces.labels if a.method == "count" else None)
     empty = [spec.groups[g] for g in np.flatnonzero(n_obs == 0)]
     if empty:
+        from learning.em import em_settings
+        tied = em_settings(a.em_setting).get("tie", ()) if a.method == "em" else ()
+        shared = f" (except {', '.join(tied)}, shared with the other groups by --em-setting {a.em_setting})" \
+            if tied else ""
         print(f"warning: no observations of group(s) {', '.join(empty)} in {a.traces}: their CPTs keep the "
-              f"initial values ({'--init ' + str(a.init) if a.init else 'hand-set'})", file=sys.stderr)
+              f"initial values ({'--init ' + str(a.init) if a.init else 'hand-set'}){shared}", file=sys.stderr)
     learn(a.method, traces, spec, init, prior=a.prior, tol=a.tol, max_iter=a.max_iter, seed=a.seed, out=a.out,
-          data=str(a.traces))
+          em_setting=a.em_setting, data=str(a.traces))
     print(f"wrote {a.out} ({a.method})")
     return 0
 

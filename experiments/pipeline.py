@@ -104,6 +104,10 @@ class RunConfig:
       heldout_traces: with ``traces``: the held-out plans (then ``traces`` is all training).
       prior: Dirichlet pseudo-count added to every allowed CPT entry by EM and by supervised
         counting (``0``: maximum likelihood; rows without data keep the hand-set CPTs either way).
+      em_setting: EM's named setting (:data:`learning.em.EM_SETTINGS`): ``"centred_tied"`` (default,
+        chosen on training data by ``benchmarks/em_levers.py``: a Dirichlet prior centred on the
+        hand-set CPTs with 100 pseudo-counts a row, ``prior`` flat on top, ``pi_low``/``A_low``
+        shared by the groups), ``"centred"`` (that prior, no sharing) or ``"flat"`` (``prior`` alone).
       tol: EM's relative log-likelihood tolerance, in ``[0, 1)``.
       max_iter: EM's most iterations (``None``: the scale's preset).
       train, heldout, labelled: robots in the training, held-out and labelled fleets (``None``:
@@ -124,6 +128,7 @@ class RunConfig:
     traces: str | None = None
     heldout_traces: str | None = None
     prior: float = 1.0
+    em_setting: str = "centred_tied"
     tol: float = 1e-5
     max_iter: int | None = None
     train: int | None = None
@@ -147,6 +152,9 @@ class RunConfig:
                 math.isfinite(self.prior) and self.prior >= 0):
             raise ValueError(f"prior: {self.prior!r} is not a finite number >= 0 (a Dirichlet pseudo-count; "
                              "0 is maximum likelihood)")
+        from learning.em import EM_SETTINGS
+        if self.em_setting not in EM_SETTINGS:
+            raise ValueError(f"em_setting: {self.em_setting!r} is not one of {sorted(EM_SETTINGS)}")
         if isinstance(self.tol, bool) or not isinstance(self.tol, (int, float)) or not 0.0 <= self.tol < 1.0:
             raise ValueError(f"tol: {self.tol!r} is outside [0, 1) (EM's relative log-likelihood tolerance)")
         for field in ("max_iter", "train", "heldout", "labelled"):
@@ -265,11 +273,13 @@ LEARN_METHODS = ("em", "count", "gradient")
 
 
 def learn(method: str, traces: Traces, spec: Spec, init: HHMMParams, *, prior: float = 1.0, tol: float = 1e-5,
-          max_iter: int = 50, seed: int = 0, out: str | Path | None = None, data: str = ""
-          ) -> tuple[HHMMParams, dict]:
+          max_iter: int = 50, seed: int = 0, out: str | Path | None = None, data: str = "",
+          em_setting: str = "centred_tied") -> tuple[HHMMParams, dict]:
     """Fit CPTs by ``method`` (:data:`LEARN_METHODS`) from ``init``; the main job and ``hhmm-fi learn``.
 
-    ``prior`` is EM's and counting's Dirichlet pseudo-count, ``tol`` and ``max_iter`` EM's stopping
+    ``em_setting`` names EM's prior and tying (:data:`learning.em.EM_SETTINGS`; centred on ``init``);
+    ``prior`` is the flat Dirichlet pseudo-count of EM (on top of a centred setting's) and of counting,
+    ``tol`` and ``max_iter`` EM's stopping
     rule (``max_iter``: gradient epochs), ``seed`` the gradient's minibatch seed. Counting also
     estimates the noisy-OR. With ``out``, writes the parameters with their provenance through
     :func:`learning.io.save_learned` (``data`` says which traces). Returns NumPy float64 params
@@ -279,11 +289,13 @@ def learn(method: str, traces: Traces, spec: Spec, init: HHMMParams, *, prior: f
         raise ValueError(f"method: {method!r} is not one of {list(LEARN_METHODS)}")
     iterations = final_ll = None
     if method == "em":
-        from learning.em import fit_em
-        res = fit_em(init, traces.batch, spec, max_iter=max_iter, tol=tol, prior=prior)
+        from learning.em import em_settings, fit_em
+        kw = em_settings(em_setting)
+        kw["prior"] = prior if em_setting == "flat" else kw["prior"]._replace(flat=float(prior))
+        res = fit_em(init, traces.batch, spec, max_iter=max_iter, tol=tol, **kw)
         iterations, final_ll = int(res.n_iter), float(res.final_log_likelihood)
         info = {"iterations": iterations, "converged": bool(res.converged), "final_log_likelihood": final_ll,
-                "prior": prior, "tol": tol, "max_iter": max_iter,
+                "em_setting": em_setting, "prior": prior, "tol": tol, "max_iter": max_iter,
                 "history": [float(x) for x in np.asarray(res.log_likelihood)[:iterations]]}
     elif method == "count":
         from learning.counting import fit_supervised
@@ -519,7 +531,7 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
         return load_traces(run.file(name(seed, f"traces_{which}.npz")), spec)[0]
 
     hand = default_params(spec)
-    settings = {"prior": config.prior, "tol": config.tol, "max_iter": em_iters}
+    settings = {"prior": config.prior, "tol": config.tol, "max_iter": em_iters, "em_setting": config.em_setting}
 
     def learn_step(seed):
         _, em_info = learn("em", load(seed, "train"), spec, hand, **settings, seed=seed,

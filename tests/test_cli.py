@@ -46,7 +46,7 @@ def test_pipeline_outputs(tiny_run):
     assert list(metrics["methods"]) == list(METHODS)               # the model source: every method, the truth too
     html = (tiny_run / "report.html").read_text()
     assert "Isolation accuracy" in html and "data:image/png;base64," in html
-    assert "UCI data not found" in html
+    assert "UCI data: not found at" in html
 
 
 def test_same_seed_same_numbers(tiny_run, tmp_path):
@@ -176,15 +176,20 @@ def test_learn_warns_and_keeps_the_initial_cpts_of_unobserved_groups(tmp_path, c
     init = default_params(spec)
     init = init._replace(pi_up=np.tile([0.8, 0.2], (len(spec.groups), 1)))
     save_params(tmp_path / "init.json", init, spec)
-    for method in ("count", "em"):
-        out = tmp_path / f"{method}.json"
+    for method, setting in (("count", "flat"), ("em", "flat"), ("em", "centred_tied")):
+        out = tmp_path / f"{method}_{setting}.json"
         assert _run(["learn", "--traces", traces, "--init", tmp_path / "init.json", "--method", method,
-                     "--max-iter", 3, "--out", out]) == 0
+                     "--em-setting", setting, "--max-iter", 3, "--out", out]) == 0
         warnings = [x for x in capsys.readouterr().err.splitlines() if x.startswith("warning:")]
         assert len(warnings) == 1 and "vision:beach_ball" in warnings[0] and "--init" in warnings[0], warnings
+        tied = ("pi_low", "A_low") if setting == "centred_tied" else ()
+        assert ("shared with the other groups" in warnings[0]) == bool(tied)
         learned = load_params(out)[0]
         for f in CPT_FIELDS:
-            np.testing.assert_array_equal(getattr(learned, f)[g], getattr(init, f)[g], err_msg=f"{method} {f}")
+            if f in tied:       # one row for all groups: the unobserved group's equals an observed one's
+                np.testing.assert_allclose(getattr(learned, f)[g], getattr(learned, f)[spec.groups.index("gripper")])
+            else:
+                np.testing.assert_array_equal(getattr(learned, f)[g], getattr(init, f)[g], err_msg=f"{method} {f}")
 
 
 def test_evaluate_refuses_unlabelled_traces(tiny_run, tmp_path, capsys):

@@ -229,3 +229,29 @@ def test_pooled_cases_give_the_metrics_of_the_concatenated_cases():
     for a, b in zip(one[0], parts[0][0]):
         np.testing.assert_array_equal(a, b)
     assert dataclasses.is_dataclass(METHODS["exact"])
+
+
+def test_em_setting_is_validated_and_reaches_fit_em(monkeypatch):
+    import learning.em as em
+    from experiments import pipeline
+    with pytest.raises(ValueError, match="em_setting: 'sharp' is not one of"):
+        pipeline.RunConfig(em_setting="sharp")
+    seen = {}
+    real = em.fit_em
+
+    def spy(*a, **kw):
+        seen.update(kw)
+        return real(*a, **kw)
+    monkeypatch.setattr(em, "fit_em", spy)
+    import jax
+    from hhmm_jax.params import default_params
+    from hhmm_jax.sampling import sample
+    from hhmm_jax.spec import paper_spec
+    spec = paper_spec()
+    tr = sample(jax.random.PRNGKey(0), spec, default_params(spec), 6)
+    _, info = pipeline.learn("em", tr, spec, default_params(spec), prior=2.0, max_iter=2)
+    assert info["em_setting"] == "centred_tied" and seen["tie"] == ("pi_low", "A_low")
+    assert seen["prior"] == em.DirichletPrior(strength=100.0, flat=2.0)
+    seen.clear()
+    _, info = pipeline.learn("em", tr, spec, default_params(spec), prior=2.0, max_iter=2, em_setting="flat")
+    assert info["em_setting"] == "flat" and seen["prior"] == 2.0 and "tie" not in seen
