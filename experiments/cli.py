@@ -168,6 +168,18 @@ def _has_labels(traces) -> bool:
     return bool((np.asarray(traces.labels.u) >= 0).any() or (np.asarray(traces.labels.z) >= 0).any())
 
 
+def learn_outcome(info: dict) -> str:
+    """What a fit did, for ``learn``'s closing line: EM's iterations, whether it converged, its final
+    log-likelihood (gradient: epochs and the best one); empty for counting."""
+    if "converged" in info:
+        how = "converged" if info["converged"] else f"NOT converged: stopped at --max-iter {info['max_iter']}"
+        return (f": {info['iterations']} iterations, {how}, final log-likelihood "
+                f"{info['final_log_likelihood']:.6g}")
+    if "epochs" in info:
+        return f": {info['epochs']} epochs, best epoch {info['best_epoch']}"
+    return ""
+
+
 def _add_learning_settings(p, max_iter_default, max_iter_help):
     """``--prior``, ``--tol`` and ``--max-iter``: the same learning settings for ``run`` and ``learn``."""
     p.add_argument("--prior", type=_prior, default=1.0,
@@ -357,9 +369,9 @@ def _cmd_learn(a) -> int:
             if tied else ""
         print(f"warning: no observations of group(s) {', '.join(empty)} in {a.traces}: their CPTs keep the "
               f"initial values ({'--init ' + str(a.init) if a.init else 'hand-set'}){shared}", file=sys.stderr)
-    learn(a.method, traces, spec, init, prior=a.prior, tol=a.tol, max_iter=a.max_iter, seed=a.seed, out=a.out,
-          em_setting=a.em_setting, data=str(a.traces))
-    print(f"wrote {a.out} ({a.method})")
+    _, info = learn(a.method, traces, spec, init, prior=a.prior, tol=a.tol, max_iter=a.max_iter, seed=a.seed,
+                    out=a.out, em_setting=a.em_setting, data=str(a.traces))
+    print(f"wrote {a.out} ({a.method}{learn_outcome(info)})")
     return 0
 
 

@@ -274,7 +274,7 @@ LEARN_METHODS = ("em", "count", "gradient")
 
 def learn(method: str, traces: Traces, spec: Spec, init: HHMMParams, *, prior: float = 1.0, tol: float = 1e-5,
           max_iter: int = 50, seed: int = 0, out: str | Path | None = None, data: str = "",
-          em_setting: str = "centred_tied") -> tuple[HHMMParams, dict]:
+          em_setting: str = "centred_tied", progress: bool = True) -> tuple[HHMMParams, dict]:
     """Fit CPTs by ``method`` (:data:`LEARN_METHODS`) from ``init``; the main job and ``hhmm-fi learn``.
 
     ``em_setting`` names EM's prior and tying (:data:`learning.em.EM_SETTINGS`; centred on ``init``);
@@ -292,7 +292,7 @@ def learn(method: str, traces: Traces, spec: Spec, init: HHMMParams, *, prior: f
         from learning.em import em_settings, fit_em
         kw = em_settings(em_setting)
         kw["prior"] = prior if em_setting == "flat" else kw["prior"]._replace(flat=float(prior))
-        res = fit_em(init, traces.batch, spec, max_iter=max_iter, tol=tol, **kw)
+        res = fit_em(init, traces.batch, spec, max_iter=max_iter, tol=tol, progress=progress, **kw)
         iterations, final_ll = int(res.n_iter), float(res.final_log_likelihood)
         info = {"iterations": iterations, "converged": bool(res.converged), "final_log_likelihood": final_ll,
                 "em_setting": em_setting, "prior": prior, "tol": tol, "max_iter": max_iter,
@@ -355,10 +355,10 @@ def run_methods(traces: Traces, cases: Cases, spec: Spec, params: dict[str, HHMM
                 theta: float) -> dict[str, MethodResult]:
     """Every method of :data:`~experiments.methods.METHODS` whose parameter set is in ``params``
     (``"hand"``, ``"em"``, optionally ``"counted"``, ``"truth"`` and ``"labelled"``), in registry order."""
+    from tqdm.auto import tqdm
     out = {}
-    for name, method in METHODS.items():
-        if method.params not in params:
-            continue
+    todo = [(name, method) for name, method in METHODS.items() if method.params in params]
+    for name, method in tqdm(todo, desc="isolation methods", unit="method"):
         res = method.apply(traces, cases, spec, params[method.params])
         iso = None if res.per_step is None else M.first_crossing_step(res.per_step, _true_onsets(cases), theta)
         out[name] = MethodResult(res.scores, res.candidates, res.predicted_set, iso)

@@ -187,8 +187,21 @@ def expected_counts(params: HHMMParams, batch: PlanBatch, spec: Spec, labels: La
     return _expected_counts_jit(params, batch, clamp, len(spec.groups), dtype, engine)
 
 
-@functools.partial(jax.jit, static_argnames=("n_groups", "max_iter", "dtype", "engine", "tie"))
-def _fit_em_jit(params0, batch, clamp, structure, prior, tol, n_groups, max_iter, dtype, engine, tie=()):
+_PROGRESS: dict = {"bar": None}
+"""The host-side progress bar of the running fit (see ``fit_em(progress=True)``), fed by the compiled loop."""
+
+
+def _tick(ll) -> None:
+    """One EM iteration done (a ``jax.debug.callback`` from the compiled loop): advance the bar."""
+    bar = _PROGRESS["bar"]
+    if bar is not None:
+        bar.set_postfix(log_likelihood=f"{float(ll):.6g}", refresh=False)
+        bar.update(1)
+
+
+@functools.partial(jax.jit, static_argnames=("n_groups", "max_iter", "dtype", "engine", "tie", "progress"))
+def _fit_em_jit(params0, batch, clamp, structure, prior, tol, n_groups, max_iter, dtype, engine, tie=(),
+                progress=False):
     TRACE_COUNT["fit_em"] += 1
     params0 = HHMMParams(*(jnp.asarray(x, dtype) for x in params0))
     tol = jnp.asarray(tol, dtype)
@@ -204,6 +217,8 @@ def _fit_em_jit(params0, batch, clamp, structure, prior, tol, n_groups, max_iter
         prev = hist[jnp.maximum(it - 1, 0)]
         rel = jnp.abs(ll - prev) / jnp.maximum(jnp.abs(prev), jnp.finfo(dtype).tiny)
         done = (it > 0) & jnp.isfinite(ll) & jnp.isfinite(prev) & (rel < tol)
+        if progress:
+            jax.debug.callback(_tick, ll)
         return new, it + 1, hist.at[it].set(ll), done
 
     hist0 = jnp.full((max_iter,), jnp.nan, dtype)
@@ -218,7 +233,7 @@ def fit_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels | N
            structure: Counts | None = None, on_empty: str = "keep", reorder: bool = True,
            dtype=None, engine: str = "auto", tie: tuple[str, ...] = (), restarts: int = 0,
            key: jax.Array | None = None, restart_concentration: float = 30.0,
-           noisy_or: bool = False) -> EMResult:
+           noisy_or: bool = False, progress: bool = False) -> EMResult:
     """Fit the CPTs by EM from ``init`` (unsupervised, or semi-supervised with ``labels``).
 
     Args:
@@ -255,19 +270,23 @@ def fit_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels | N
         draws around each row ``m`` of ``init`` (small: far from ``init``).
       noisy_or: also estimate ``cause_strength`` / ``leak`` from the action
         statuses with the fitted CPTs' smoothed beliefs (:func:`fit_noisy_or`).
+      progress: show a tqdm bar of the iterations (with the log-likelihood), one per start;
+        the compiled loop reports each iteration through ``jax.debug.callback``.
     Returns:
       :class:`EMResult`.
     """
     restarts = _check_restarts(restarts, key, restart_concentration)
     if not isinstance(noisy_or, bool):
         raise ValueError(f"noisy_or: expected True or False, got {noisy_or!r}")
+    if not isinstance(progress, bool):
+        raise ValueError(f"progress: expected True or False, got {progress!r}")
     kw = dict(labels=labels, tol=tol, max_iter=max_iter, prior=prior, structure=structure, on_empty=on_empty,
               dtype=dtype, tie=tie)
     prepared = prepare_em(init, batch, spec, engine=engine, **kw)
     starts = [None] + (restart_inits(key, init, prepared.structure, restarts, restart_concentration)
                        if restarts else [])
     try:
-        fits = [run_prepared(prepared if s is None else prepared._replace(init=s)) for s in starts]
+        fits = [run_prepared(prepared if s is None else prepared._replace(init=s), progress) for s in starts]
     except Exception as e:  # noqa: BLE001 -- only the automatic choice of the kernel falls back
         if engine != "auto" or prepared.engine == "xla":
             raise
@@ -275,7 +294,7 @@ def fit_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels | N
                       f"XLA E-step instead (pass engine='xla' to skip the kernel, engine='pallas' to see the "
                       f"error)", RuntimeWarning, stacklevel=2)
         prepared = prepare_em(init, batch, spec, engine="xla", **kw)
-        fits = [run_prepared(prepared if s is None else prepared._replace(init=s)) for s in starts]
+        fits = [run_prepared(prepared if s is None else prepared._replace(init=s), progress) for s in starts]
     res = fits[0]
     if restarts:
         lp = np.array([float(f.final_log_posterior) for f in fits])
@@ -448,10 +467,23 @@ def prepare_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels
     return PreparedEM(init, batch, clamp, structure, a, tol, len(spec.groups), max_iter, dtype, engine, tie)
 
 
-def run_prepared(p: PreparedEM) -> EMResult:
-    """Run the compiled EM loop on a :class:`PreparedEM` (no reordering; see :func:`fit_em`)."""
-    return _fit_em_jit(p.init, p.batch, p.clamp, p.structure, p.prior, p.tol, p.n_groups, p.max_iter, p.dtype,
-                       p.engine, p.tie)
+def run_prepared(p: PreparedEM, progress: bool = False) -> EMResult:
+    """Run the compiled EM loop on a :class:`PreparedEM` (no reordering; see :func:`fit_em`);
+    ``progress``: a tqdm bar of the iterations."""
+    if not progress:
+        return _fit_em_jit(p.init, p.batch, p.clamp, p.structure, p.prior, p.tol, p.n_groups, p.max_iter,
+                           p.dtype, p.engine, p.tie)
+    from tqdm.auto import tqdm
+    _PROGRESS["bar"] = bar = tqdm(total=p.max_iter, desc="EM", unit="iter")
+    try:
+        res = _fit_em_jit(p.init, p.batch, p.clamp, p.structure, p.prior, p.tol, p.n_groups, p.max_iter,
+                          p.dtype, p.engine, p.tie, progress=True)
+        jax.block_until_ready(res.n_iter)
+        jax.effects_barrier()                  # every iteration's callback has run
+    finally:
+        bar.close()
+        _PROGRESS["bar"] = None
+    return res
 
 
 __all__ = ["EMResult", "fit_em", "prepare_em", "run_prepared", "PreparedEM", "expected_counts", "clamp_from_labels",

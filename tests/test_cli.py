@@ -154,9 +154,14 @@ def small_traces(tmp_path_factory):
 
 
 @pytest.mark.parametrize("method", ["em", "count", "gradient"])
-def test_learn_each_method_from_the_command_line(small_traces, tmp_path, method):
+def test_learn_each_method_from_the_command_line(small_traces, tmp_path, method, capsys):
     out = tmp_path / "p.json"
-    assert _run(["learn", "--traces", small_traces, "--method", method, "--max-iter", 2, "--out", out]) == 0
+    capsys.readouterr()
+    assert _run(["learn", "--traces", small_traces, "--method", method, "--max-iter", 2, "--tol", 0, "--out",
+                 out]) == 0
+    said = capsys.readouterr().out
+    if method == "em":      # what happened, not just "wrote": 2 iterations at tol 0 is the iteration cap
+        assert "2 iterations, NOT converged: stopped at --max-iter 2, final log-likelihood -" in said, said
     params, spec, prov = load_params(out)
     assert prov["method"] == method and prov["data"] == str(small_traces)
     if method == "gradient":

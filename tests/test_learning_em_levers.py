@@ -10,6 +10,7 @@ from scipy.optimize import minimize
 
 from hhmm_jax.params import default_params
 from hhmm_jax.sampling import reference_spec, sample
+from hhmm_jax.spec import paper_spec
 from learning.counting import estimate_noisy_or, estimate_noisy_or_soft, fit_supervised, label_counts
 from learning.em import (DEFAULT_EM_SETTING, EM_SETTINGS, DirichletPrior, em_settings, fit_em, label_fraction,
                          restart_inits)
@@ -317,3 +318,36 @@ def test_named_settings():
     for name in EM_SETTINGS:
         res = fit_em(default_params(REF), tr.batch, REF, max_iter=2, **em_settings(name))
         assert all(np.all(np.isfinite(np.asarray(x))) for x in res.params)
+
+
+def test_progress_bar_counts_the_iterations_and_changes_nothing(monkeypatch):
+    import tqdm.auto
+
+    from learning.em import fit_em
+    bars = []
+
+    class Bar:                                     # stands in for tqdm: records what the loop reports
+        def __init__(self, total, **kw):
+            self.total, self.n, self.postfix, self.closed = total, 0, None, False
+            bars.append(self)
+
+        def update(self, n):
+            self.n += n
+
+        def set_postfix(self, **kw):
+            self.postfix = kw
+
+        def close(self):
+            self.closed = True
+    monkeypatch.setattr(tqdm.auto, "tqdm", Bar)
+    spec = paper_spec()
+    init = default_params(spec)
+    batch = sample(jax.random.PRNGKey(3), spec, init, 8).batch
+    quiet = fit_em(init, batch, spec, max_iter=4, tol=0.0, prior=1.0)
+    shown = fit_em(init, batch, spec, max_iter=4, tol=0.0, prior=1.0, progress=True)
+    assert len(bars) == 1 and bars[0].closed and bars[0].total == 4 and bars[0].n == int(shown.n_iter) == 4
+    assert "log_likelihood" in bars[0].postfix
+    for a, b in zip(quiet.params, shown.params):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="progress: expected True or False"):
+        fit_em(init, batch, spec, max_iter=2, progress="yes")
