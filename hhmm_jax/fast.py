@@ -52,7 +52,8 @@ work on batches sharded over the plan axis (see :mod:`hhmm_jax.sharding`).
 from __future__ import annotations
 
 import functools
-from typing import Sequence
+import warnings
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -516,6 +517,21 @@ def _fast(params, batch, method, outputs, out_dtype, unroll, masks, block_plans,
                         res.get("p_up_action_end"), res.get("log_likelihood"), res.get("model_log_likelihood"))
 
 
+def with_scan_fallback(name: str, method: str, chosen: str, run: Callable[[str], object]):
+    """``run(chosen)``; if the automatically chosen Pallas kernel cannot be built or run here (its
+    lowering is missing or fails), warn in one line and return ``run("scan")``, the XLA scan engine
+    (same results to float32 rounding). An explicit ``method="pallas"`` still raises."""
+    if chosen != "pallas" or method != "auto":
+        return run(chosen)
+    try:
+        return run("pallas")
+    except Exception as e:  # noqa: BLE001 -- any failure to lower, compile or launch the kernel
+        warnings.warn(f"{name}: the Pallas kernel is unavailable here ({type(e).__name__}: {str(e)[:200]}); "
+                      "using the XLA scan engine (method='scan' skips the kernel, method='pallas' raises)",
+                      RuntimeWarning, stacklevel=3)
+        return run("scan")
+
+
 METHODS = ("auto", "pallas", "scan", "exact")
 """The engines :func:`filter_fast` and :func:`~hhmm_jax.fast_viterbi.viterbi_fast` accept."""
 
@@ -563,7 +579,8 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
         fields not asked for are ``None``. ``("p_up",)`` is the benchmark's output.
       out_dtype: dtype of the probability outputs (``float32`` or ``bfloat16``);
         the recursion itself is always float32.
-      method: ``"auto"`` (Pallas on a GPU where it applies, else the scan),
+      method: ``"auto"`` (Pallas on a GPU where it applies, else the scan; if the kernel
+        cannot be built or run, a one-line warning and the scan: :func:`with_scan_fallback`),
         ``"pallas"``, ``"scan"`` or ``"exact"`` (the reference path).
       dtype: ``float32`` (fast engines) or ``float64`` (falls back to :func:`filter_exact`).
       unroll: time steps a loop iteration: ``lax.scan`` unrolling of the scan engine,
@@ -617,12 +634,12 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
                 "log_likelihood": "log_likelihood" in outputs, "model_log_likelihood": "log_likelihood" in outputs,
                 "log_odds_action_end": "p_up_action_end" in outputs}
         return FilterResult(*(v if keep[k] else None for k, v in full._asdict().items()))
-    if unroll is None:
-        unroll = PALLAS_UNROLL if chosen == "pallas" else 1
-    return _fast(params, batch, chosen, outputs, out_dt, int(unroll), masks,
-                 int(block_plans), int(num_warps), bool(interpret), default_chunk_plans(chunk_plans), bool(prefetch),
-                 bool(fast_reciprocal))
+    def run(engine: str) -> FilterResult:
+        steps = (PALLAS_UNROLL if engine == "pallas" else 1) if unroll is None else int(unroll)
+        return _fast(params, batch, engine, outputs, out_dt, steps, masks, int(block_plans), int(num_warps),
+                     bool(interpret), default_chunk_plans(chunk_plans), bool(prefetch), bool(fast_reciprocal))
+    return with_scan_fallback("filter_fast", method, chosen, run)
 
 
-__all__ = ["filter_fast", "choose_method", "check_method", "pallas_applicable", "ALL_OUTPUTS", "METHODS", "OUT_DTYPES",
-           "PALLAS_UNROLL", "fori_unrolled"]
+__all__ = ["filter_fast", "choose_method", "check_method", "pallas_applicable", "with_scan_fallback", "ALL_OUTPUTS",
+           "METHODS", "OUT_DTYPES", "PALLAS_UNROLL", "fori_unrolled"]

@@ -34,7 +34,7 @@ from hhmm_jax.batch import PlanBatch
 from hhmm_jax.chain import emission_log_likelihood, kahan_add
 from hhmm_jax.fast import (MAX_K_BITS, _emission_rows, _triton_params, _unpack, block_size, check_method, check_unroll,
                            default_chunk_plans, fori_unrolled, kernel_in_specs, kernel_inputs, over_plan_chunks,
-                           pad_to_blocks, pallas_applicable, step_masks, symbols_at)
+                           pad_to_blocks, pallas_applicable, step_masks, symbols_at, with_scan_fallback)
 from hhmm_jax.inference import (ViterbiResult, check_compatible, check_param_values, resolve_dtype, viterbi_exact,
                                 viterbi_result)
 from hhmm_jax.params import HHMMParams
@@ -301,8 +301,9 @@ def viterbi_fast(params: HHMMParams, batch: PlanBatch, *, method: str = "auto", 
         chosen, _ = choose_method(params, batch, method, dtype)
     if chosen == "exact":
         return viterbi_exact(params, batch, dtype=dtype)
-    return _fast_viterbi(params, batch, chosen, int(block_plans), int(num_warps), bool(interpret), bool(fused),
-                         default_chunk_plans(chunk_plans), int(unroll))
+    return with_scan_fallback("viterbi_fast", method, chosen, lambda engine: _fast_viterbi(
+        params, batch, engine, int(block_plans), int(num_warps), bool(interpret), bool(fused),
+        default_chunk_plans(chunk_plans), int(unroll)))
 
 
 __all__ = ["viterbi_fast", "choose_method"]
