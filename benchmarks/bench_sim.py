@@ -7,7 +7,8 @@ C MuJoCo: ``mujoco.rollout`` stepping the same model for the same number of
 physics steps with a fixed open-loop drive/grasp control pattern (physics
 only, no controller or sensors) on ``--threads`` host threads.
 
-``--variants`` times the same rollout on modified models (speed levers,
+``--variants`` times the same rollout on modified models
+(``SimConfig(variant=...)``, :data:`mjx_env.world.MODEL_VARIANTS`; speed levers,
 not adopted physics: see benchmarks/LOG.md): ``iter2`` (2 solver iterations, 4
 line-search iterations), ``cg`` (the CG solver), ``capsule_fingers``
 (finger boxes as capsules: capsule-sphere/capsule-capsule collisions instead
@@ -51,15 +52,17 @@ def main(argv=None):
         os.environ["JAX_PLATFORMS"] = a.device
     from mjx_env import env, world
 
-    cfg = env.SimConfig(n_steps=a.steps, substeps=a.substeps, impl=a.impl)
-    load_base = world.load_model
-    m = load_base()
+    for variant in a.variants:
+        try:
+            world.check_variant(variant, "--variants")
+        except ValueError as e:
+            raise SystemExit(str(e))
+    m = world.load_model()
     ix = world.index(m)
     rows = []
     for variant in a.variants:
-        _use_variant(world, env, load_base, variant)
+        cfg = env.SimConfig(n_steps=a.steps, substeps=a.substeps, impl=a.impl, variant=variant)
         rows += _bench_sizes(a, cfg, m, ix, variant)
-    _use_variant(world, env, load_base, "base")
     print(f"{'variant':>16} {'robots':>7} {'MJX steps/s':>12} {'MJX run s':>10} {'compile s':>10} "
           f"{'C steps/s':>12} {'C threads':>9}")
     for r_ in rows:
@@ -71,43 +74,6 @@ def main(argv=None):
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(rows, fh, indent=2)
-
-
-def _modify(m, variant):
-    """Apply a speed-lever ``variant`` (module docstring) to a C model in place."""
-    import mujoco
-    named = {"lean": "iter2+capsule_fingers+cylinder_foot", "valid": "iter3+ls4+cylinder_foot"}
-    parts = named.get(variant, variant).split("+")
-    for part in parts:
-        if part == "base":
-            pass
-        elif part == "iter2":
-            m.opt.iterations, m.opt.ls_iterations = 2, 4
-        elif part == "iter3":
-            m.opt.iterations, m.opt.ls_iterations = 3, 6
-        elif part == "ls4":
-            m.opt.ls_iterations = 4
-        elif part == "cg":
-            m.opt.solver = mujoco.mjtSolver.mjSOL_CG
-        elif part == "capsule_fingers":
-            for name in ("finger_l", "finger_r"):
-                g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
-                m.geom_type[g] = mujoco.mjtGeom.mjGEOM_CAPSULE
-                m.geom_size[g] = [0.015, 0.055, 0.0]
-        elif part == "cylinder_foot":
-            g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "pin_foot")
-            m.geom_type[g] = mujoco.mjtGeom.mjGEOM_CYLINDER
-            m.geom_size[g] = [0.04, 0.01, 0.0]
-        else:
-            raise SystemExit(f"--variants: unknown variant {part!r}")
-    return m
-
-
-def _use_variant(world, env, load_base, variant):
-    """Make the simulator use the ``variant`` model: patch the loader, drop the cached model and compilations."""
-    world.load_model = lambda timestep=None: _modify(load_base(timestep), variant)
-    env._model.cache_clear()
-    env._rollout.clear_cache()
 
 
 def _bench_sizes(a, cfg, m, ix, variant):

@@ -1,8 +1,8 @@
 """Fault-free fleet outcomes of a simulator model variant (the physics check of a speed lever).
 
 Simulates ``--robots`` robots with no faults (random one-object plans, one
-chunk) for ``--steps`` observation steps on the model variant ``--variant`` of
-:mod:`benchmarks.bench_sim` and prints how many plans ended in success, in
+chunk) for ``--steps`` observation steps on the model variant ``--variant``
+(``SimConfig(variant=...)``, :data:`mjx_env.world.MODEL_VARIANTS`) and prints how many plans ended in success, in
 failure, or were still running at the last step, and the steps the finished
 plans took. With the pinned model a healthy robot should rarely fail; a lever
 that makes grasps fail here changes the physics. To run the simulator's tests
@@ -22,7 +22,7 @@ import argparse
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--variant", default="base", help="a bench_sim.py model variant (default base)")
+    ap.add_argument("--variant", default="base", help="a model variant, mjx_env.world.MODEL_VARIANTS (default base)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--steps", type=int, default=160, help="observation steps per robot (default 160)")
     ap.add_argument("--robots", type=int, default=32)
@@ -30,14 +30,17 @@ def main(argv=None):
     import jax
     import numpy as np
 
-    from benchmarks.bench_sim import _use_variant, last_action, plans_finished
+    from benchmarks.bench_sim import last_action, plans_finished
     from hhmm_jax.spec import STATUS_CODES
-    from mjx_env import env, world
+    from mjx_env import env
     from mjx_env.faults import FaultRates
     from mjx_env.fleet import simulate_fleet
 
-    _use_variant(world, env, world.load_model, a.variant)
-    tr = simulate_fleet(jax.random.key(a.seed), env.SimConfig(n_steps=a.steps), n_robots=a.robots,
+    try:
+        cfg = env.SimConfig(n_steps=a.steps, variant=a.variant)
+    except ValueError as e:
+        raise SystemExit(str(e))
+    tr = simulate_fleet(jax.random.key(a.seed), cfg, n_robots=a.robots,
                         rates=FaultRates(0.0, 0.0, 0.0, 0.0), chunk_size=a.robots, progress=False)
     last_k, last = last_action(tr.batch)
     done = plans_finished(tr.batch)

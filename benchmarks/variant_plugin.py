@@ -1,12 +1,28 @@
-"""pytest plugin: run the simulator on the :mod:`benchmarks.bench_sim` model variant named by
-``$HHMM_MJX_VARIANT`` (see :mod:`benchmarks.healthy_fleet`)::
+"""pytest plugin: run the simulator's tests on the physics variant named by ``$HHMM_MJX_VARIANT``
+(:data:`mjx_env.world.MODEL_VARIANTS`, see :mod:`benchmarks.healthy_fleet`)::
 
     HHMM_MJX_VARIANT=iter3 .venv/bin/python -m pytest tests/test_mjx_env.py -p benchmarks.variant_plugin
+
+It makes ``variant`` default to that variant in every ``SimConfig`` built
+after it loads (a subclass replaces ``mjx_env.env.SimConfig``); code that
+names a variant explicitly, and C MuJoCo's own model in
+``test_mjx_matches_c_mujoco``, are unaffected.
 """
 
+import dataclasses
 import os
 
-from benchmarks.bench_sim import _use_variant
 from mjx_env import env, world
 
-_use_variant(world, env, world.load_model, os.environ.get("HHMM_MJX_VARIANT", "base"))
+VARIANT = os.environ.get("HHMM_MJX_VARIANT", "base")
+world.check_variant(VARIANT, "$HHMM_MJX_VARIANT")
+
+
+@dataclasses.dataclass(frozen=True)
+class VariantSimConfig(env.SimConfig):
+    """``SimConfig`` whose ``variant`` defaults to ``$HHMM_MJX_VARIANT``."""
+
+    variant: str = VARIANT
+
+
+env.SimConfig = VariantSimConfig

@@ -2,6 +2,7 @@
 
 Modules: :mod:`world` (MJCF, model), :mod:`plans` (plans, validation, scenarios),
 :mod:`faults` (fault injection + ground truth), :mod:`sensors` (readings -> symbols),
+:mod:`channels` (the channel table shared by the environment and the fleet),
 :mod:`controller` (state machine + observer), :mod:`env` (reset/step/rollout),
 :mod:`fleet` (chunked, resumable runs -> ``hhmm_jax.traces.Traces``).
 """

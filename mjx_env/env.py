@@ -22,6 +22,7 @@ import numpy as np
 from mujoco import mjx
 
 from mjx_env import world
+from mjx_env.channels import FAULTS, Readings, record_symbols
 from mjx_env.controller import CtlState, act, advance, init_ctl
 from mjx_env.faults import Faults
 from mjx_env.plans import MOVE_TO_LOC, PlanArrays
@@ -56,6 +57,9 @@ class SimConfig:
         robots of one rollout (a fleet chunk), ``njmax`` the constraint rows a
         robot. The defaults are about twice what the JAX implementation
         allocates for this model (14 contacts, 59 constraint rows).
+      variant: the physics model, ``"base"`` (the MJCF as pinned) or a speed-lever
+        variant of :data:`mjx_env.world.MODEL_VARIANTS` (``"iter3"``, ``"valid"``,
+        ``"iter2+cylinder_foot"``, ...; benchmarks/LOG.md says which keep the physics).
     """
 
     n_steps: int = 240
@@ -69,6 +73,7 @@ class SimConfig:
     impl: str = "jax"
     warp_contacts_per_robot: int = 28
     warp_constraints_per_robot: int = 128
+    variant: str = "base"
 
     def __post_init__(self):
         if self.impl not in IMPLS:
@@ -76,6 +81,7 @@ class SimConfig:
         if self.impl == "warp" and importlib.util.find_spec("warp") is None:
             raise ValueError("SimConfig.impl='warp' needs the warp-lang package: pip install 'mujoco-mjx[warp]' "
                              "(warp-lang==1.18.0 for mujoco-mjx 3.17.0), or use impl='jax'")
+        world.check_variant(self.variant, "SimConfig.variant")
         for f in ("n_steps", "substeps", "max_plan_actions", "max_exec_actions", "warp_contacts_per_robot",
                   "warp_constraints_per_robot"):
             if int(getattr(self, f)) < 1:
@@ -98,11 +104,14 @@ class Record(NamedTuple):
     plan_idx: Any      # [] int32
     atype: Any         # [] int32
     target: Any        # [] int32 slot / zone
+    focus: Any         # [] int32 slot a shared model's per-slot channels read: the target object, the held
+                       #    object during move_to_loc, -1 none
     finished: Any      # [] bool
     success: Any       # [] bool
-    symbols: Any       # [5] int8: vis_sim, vis_size, pose_offset, pressure, scene (of the target)
-    z: Any             # [4] bool manifesting: vision(target), localization, gripper, external(target)
-    active: Any        # [7] bool fault active: vision slots 0-2, localization, gripper, external slots 0-2
+    symbols: Any       # [SYMBOL_OFFSETS[-1]] int8: every channel of mjx_env.channels.CHANNELS, per slot where per-slot
+    z: Any             # [FAULT_OFFSETS[-1]] bool manifesting, mjx_env.channels.FAULTS layout (vision slots 0-2,
+                       #    localization, gripper, external slots 0-2)
+    active: Any        # [FAULT_OFFSETS[-1]] bool fault active (onset reached; external: the event's slot), same layout
     pose: Any          # [3] true
     belief: Any        # [3]
     feature: Any       # [3]
@@ -110,10 +119,15 @@ class Record(NamedTuple):
     touch: Any         # [2] true touch (N)
 
 
-@functools.lru_cache(maxsize=4)
-def _model(impl: str = "jax"):
-    m = world.load_model()
+@functools.lru_cache(maxsize=8)
+def _model(impl: str = "jax", variant: str = "base"):
+    m = world.load_model(variant=variant)
     return m, world.put_model(m, impl=impl), world.index(m)
+
+
+def _truth(flags: dict):
+    """Ground-truth flags by failure type -> one vector in :data:`mjx_env.channels.FAULTS` order."""
+    return jnp.concatenate([jnp.reshape(flags[f.failure_type], (-1,)) for f in FAULTS])
 
 
 def _cast(tree):
@@ -121,12 +135,12 @@ def _cast(tree):
         lambda x: x.astype(F32) if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
 
 
-def reset(object_xy, key, data0=None) -> EnvState:
+def reset(object_xy, key, data0=None, variant: str = "base") -> EnvState:
     """Initial state of one robot: robot at the origin facing +x, objects at ``object_xy`` [3, 2].
 
     ``data0``: the ``mjx.Data`` to start from (the Warp backend's fleet-sized
-    template); by default a fresh JAX-implementation ``Data``."""
-    m, mx, ix = _model("jax")
+    template); by default a fresh JAX-implementation ``Data`` of the model ``variant``."""
+    m, mx, ix = _model("jax", variant)
     d = _cast(mjx.make_data(mx)) if data0 is None else data0
     qpos = d.qpos
     for s in range(3):
@@ -143,7 +157,7 @@ def reset(object_xy, key, data0=None) -> EnvState:
 
 def step(cfg: SimConfig, plan, faults: Faults, state: EnvState, t):
     """One observation step of one robot. ``plan``: a row of :class:`PlanArrays`; ``faults``: a row of Faults."""
-    m, mx, ix = _model(cfg.impl)
+    m, mx, ix = _model(cfg.impl, cfg.variant)
     nz, th = cfg.noise, cfg.thresholds
     d, ctl = state.data, state.ctl
     g = jax.random.normal(jax.random.fold_in(state.key, t), (16,), F32)
@@ -176,29 +190,31 @@ def step(cfg: SimConfig, plan, faults: Faults, state: EnvState, t):
     del ev_jump
     ctl = ctl._replace(belief=belief)
 
-    # ---- perception of the current target ----------------------------------------------
+    # ---- perception: the camera sees every object slot in its view --------------------------
     p = jnp.clip(ctl.p, 0, cfg.max_plan_actions - 1)
     atype, target = plan.action_type[p], plan.action_target[p]
     s = jnp.clip(target, 0, 2)
+    gs = jax.random.normal(jax.random.fold_in(jax.random.fold_in(state.key, t), 1), (3, 7), F32)
     obj_xyz = jnp.stack([qpos[ix.obj_q[k]:ix.obj_q[k] + 3] for k in range(3)])
-    obj_pos = obj_xyz[s]
-    rel = S.to_frame(pose, obj_pos[:2])
-    vis = S.in_view(rel) & (atype != MOVE_TO_LOC)
-    vis_on = t >= faults.vis_onset[s]
-    det_rel = rel + nz.detect_xy * g[6:8] + jnp.where(vis_on, jnp.stack([0.0, faults.vis_offset[s]]), 0.0)
-    size_ratio = (1.0 + nz.size * g[8]) * jnp.where(vis_on, faults.vis_size[s], 1.0)
-    lowsim = vis_on & faults.vis_lowsim[s]
-    score = jnp.where(lowsim, nz.sim_faulty_mean + nz.sim_faulty_std * g[9], 0.92 + nz.sim * g[9])
-    depth_rel = rel + nz.depth_xy * g[10:12]
-    depth_world = S.from_frame(feature, depth_rel)
-    depth_z = obj_pos[2] + 0.01 * g[12]
+    rel = S.to_frame(pose, obj_xyz[:, :2])                                         # [3, 2]
+    vis = S.in_view(rel)                                                           # [3]
+    vis_on = t >= faults.vis_onset                                                 # [3]
+    lateral = jnp.where(vis_on, faults.vis_offset, 0.0)
+    det_rel = rel + nz.detect_xy * gs[:, 0:2] + jnp.stack([jnp.zeros(3, F32), lateral], -1)
+    size_ratio = (1.0 + nz.size * gs[:, 2]) * jnp.where(vis_on, faults.vis_size, 1.0)
+    lowsim = vis_on & faults.vis_lowsim
+    score = jnp.where(lowsim, nz.sim_faulty_mean + nz.sim_faulty_std * gs[:, 3], 0.92 + nz.sim * gs[:, 3])
+    depth_rel = rel + nz.depth_xy * gs[:, 4:6]
+    depth_world = S.from_frame(feature, depth_rel)                                 # [3, 2]
+    depth_z = obj_xyz[:, 2] + 0.01 * gs[:, 6]
     touch_true = d.sensordata[jnp.array(ix.touch)]
     grip_on = t >= faults.grip_onset
     touch = touch_true + nz.touch * g[13:15]
     touch = jnp.where(grip_on & (faults.grip_mode == 2), nz.touch * jnp.abs(g[13:15]), touch)
-    sense = dict(feature=feature, det_rel=det_rel, det_vis=vis, depth_rel=depth_rel, depth_world=depth_world, depth_z=depth_z,
-                 depth_vis=vis, touch=touch)
-    map_before = ctl.scene_xy[s]
+    sense = dict(feature=feature, det_rel=det_rel[s], det_vis=vis[s], depth_rel=depth_rel[s],
+                 depth_world=depth_world[s], depth_z=depth_z[s], depth_vis=vis[s], touch=touch)
+    map_before = ctl.scene_xy                                                      # [3, 2]
+    focus = jnp.where(atype != MOVE_TO_LOC, s, ctl.held)
 
     # ---- controller + observer -------------------------------------------------------------
     running = ~ctl.done
@@ -209,23 +225,20 @@ def step(cfg: SimConfig, plan, faults: Faults, state: EnvState, t):
     v, w, lift, finger = cmd
     v, w = jnp.where(running, v, 0.0), jnp.where(running, w, 0.0)
 
-    # ---- symbols and ground truth of this step ---------------------------------------------
-    map_rel = S.to_frame(feature, map_before)
-    sym = jnp.stack([
-        S.similarity_symbol(score, vis, th),
-        S.size_symbol(size_ratio, vis, th),
-        S.pose_symbol(S.pose_offset(odom, feature, th), th),
-        S.pressure_symbol(touch, info["expect_grip"], th),
-        S.scene_symbol(jnp.linalg.norm(depth_world - map_before), vis, S.in_view(map_rel), th)])
+    # ---- symbols (mjx_env.channels) and ground truth of this step -----------------------------
+    readings = Readings(score=score, visible=vis, size_ratio=size_ratio, pose_offset=S.pose_offset(odom, feature, th),
+                        touch=touch, expect_grip=info["expect_grip"],
+                        scene_dist=jnp.linalg.norm(depth_world - map_before, axis=-1),
+                        map_in_view=S.in_view(S.to_frame(feature, map_before)))
     loc_err = jnp.linalg.norm(belief[:2] - pose[:2]) + 0.3 * jnp.abs(S.wrap(belief[2] - pose[2]))
     ext_happened = t >= faults.ext_onset
-    zf = jnp.stack([vis_on & vis,
-                    loc_on & (loc_err > 0.05),
-                    grip_on & (info["engaged"] | info["expect_grip"]),
-                    ext_happened & (es == s) & (jnp.linalg.norm(map_before - obj_pos[:2]) > 0.15)])
-    active = jnp.concatenate([t >= faults.vis_onset, jnp.stack([loc_on, grip_on]),
-                              ext_happened & (jnp.arange(3) == es)])
-    rec = Record(jnp.where(running, ctl.e, -1), ctl.p, atype, target, fin, fin & ok, sym, zf, active,
+    ext_here = ext_happened & (jnp.arange(3) == es)
+    manifesting = dict(vision=vis_on & vis, localization=loc_on & (loc_err > 0.05),
+                       gripper=grip_on & (info["engaged"] | info["expect_grip"]),
+                       external=ext_here & (jnp.linalg.norm(map_before - obj_xyz[:, :2], axis=-1) > 0.15))
+    fault_on = dict(vision=vis_on, localization=loc_on, gripper=grip_on, external=ext_here)
+    rec = Record(jnp.where(running, ctl.e, -1), ctl.p, atype, target, focus, fin, fin & ok,
+                 record_symbols(readings, th), _truth(manifesting), _truth(fault_on),
                  pose, belief, feature, obj_xyz, touch_true)
 
     ctl3 = advance(ctl2, fin, ok, atype, plan.n_actions, jnp.asarray(cfg.retries, jnp.int32),
@@ -267,7 +280,7 @@ def rollout(cfg: SimConfig, plans: PlanArrays, faults: Faults, keys):
     (MJX's internals mix dtypes under x64).
     """
     with jax.enable_x64(False):
-        _model("jax"), _model(cfg.impl)   # built outside the trace (lru_cache keys on the argument as passed)
+        _model("jax", cfg.variant), _model(cfg.impl, cfg.variant)   # built outside the trace (lru_cache keys on the argument as passed)
         plans = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32 if np.asarray(x).dtype.kind == "f"
                                                             else (bool if np.asarray(x).dtype == bool else np.int32)), plans)
         faults = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32 if np.asarray(x).dtype.kind == "f"
@@ -283,11 +296,11 @@ def _rollout(cfg: SimConfig, plans: PlanArrays, faults: Faults, keys):
     data0 = None
     if cfg.impl == "warp":   # Warp preallocates contacts for the whole fleet: one template, batched by vmap
         n_robots = keys.shape[0]
-        data0 = mjx.make_data(_model(cfg.impl)[0], impl="warp", naconmax=n_robots * cfg.warp_contacts_per_robot,
+        data0 = mjx.make_data(_model(cfg.impl, cfg.variant)[0], impl="warp", naconmax=n_robots * cfg.warp_contacts_per_robot,
                               njmax=cfg.warp_constraints_per_robot)
 
     def one(plan, flt, key):
-        st = reset(plan.object_xy, key, data0)
+        st = reset(plan.object_xy, key, data0, cfg.variant)
         _, recs = jax.lax.scan(lambda s_, t: step(cfg, plan, flt, s_, t), st,
                                jnp.arange(cfg.n_steps, dtype=jnp.int32))
         return recs

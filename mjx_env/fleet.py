@@ -23,6 +23,13 @@ Ground truth (per model, on the batch's padded axes):
     is engaged (fingers commanded closed, or a grip expected); external: the
     moved/removed object is the action's target and the robot's scene map of it
     is > 15 cm off the truth.
+
+Extras (leading axis ``B``): the :class:`~mjx_env.faults.Faults` fields,
+``object_slot`` ``[B, 3]`` (world slot of each plan object, -1 padding), the
+true ``pose``/``belief``/``obj_xyz``/``touch`` per step, and ``all_symbols``
+``[B, T, M, C]`` int8: every model's symbols at every step, passive steps
+included (what the sensors read whether or not the model is related to the
+running action; the no-relations baseline reads these).
 """
 
 from __future__ import annotations
@@ -39,6 +46,7 @@ from hhmm_jax.spec import Spec, instantiate_models, paper_spec
 from hhmm_jax.traces import Labels, Traces, load_traces, save_traces
 from hhmm_jax.fileio import FileFormatError
 from mjx_env import world
+from mjx_env.channels import CHANNELS, FAULT_OFFSETS, FAULTS, N_SLOTS, SYMBOL_OFFSETS, channel_map, fault_index
 from mjx_env.env import SimConfig, rollout
 from mjx_env.faults import FaultRates, Faults, sample_faults
 from mjx_env.plans import SimPlan, plans_to_arrays, random_plans
@@ -50,13 +58,31 @@ def _n_models(spec: Spec) -> int:
     return len(instantiate_models(spec, list(world.OBJECT_CLASSES)))
 
 
+def _pick(table, offset: int, per_slot: bool, slot, missing: int):
+    """Column ``offset`` of ``table`` ``[T, W]`` (a per-robot entry), or for a per-slot entry
+    column ``offset + slot`` with ``slot`` ``[T]`` (``missing`` where ``slot`` < 0) -> ``[T]``."""
+    if not per_slot:
+        return table[:, offset]
+    slot = np.broadcast_to(slot, table.shape[:1])
+    v = table[np.arange(table.shape[0]), offset + np.clip(slot, 0, None)]
+    return np.where(slot >= 0, v, missing)
+
+
 def records_to_traces(rec, plans: Sequence[SimPlan], faults: Faults, cfg: SimConfig, spec: Spec) -> Traces:
-    """Convert per-step records (``Record`` of ``[B, T, ...]`` arrays) into Traces."""
+    """Convert per-step records (``Record`` of ``[B, T, ...]`` arrays) into Traces.
+
+    Every model's symbols come from the channel table (:mod:`mjx_env.channels`,
+    checked against ``spec``) at every step, also where the model is passive:
+    they are kept as ``extras["all_symbols"]`` ``[B, T, M, C]`` int8, and the
+    batch's ``symbols`` are these on the models' active steps (``-1`` elsewhere).
+    """
+    cmap = channel_map(spec)
+    fidx = [fault_index(n) for n in spec.failure_type_names]
     rec = {k: np.asarray(v) for k, v in rec._asdict().items()}
     B, T = rec["exec_idx"].shape
-    K, M = cfg.max_exec_actions, _n_models(spec)
-    names = spec.failure_type_names
+    K, M, C = cfg.max_exec_actions, _n_models(spec), spec.n_channels
     hplans, zs, uacts = [], [], []
+    all_symbols = np.full((B, T, M, C), -1, np.int8)
     for b, sp in enumerate(plans):
         ex = rec["exec_idx"][b]
         slot_of = [world.OBJECT_CLASSES.index(c) for _, c in sp.objects]
@@ -73,40 +99,25 @@ def records_to_traces(rec, plans: Sequence[SimPlan], faults: Faults, cfg: SimCon
             typ = spec.action_types[at]
             target = world.ZONES[tg] if typ == "move_to_loc" else objnames[slot_of.index(tg)]
             status = STATUS[bool(rec["success"][b, t1])] if rec["finished"][b, t1] else "running"
-            acts.append((typ, target, t0, t1 + 1, status, tg))
+            acts.append((typ, target, t0, t1 + 1, status))
         Tp = acts[-1][3]
-        C = spec.n_channels
+        syms, zrec, focus = rec["symbols"][b, :Tp], rec["z"][b, :Tp], rec["focus"][b, :Tp]
+        ends = rec["active"][b, [a[3] - 1 for a in acts]]                     # [K_b, FAULT_OFFSETS[-1]]
         sym = np.full((Tp, len(models), C), -1, np.int8)
-        z = np.full((Tp, len(models)), -1, np.int8)
+        z = np.zeros((Tp, len(models)), np.int8)
         ua = np.zeros((len(acts), len(models)), np.int8)
         for m, mi in enumerate(models):
-            ft = names[mi.failure_type]
-            slot = slot_of[mi.object_index] if mi.object_index >= 0 else -1
-            for k, (typ, _, t0, t1, _, tg) in enumerate(acts):
-                on_obj = typ != "move_to_loc" and tg == slot
-                act = rec["active"][b, t1 - 1]
-                sl = slice(t0, t1)
-                if ft == "vision":
-                    if on_obj:
-                        sym[sl, m, :2] = rec["symbols"][b, sl, :2]
-                    z[sl, m] = rec["z"][b, sl, 0]
-                    ua[k, m] = act[slot]
-                elif ft == "localization":
-                    sym[sl, m, 0] = rec["symbols"][b, sl, 2]
-                    z[sl, m] = rec["z"][b, sl, 1]
-                    ua[k, m] = act[3]
-                elif ft == "gripper":
-                    sym[sl, m, 0] = rec["symbols"][b, sl, 3]
-                    z[sl, m] = rec["z"][b, sl, 2]
-                    ua[k, m] = act[4]
-                elif ft == "external":
-                    if slot < 0 or on_obj:
-                        sym[sl, m, 0] = rec["symbols"][b, sl, 4]
-                    z[sl, m] = rec["z"][b, sl, 3]
-                    ua[k, m] = act[5:8].any() if slot < 0 else act[5 + slot]
-                else:
-                    raise ValueError(f"spec: the simulator has no sensors for failure type {ft!r}")
-        hplans.append(Plan(tuple(sp.objects), tuple(Action(a[0], a[1], a[2], a[3], a[4]) for a in acts), sym))
+            own = slot_of[mi.object_index] if mi.object_index >= 0 else -1
+            slot = own if own >= 0 else focus
+            for c, j in enumerate(cmap[mi.failure_type]):
+                sym[:, m, c] = _pick(syms, SYMBOL_OFFSETS[j], CHANNELS[j].per_slot, slot, -1)
+            f = fidx[mi.failure_type]
+            off, per_slot = FAULT_OFFSETS[f], FAULTS[f].per_slot
+            z[:, m] = _pick(zrec, off, per_slot, slot, 0)
+            ua[:, m] = (ends[:, off + own] if own >= 0 else ends[:, off:off + N_SLOTS].any(1)) if per_slot \
+                else ends[:, off]
+        all_symbols[b, :Tp, :len(models)] = sym
+        hplans.append(Plan(tuple(sp.objects), tuple(Action(*a) for a in acts), sym))
         zs.append(z)
         uacts.append(ua)
     batch = build_batch(hplans, spec, shape=(B, T, K, M))
@@ -133,7 +144,7 @@ def records_to_traces(rec, plans: Sequence[SimPlan], faults: Faults, cfg: SimCon
         for j, (_, c) in enumerate(sp.objects):
             obj_slot[b, j] = world.OBJECT_CLASSES.index(c)
     extras = {k: np.asarray(v) for k, v in faults._asdict().items()}
-    extras.update(object_slot=obj_slot, pose=rec["pose"].astype(np.float32),
+    extras.update(all_symbols=all_symbols, object_slot=obj_slot, pose=rec["pose"].astype(np.float32),
                   belief=rec["belief"].astype(np.float32), obj_xyz=rec["obj_xyz"].astype(np.float32),
                   touch=rec["touch"].astype(np.float32))
     return Traces(batch, Labels(u, zl, u_action), extras)

@@ -63,13 +63,72 @@ def asset_path() -> str:
     return str(Path(__file__).resolve().parent / "assets" / ASSET)
 
 
-@functools.lru_cache(maxsize=4)
-def load_model(timestep: float | None = None) -> mujoco.MjModel:
-    """The C MuJoCo model (cached). ``timestep`` overrides the MJCF's 0.01 s."""
+MODEL_VARIANTS: dict[str, str] = {
+    "base": "the MJCF as pinned",
+    "iter2": "2 solver iterations, 4 line-search iterations",
+    "iter3": "3 solver iterations, 6 line-search iterations",
+    "ls4": "4 line-search iterations (solver iterations unchanged)",
+    "cg": "the CG solver",
+    "capsule_fingers": "finger boxes as capsules (capsule collisions instead of the convex routines)",
+    "cylinder_foot": "the pin's box foot as a cylinder",
+}
+"""Physics-model variants (speed levers, benchmarks/LOG.md); ``a+b`` applies both."""
+
+NAMED_VARIANTS: dict[str, str] = {"lean": "iter2+capsule_fingers+cylinder_foot", "valid": "iter3+ls4+cylinder_foot"}
+"""Shorthands for combinations of :data:`MODEL_VARIANTS`."""
+
+
+def variant_parts(variant: str) -> tuple[str, ...]:
+    """The :data:`MODEL_VARIANTS` entries of ``variant`` (shorthands expanded), in order."""
+    return tuple(NAMED_VARIANTS.get(variant, variant).split("+"))
+
+
+def check_variant(variant, where: str = "variant") -> None:
+    """``ValueError`` naming ``where`` unless ``variant`` is a known variant or ``a+b`` of known ones."""
+    if not isinstance(variant, str):
+        raise ValueError(f"{where}: a model variant name (str), got {type(variant).__name__}")
+    bad = [p for p in variant_parts(variant) if p not in MODEL_VARIANTS]
+    if bad:
+        raise ValueError(f"{where}: unknown model variant {bad[0]!r} in {variant!r}; known: {list(MODEL_VARIANTS)}, "
+                         f"{list(NAMED_VARIANTS)} or several joined by '+'")
+
+
+def apply_variant(m: mujoco.MjModel, variant: str) -> mujoco.MjModel:
+    """Apply the physics ``variant`` (:data:`MODEL_VARIANTS`) to the C model ``m`` in place; returns ``m``."""
+    check_variant(variant)
+    for part in variant_parts(variant):
+        if part == "iter2":
+            m.opt.iterations, m.opt.ls_iterations = 2, 4
+        elif part == "iter3":
+            m.opt.iterations, m.opt.ls_iterations = 3, 6
+        elif part == "ls4":
+            m.opt.ls_iterations = 4
+        elif part == "cg":
+            m.opt.solver = mujoco.mjtSolver.mjSOL_CG
+        elif part == "capsule_fingers":
+            for name in ("finger_l", "finger_r"):
+                g = m.geom(name).id
+                m.geom_type[g] = mujoco.mjtGeom.mjGEOM_CAPSULE
+                m.geom_size[g] = [0.015, 0.055, 0.0]
+        elif part == "cylinder_foot":
+            g = m.geom("pin_foot").id
+            m.geom_type[g] = mujoco.mjtGeom.mjGEOM_CYLINDER
+            m.geom_size[g] = [0.04, 0.01, 0.0]
+    return m
+
+
+def load_model(timestep: float | None = None, variant: str = "base") -> mujoco.MjModel:
+    """The C MuJoCo model (cached, one per ``(timestep, variant)``; do not modify it). ``timestep``
+    overrides the MJCF's 0.01 s; ``variant`` applies a physics variant (:data:`MODEL_VARIANTS`)."""
+    return _load_model(None if timestep is None else float(timestep), variant)
+
+
+@functools.lru_cache(maxsize=8)
+def _load_model(timestep: float | None, variant: str) -> mujoco.MjModel:
     m = mujoco.MjModel.from_xml_path(asset_path())
     if timestep is not None:
         m.opt.timestep = float(timestep)
-    return m
+    return apply_variant(m, variant)
 
 
 @dataclasses.dataclass(frozen=True)

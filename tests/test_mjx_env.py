@@ -234,3 +234,83 @@ def test_warp_backend_agrees_with_jax():
     recs = [env.rollout(env.SimConfig(n_steps=60, impl=impl), pa, fl, keys) for impl in ("jax", "warp")]
     assert np.abs(np.asarray(recs[0].pose) - np.asarray(recs[1].pose)).max() < 1e-3
     assert (np.asarray(recs[0].symbols) == np.asarray(recs[1].symbols)).mean() > 0.95
+
+
+# ---- the channel table (mjx_env.channels), model variants, passive sensors ----------------------
+
+def test_channel_table_matches_spec():
+    """The simulator's channel table and the paper spec agree on every failure type, channel name and
+    symbol; a spec asking for a channel or failure type the simulator lacks is refused by name."""
+    import dataclasses
+    from hhmm_jax.spec import ChannelSpec, FailureTypeSpec
+    from mjx_env import channels as ch
+    for spec in (paper_spec(), paper_spec(shared_external=False)):
+        cmap = ch.channel_map(spec)
+        for ft, row in zip(spec.failure_types, cmap):
+            table = [c for c in ch.CHANNELS if c.failure_type == ft.name]
+            assert [c.name for c in table] == [c.name for c in ft.channels]
+            assert [len(c.symbols) for c in table] == [c.n_symbols for c in ft.channels]
+            assert [ch.CHANNELS[j].name for j in row] == [c.name for c in ft.channels]
+    assert {f.failure_type for f in ch.FAULTS} == set(paper_spec().failure_type_names)
+    assert ch.SYMBOL_OFFSETS[-1] == sum(3 if c.per_slot else 1 for c in ch.CHANNELS)
+    sp = paper_spec()
+    grip = dataclasses.replace(sp.failure_types[2], channels=(ChannelSpec("current", ("ok", "high")),))
+    with pytest.raises(ValueError, match=r"failure_types\['gripper'\]\.channels\['current'\]: the simulator has no"):
+        ch.channel_map(dataclasses.replace(sp, failure_types=sp.failure_types[:2] + (grip,) + sp.failure_types[3:]))
+    loc = dataclasses.replace(sp.failure_types[1], channels=(ChannelSpec("pose_offset", ("small", "large")),))
+    with pytest.raises(ValueError, match=r"\['pose_offset'\]\.symbols: \('small', 'large'\) differ"):
+        ch.channel_map(dataclasses.replace(sp, failure_types=sp.failure_types[:1] + (loc,) + sp.failure_types[2:]))
+    extra = FailureTypeSpec("battery", False, (ChannelSpec("voltage", ("ok", "low")),))
+    with pytest.raises(ValueError, match=r"no fault injection for failure type 'battery'"):
+        ch.channel_map(dataclasses.replace(sp, failure_types=sp.failure_types + (extra,)))
+
+
+def test_record_symbols_columns():
+    """Each channel's symbols land in its columns of ``Record.symbols`` (oracle: the sensors' functions)."""
+    import jax.numpy as jnp
+    from mjx_env import channels as ch, sensors as S
+    th = S.Thresholds()
+    r = ch.Readings(score=jnp.array([0.9, 0.7, 0.5]), visible=jnp.array([True, True, False]),
+                    size_ratio=jnp.array([1.0, 1.5, 1.0]), pose_offset=jnp.array(0.1), touch=jnp.array([6.0, 0.2]),
+                    expect_grip=jnp.array(True), scene_dist=jnp.array([0.05, 0.2, 0.3]),
+                    map_in_view=jnp.array([True, True, False]))
+    out = np.asarray(ch.record_symbols(r, th))
+    assert out.dtype == np.int8 and out.shape == (ch.SYMBOL_OFFSETS[-1],)
+    o = dict(zip([c.name for c in ch.CHANNELS], ch.SYMBOL_OFFSETS))
+    np.testing.assert_array_equal(out[o["similarity"]:o["similarity"] + 3], [0, 1, -1])
+    np.testing.assert_array_equal(out[o["size_conflict"]:o["size_conflict"] + 3], [0, 1, -1])
+    assert out[o["pose_offset"]] == 1 and out[o["pressure"]] == 1       # medium offset; one finger weak
+    np.testing.assert_array_equal(out[o["scene"]:o["scene"] + 3], [0, 1, -1])
+
+
+def test_model_variants_by_config():
+    """Variants come from ``SimConfig(variant=...)`` / ``world.load_model(variant=...)``, checked by name, and
+    never alter the cached base model (the old loader patch modified the cached base model in place)."""
+    base_iters = world.load_model().opt.iterations
+    assert world.load_model(variant="iter2").opt.iterations == 2
+    assert world.load_model(variant="valid").opt.ls_iterations == 4
+    assert world.load_model().opt.iterations == base_iters
+    assert world.load_model(variant="base") is world.load_model()
+    assert env.SimConfig(variant="iter3+cylinder_foot").variant == "iter3+cylinder_foot"
+    with pytest.raises(ValueError, match=r"SimConfig\.variant: unknown model variant 'iter9'"):
+        env.SimConfig(variant="iter3+iter9")
+
+
+@pytest.mark.mjx
+@pytest.mark.timeout(300)
+def test_all_symbols_record_passive_sensors(scen):
+    """``extras['all_symbols']`` holds every model's symbols at every step: equal to the batch's on active
+    steps, and observed on passive ones too (the gripper's pressure while driving, vision of an object
+    that is in view while another is handled)."""
+    a = scen.extras["all_symbols"]
+    bt = scen.batch
+    assert a.dtype == np.int8 and a.shape == np.asarray(bt.symbols).shape
+    act = np.asarray(bt.active)[..., None] & np.ones(a.shape[-1], bool)
+    np.testing.assert_array_equal(a[act], np.asarray(bt.symbols)[act])
+    live = np.asarray(bt.step_mask)[:, :, None] & np.asarray(bt.model_mask)[:, None, :]
+    passive = live & ~np.asarray(bt.active)
+    assert np.all(a[~live] == -1)
+    g = 3      # gripper of the healthy robot 4 (two objects): observed while passive (move_to_obj, move_to_loc)
+    assert passive[4, :, g].sum() > 20 and np.all(a[4, passive[4, :, g], g, 0] >= 0)
+    vis_a = 0  # vision(A) of robot 4: passive all plan long (the plan handles B); the pin is seen at times
+    assert not np.asarray(bt.active)[4, :, vis_a].any() and (a[4, live[4, :, vis_a], vis_a, 0] >= 0).any()
