@@ -38,6 +38,7 @@ class Readings(NamedTuple):
     pose_offset: Any    # [] odometry vs. feature pose (m, + weighted yaw)
     touch: Any          # [2] measured finger pressures (N)
     expect_grip: Any    # [] bool: the controller expects to hold an object
+    grip_settling: Any  # [] bool: the fingers are closing or opening (pressure missing then)
     scene_dist: Any     # [3] depth-based position vs. the scene map (m)
     map_in_view: Any    # [3] bool: the scene map puts the slot's object in view
 
@@ -69,7 +70,7 @@ CHANNELS: tuple[Channel, ...] = (
     Channel("localization", "pose_offset", ("small", "medium", "large"), False,
             lambda r, th: S.pose_symbol(r.pose_offset, th)),
     Channel("gripper", "pressure", ("expected", "weak", "none"), False,
-            lambda r, th: S.pressure_symbol(r.touch, r.expect_grip, th)),
+            lambda r, th: S.pressure_symbol(r.touch, r.expect_grip, th, r.grip_settling)),
     Channel("external", "scene", ("consistent", "uncertain", "inconsistent"), True,
             lambda r, th: S.scene_symbol(r.scene_dist, r.visible, r.map_in_view, th)),
 )

@@ -25,7 +25,7 @@ from mjx_env import world
 from mjx_env.channels import FAULTS, Readings, record_symbols
 from mjx_env.controller import CtlState, act, advance, init_ctl
 from mjx_env.faults import Faults
-from mjx_env.plans import MOVE_TO_LOC, PlanArrays
+from mjx_env.plans import MOVE_TO_LOC, PICK_UP, PlanArrays
 from mjx_env import sensors as S
 from mjx_env.sensors import F32
 
@@ -96,6 +96,7 @@ class EnvState(NamedTuple):
     prev_pose: Any     # [3] true pose at the previous step (odometry reference)
     odom: Any          # [3] raw odometry pose (what pose_offset compares)
     key: Any
+    ext_done: Any      # [] bool: the external agent has acted
 
 
 class Record(NamedTuple):
@@ -152,7 +153,7 @@ def reset(object_xy, key, data0=None, variant: str = "base") -> EnvState:
     k1, key = jax.random.split(key)
     survey = object_xy.astype(F32) + 0.01 * jax.random.normal(k1, (3, 2), F32)   # depth survey at t=0
     z3 = jnp.zeros(3, F32)
-    return EnvState(d, init_ctl(survey), z3, z3, key)
+    return EnvState(d, init_ctl(survey), z3, z3, key, jnp.zeros((), bool))
 
 
 def step(cfg: SimConfig, plan, faults: Faults, state: EnvState, t):
@@ -163,8 +164,15 @@ def step(cfg: SimConfig, plan, faults: Faults, state: EnvState, t):
     g = jax.random.normal(jax.random.fold_in(state.key, t), (16,), F32)
 
     # ---- external agent ----------------------------------------------------------------
-    ev = t == faults.ext_onset
+    # It acts at the onset, or as soon after it as the object is not in the gripper (an agent does
+    # not snatch an object out of the closing or holding gripper: that failed put_down, which the
+    # relation table does not relate to External, or passed pick_up's check on the touch reading
+    # of the step before).
     es = faults.ext_slot
+    p0 = jnp.clip(ctl.p, 0, cfg.max_plan_actions - 1)
+    grasping = (plan.action_type[p0] == PICK_UP) & (plan.action_target[p0] == es) & (ctl.phase >= 2)
+    ev = (t >= faults.ext_onset) & ~state.ext_done & (ctl.held != es) & ~grasping
+    ext_done = state.ext_done | ev
     new_xy = jnp.where(faults.ext_remove, jnp.asarray(world.PARK_XY, F32)[es], faults.ext_xy)
     qpos, qvel = d.qpos, d.qvel
     for s in range(3):
@@ -212,7 +220,8 @@ def step(cfg: SimConfig, plan, faults: Faults, state: EnvState, t):
     touch = touch_true + nz.touch * g[13:15]
     touch = jnp.where(grip_on & (faults.grip_mode == 2), nz.touch * jnp.abs(g[13:15]), touch)
     sense = dict(feature=feature, det_rel=det_rel[s], det_vis=vis[s], depth_rel=depth_rel[s],
-                 depth_world=depth_world[s], depth_z=depth_z[s], depth_vis=vis[s], touch=touch)
+                 depth_world=depth_world[s], depth_z=depth_z[s], depth_vis=vis[s], touch=touch,
+                 lift_q=qpos[ix.lift_q], recognised=vis[s] & (score[s] >= th.sim_high))
     map_before = ctl.scene_xy                                                      # [3, 2]
     focus = jnp.where(atype != MOVE_TO_LOC, s, ctl.held)
 
@@ -226,12 +235,15 @@ def step(cfg: SimConfig, plan, faults: Faults, state: EnvState, t):
     v, w = jnp.where(running, v, 0.0), jnp.where(running, w, 0.0)
 
     # ---- symbols (mjx_env.channels) and ground truth of this step -----------------------------
+    # The scene map as the robot holds it when it compares: a held object is believed in the
+    # gripper now (the map of the step before lagged a driving robot by ~5 cm: false "uncertain").
+    scene_map = jnp.where((jnp.arange(3) == ctl.held)[:, None], ctl2.scene_xy, map_before)
     readings = Readings(score=score, visible=vis, size_ratio=size_ratio, pose_offset=S.pose_offset(odom, feature, th),
-                        touch=touch, expect_grip=info["expect_grip"],
-                        scene_dist=jnp.linalg.norm(depth_world - map_before, axis=-1),
-                        map_in_view=S.in_view(S.to_frame(feature, map_before)))
+                        touch=touch, expect_grip=info["expect_grip"], grip_settling=info["settling"],
+                        scene_dist=jnp.linalg.norm(depth_world - scene_map, axis=-1),
+                        map_in_view=S.in_view(S.to_frame(feature, scene_map)))
     loc_err = jnp.linalg.norm(belief[:2] - pose[:2]) + 0.3 * jnp.abs(S.wrap(belief[2] - pose[2]))
-    ext_happened = t >= faults.ext_onset
+    ext_happened = ext_done
     ext_here = ext_happened & (jnp.arange(3) == es)
     manifesting = dict(vision=vis_on & vis, localization=loc_on & (loc_err > 0.05),
                        gripper=grip_on & (info["engaged"] | info["expect_grip"]),
@@ -263,7 +275,7 @@ def step(cfg: SimConfig, plan, faults: Faults, state: EnvState, t):
         return mjx.step(mr, dd.replace(ctrl=c)), None
 
     d, _ = jax.lax.scan(phys, d, None, length=cfg.substeps)
-    return EnvState(d, ctl3, pose, odom, state.key), rec
+    return EnvState(d, ctl3, pose, odom, state.key, ext_done), rec
 
 
 def rollout(cfg: SimConfig, plans: PlanArrays, faults: Faults, keys):

@@ -8,8 +8,9 @@ the robot's own estimator and detectors, or through an external agent that
 edits the world state:
 
 * vision(X) (per world slot): from onset, recognition of X is wrong: the
-  detection lands on X's boundary (lateral offset ``vis_offset``, so grasps
-  aim at the wrong point), the segmented size is scaled by ``vis_size`` (1 =
+  detection lands beside X (lateral offset ``vis_offset``, so grasps aim at the
+  wrong point and, where the recognition stays confident, the approach too),
+  the segmented size is scaled by ``vis_size`` (1 =
   unaffected) and, if ``vis_lowsim``, the similarity score drops.
 * localization: mode 0 *drift* (odometry gains a bias ``loc_drift`` [dx, dy,
   dyaw per step, body frame]), mode 1 *jump* (odometry jumps by
@@ -20,7 +21,9 @@ edits the world state:
   too weak to carry any object), mode 2 *pressure feedback lost* (touch readings
   read zero plus noise).
 * external: at ``ext_onset`` an agent moves object slot ``ext_slot`` to
-  ``ext_xy`` or, if ``ext_remove``, removes it from the scene.
+  ``ext_xy`` or, if ``ext_remove``, removes it from the scene; if the robot
+  holds that object then, the agent waits until it is put down (the step it
+  acts at is ``extras["ext_event"]`` of the fleet's traces).
 """
 
 from __future__ import annotations
@@ -33,6 +36,13 @@ import numpy as np
 from mjx_env import world
 
 NEVER = 1 << 30
+
+VIS_OFFSET_BEYOND_EDGE = (0.14, 0.22)
+"""A vision fault's detection lands this far (m, uniform) beyond X's edge, sideways. Closing
+fingers (open to +-0.15 m) sweep an object within reach to the centre and grasp it anyway: at
+0.05-0.09 m beyond the edge a small ball was always grasped, a pin mostly; from 0.13 m on no
+class was grasped (C MuJoCo, fingers closing on an object offset sideways), and at 0.12 m a
+small ball was caught on a retry (MJX)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,7 +114,7 @@ def sample_faults(rng: np.random.Generator, in_plan: np.ndarray, object_xy: np.n
     has &= in_plan
     fl["vis_onset"] = np.where(has, on(B, 3), NEVER).astype(np.int32)
     side = rng.choice([-1.0, 1.0], (B, 3))
-    fl["vis_offset"] = (side * (world.OBJECT_RADIUS[None] + rng.uniform(0.05, 0.09, (B, 3)))).astype(np.float32)
+    fl["vis_offset"] = (side * (world.OBJECT_RADIUS[None] + rng.uniform(*VIS_OFFSET_BEYOND_EDGE, (B, 3)))).astype(np.float32)
     fl["vis_size"] = np.where(rng.random((B, 3)) < 0.7, rng.choice([0.5, 1.8], (B, 3)), 1.0).astype(np.float32)
     fl["vis_lowsim"] = rng.random((B, 3)) < 0.75
     has = rng.random(B) < rates.localization

@@ -25,7 +25,8 @@ Ground truth (per model, on the batch's padded axes):
     is > 15 cm off the truth.
 
 Extras (leading axis ``B``): the :class:`~mjx_env.faults.Faults` fields,
-``object_slot`` ``[B, 3]`` (world slot of each plan object, -1 padding), the
+``object_slot`` ``[B, 3]`` (world slot of each plan object, -1 padding),
+``ext_event`` ``[B]`` (the step the external agent acted at, ``NEVER`` if not), the
 true ``pose``/``belief``/``obj_xyz``/``touch`` per step, and ``all_symbols``
 ``[B, T, M, C]`` int8: every model's symbols at every step, passive steps
 included (what the sensors read whether or not the model is related to the
@@ -48,7 +49,7 @@ from hhmm_jax.fileio import FileFormatError
 from mjx_env import world
 from mjx_env.channels import CHANNELS, FAULT_OFFSETS, FAULTS, N_SLOTS, SYMBOL_OFFSETS, channel_map, fault_index
 from mjx_env.env import SimConfig, rollout
-from mjx_env.faults import FaultRates, Faults, sample_faults
+from mjx_env.faults import NEVER, FaultRates, Faults, sample_faults
 from mjx_env.plans import SimPlan, plans_to_arrays, random_plans
 
 STATUS = {True: "success", False: "failure"}
@@ -144,7 +145,10 @@ def records_to_traces(rec, plans: Sequence[SimPlan], faults: Faults, cfg: SimCon
         for j, (_, c) in enumerate(sp.objects):
             obj_slot[b, j] = world.OBJECT_CLASSES.index(c)
     extras = {k: np.asarray(v) for k, v in faults._asdict().items()}
-    extras.update(all_symbols=all_symbols, object_slot=obj_slot, pose=rec["pose"].astype(np.float32),
+    ext_off = FAULT_OFFSETS[fault_index("external")]
+    ext_cols = rec["active"][:, :, ext_off:ext_off + N_SLOTS].any(-1)                       # [B, T]
+    ext_event = np.where(ext_cols.any(1), ext_cols.argmax(1), NEVER).astype(np.int32)
+    extras.update(all_symbols=all_symbols, ext_event=ext_event, object_slot=obj_slot, pose=rec["pose"].astype(np.float32),
                   belief=rec["belief"].astype(np.float32), obj_xyz=rec["obj_xyz"].astype(np.float32),
                   touch=rec["touch"].astype(np.float32))
     return Traces(batch, Labels(u, zl, u_action), extras)

@@ -18,6 +18,9 @@ gripper          pressure        touch force of both fingers (N, noise 0.03 N). 
                                  is expected: ``expected`` min >= 5, ``weak`` max >= 0.1,
                                  ``none`` otherwise. When no grip is expected: ``expected``
                                  if both < 0.1 N, else ``weak`` (unexpected contact).
+                                 Missing (-1) while the fingers settle (the first 4 steps
+                                 of closing, the first 2 of opening): one finger touches
+                                 first, any reading is normal then.
 external         scene           is the target where the robot believes (its scene map)?
                                  Depth-based position of X (feature-pose frame) vs. the map:
                                  ``consistent`` < 0.10 m, ``uncertain`` < 0.25 m,
@@ -107,11 +110,11 @@ def pose_symbol(offset, th: Thresholds):
     return jnp.where(offset < th.pose_small, 0, jnp.where(offset < th.pose_medium, 1, 2)).astype(jnp.int8)
 
 
-def pressure_symbol(touch, expect_grip, th: Thresholds):
+def pressure_symbol(touch, expect_grip, th: Thresholds, settling=False):
     lo, hi = jnp.min(touch), jnp.max(touch)
     grip = jnp.where(lo >= th.press_expected, 0, jnp.where(hi >= th.press_contact, 1, 2))
     free = jnp.where(hi < th.press_contact, 0, 1)
-    return jnp.where(expect_grip, grip, free).astype(jnp.int8)
+    return jnp.where(settling, -1, jnp.where(expect_grip, grip, free)).astype(jnp.int8)
 
 
 def scene_symbol(dist, detected, map_in_view, th: Thresholds):

@@ -54,7 +54,9 @@ GRIP_OFFSET = 0.35
 
 FINGER_OPEN = 0.15
 FINGER_CLOSED = 0.0
-LIFT_UP = 0.15   # added to the grasp height when carrying
+LIFT_UP = 0.28
+"""Added to the grasp height when carrying: the fingers (bottom 0.07 below the lift) then pass
+above every object (the pin's top is at 0.22 m); at 0.15 a carry knocked the other objects over."""
 
 ASSET = "fleet_robot.xml"
 

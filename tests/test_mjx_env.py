@@ -272,7 +272,7 @@ def test_record_symbols_columns():
     th = S.Thresholds()
     r = ch.Readings(score=jnp.array([0.9, 0.7, 0.5]), visible=jnp.array([True, True, False]),
                     size_ratio=jnp.array([1.0, 1.5, 1.0]), pose_offset=jnp.array(0.1), touch=jnp.array([6.0, 0.2]),
-                    expect_grip=jnp.array(True), scene_dist=jnp.array([0.05, 0.2, 0.3]),
+                    expect_grip=jnp.array(True), grip_settling=jnp.array(False), scene_dist=jnp.array([0.05, 0.2, 0.3]),
                     map_in_view=jnp.array([True, True, False]))
     out = np.asarray(ch.record_symbols(r, th))
     assert out.dtype == np.int8 and out.shape == (ch.SYMBOL_OFFSETS[-1],)
@@ -314,3 +314,123 @@ def test_all_symbols_record_passive_sensors(scen):
     assert passive[4, :, g].sum() > 20 and np.all(a[4, passive[4, :, g], g, 0] >= 0)
     vis_a = 0  # vision(A) of robot 4: passive all plan long (the plan handles B); the pin is seen at times
     assert not np.asarray(bt.active)[4, :, vis_a].any() and (a[4, live[4, :, vis_a], vis_a, 0] >= 0).any()
+
+
+# ---- controller and sensor fixes of issue 16 (pure JAX, no physics) -------------------------------
+
+def _sense(**kw):
+    import jax.numpy as jnp
+    base = dict(feature=jnp.zeros(3), det_rel=jnp.array([0.6, 0.0]), det_vis=jnp.array(True),
+                depth_rel=jnp.array([0.6, 0.0]), depth_world=jnp.array([0.6, 0.0]), depth_z=jnp.array(0.035),
+                depth_vis=jnp.array(True), touch=jnp.zeros(2), lift_q=jnp.array(0.3), recognised=jnp.array(True))
+    base.update(kw)
+    return {k: jnp.asarray(v, jnp.float32 if np.asarray(v).dtype.kind == "f" else None) for k, v in base.items()}
+
+
+def test_drive_timeouts_fit_the_longest_healthy_drive():
+    """An ideal unicycle under the controller's go-to law reaches the farthest object from a zone,
+    starting faced away, before move_to_obj's timeout (70 steps timed out 4 healthy robots of 256)."""
+    from mjx_env import controller as Cn
+    far = np.array([2.2 * np.cos(1.0), 2.2 * np.sin(1.0)])              # the farthest start position
+    pose = np.array([world.ZONES_XY[1][0] + 0.35, world.ZONES_XY[1][1], np.pi + np.arctan2(*(far - world.ZONES_XY[1])[::-1])])
+    dd = world.GRIP_OFFSET + Cn.STANDOFF + world.OBJECT_RADIUS[1]
+    for step in range(int(Cn.PHASES[0, 0])):
+        v, w, arrived = (float(x) for x in Cn.goto(pose.astype(np.float32), far.astype(np.float32), dd, 0.5))
+        if arrived:
+            break
+        pose = pose + 0.1 * np.array([v * np.cos(pose[2]), v * np.sin(pose[2]), w])
+    assert arrived, f"not arrived after {step + 1} steps"
+    assert step + 1 < 0.8 * int(Cn.PHASES[0, 0]) and step + 1 > 70
+
+
+def test_creep_stops_at_the_grasp_point():
+    """The pick-up creep ends only within ~1 cm of the grasp point (it ended up to 3 cm short, and a
+    small ball at the fingertips squirted out)."""
+    import jax.numpy as jnp
+    from mjx_env import controller as Cn
+    ctl = Cn.init_ctl(jnp.array([[30.0, 0.0], [30.0, 3.0], [0.95, 0.0]], jnp.float32))     # the small ball ahead
+    ctl = ctl._replace(phase=jnp.array(1, jnp.int32), timer=jnp.array(3, jnp.int32))
+    for short, moves_on in ((0.025, False), (0.004, True)):
+        c = ctl._replace(belief=jnp.array([0.6 - short, 0.0, 0.0], jnp.float32))
+        out = Cn.act(c, jnp.array(Cn.PICK_UP), jnp.array(2), _sense(det_vis=False))
+        assert int(out[0].phase) == (2 if moves_on else 1), short
+
+
+def test_lift_command_rate_limited():
+    """The lift command leads the lift by at most LIFT_RATE (a step command flung held objects)."""
+    import jax.numpy as jnp
+    from mjx_env import controller as Cn
+    ctl = Cn.init_ctl(jnp.array([[30.0, 0.0], [30.0, 3.0], [0.95, 0.0]], jnp.float32))._replace(
+        phase=jnp.array(3, jnp.int32))
+    for q in (0.035, 0.2, 0.45):
+        cmd = Cn.act(ctl, jnp.array(Cn.PICK_UP), jnp.array(2), _sense(lift_q=q))[1]
+        assert abs(float(cmd[2]) - q) <= Cn.LIFT_RATE + 1e-6
+    target = world.OBJECT_GRASP_HEIGHT[2] + world.LIFT_UP
+    cmd = Cn.act(ctl, jnp.array(Cn.PICK_UP), jnp.array(2), _sense(lift_q=target - 0.01))[1]
+    assert abs(float(cmd[2]) - target) < 1e-6
+
+
+def test_pressure_missing_while_fingers_settle():
+    """While the fingers close or open the pressure reading is missing (-1): one finger touches first
+    (a healthy closing read 'weak'); outside settling the symbols are unchanged."""
+    import jax.numpy as jnp
+    from mjx_env import sensors as S
+    th = S.Thresholds()
+    for touch, settle, expect, sym in (([15.0, 15.0], True, False, -1), ([0.0, 7.5], True, True, -1),
+                                      ([15.0, 15.0], False, False, 1), ([15.0, 15.0], False, True, 0),
+                                      ([0.0, 7.5], False, True, 1), ([0.0, 0.0], False, True, 2),
+                                      ([0.0, 0.0], False, False, 0)):
+        assert int(S.pressure_symbol(jnp.array(touch), jnp.array(expect), th, jnp.array(settle))) == sym
+
+
+def test_vision_offsets_reach_beyond_the_fingers():
+    """Sampled vision faults aim the grasp >= 14 cm beyond the object's edge (at 5-9 cm the closing
+    fingers swept a small ball or pin to the centre and grasped it anyway)."""
+    rng = np.random.default_rng(0)
+    f = F.sample_faults(rng, np.ones((400, 3), bool), np.zeros((400, 3, 2)), F.FaultRates(vision=1.0))
+    beyond = np.abs(f.vis_offset) - world.OBJECT_RADIUS[None]
+    assert beyond.min() >= F.VIS_OFFSET_BEYOND_EDGE[0] - 1e-6 and beyond.max() <= F.VIS_OFFSET_BEYOND_EDGE[1] + 1e-6
+    assert F.VIS_OFFSET_BEYOND_EDGE[0] >= 0.13
+
+
+@pytest.fixture(scope="module")
+def paths(scen):
+    """Eight robots (the shape of ``scen``: one compilation): faults' physical paths and healthy symptoms.
+
+    0: small ball, vision fault (low similarity) 14 cm beyond its edge: the grasp misses.
+    1: small ball, vision fault with a confident recognition 14 cm beyond its edge: move_to_obj fails.
+    2: scenario I's plan, healthy, an external agent due mid-carry: it waits until the ball is put down.
+    3-7: healthy robots (pin, small ball, beach ball, pin, small ball).
+    """
+    ball = lambda xy, zone="Z2": P.SimPlan((("A", "small_ball"),), (("move_to_obj", "A"), ("pick_up", "A"),
+                                                                    ("move_to_loc", zone), ("put_down", "A")), (xy,))
+    pin = lambda xy: P.SimPlan((("A", "pin"),), (("move_to_obj", "A"), ("pick_up", "A"), ("move_to_loc", "Z1"),
+                                                 ("put_down", "A")), (xy,))
+    beach = P.SimPlan((("A", "beach_ball"),), (("move_to_obj", "A"), ("pick_up", "A"), ("move_to_loc", "Z3"),
+                                               ("put_down", "A")), ((1.3, 0.5),))
+    ps = [ball((1.3, -0.3)), ball((1.3, -0.3)), P.scenario_plan("I"), pin((1.2, 0.4)), ball((1.2, -0.5)),
+          beach, pin((1.1, -0.2)), ball((1.0, 0.3), "Z1")]
+    sb = world.OBJECT_CLASSES.index("small_ball")
+    off = world.OBJECT_RADIUS[sb] + F.VIS_OFFSET_BEYOND_EDGE[0]
+    f = F.no_faults(B)
+    f = F.set_fault(f, 0, vis_onset=(sb, 0), vis_offset=(sb, off), vis_lowsim=(sb, True))
+    f = F.set_fault(f, 1, vis_onset=(sb, 0), vis_offset=(sb, -off), vis_lowsim=(sb, False))
+    carry = int(np.asarray(scen.batch.action_end[4, 1])) + 10          # robot 4 of scen: the same plan, healthy
+    f = F.set_fault(f, 2, ext_onset=carry, ext_slot=world.OBJECT_CLASSES.index("beach_ball"), ext_remove=True)
+    return fleet.simulate(jax.random.key(3), ps, f, CFG), carry
+
+
+@pytest.mark.mjx
+@pytest.mark.timeout(300)
+def test_fault_paths_and_healthy_symptoms(paths):
+    tr, carry = paths
+    assert _actions(tr, 0) == [(MOVE_TO_OBJ, 0)] + [(PICK_UP, 1)] * 3          # the grasp misses
+    assert _actions(tr, 1) == [(MOVE_TO_OBJ, 1)]                                # misled approach
+    assert _actions(tr, 2) == [(MOVE_TO_OBJ, 0), (PICK_UP, 0), (MOVE_TO_LOC, 0), (PUT_DOWN, 0)]
+    assert int(tr.extras["ext_event"][2]) >= int(np.asarray(tr.batch.action_end[2, 3])) - 1 > carry
+    a = tr.extras["all_symbols"]
+    for b in range(3, 8):
+        assert _actions(tr, b) == [(MOVE_TO_OBJ, 0), (PICK_UP, 0), (MOVE_TO_LOC, 0), (PUT_DOWN, 0)], b
+        for m, name in ((2, "pressure"), (3, "scene")):              # one object: vision, loc, gripper, external
+            s = a[b, :, m, 0]
+            assert np.mean(s[s >= 0] == 0) > 0.98, (b, name, s[s > 0])

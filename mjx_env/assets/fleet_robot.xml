@@ -17,10 +17,15 @@
      held small ball creep down ~1 cm/s, and it fell out below the fingers during a carry
      (12 of 16 healthy small-ball fetch-and-place runs failed; with taller fingers 3 of 16).
      Stiffer finger contacts (solimp 0.95 0.99) helped too but made MJX and C MuJoCo
-     disagree by 2 cm on a held ball, so they are not used. -->
+     disagree by 2 cm on a held ball, so they are not used. Instead impratio="3" makes the friction
+     constraints three times harder than the normal ones (MuJoCo's remedy for grasp creep): a held
+     object creeps ~3 mm/s instead of ~1 cm/s, so no ball falls out during a 12 s carry (with
+     impratio 1 both balls fell out after ~9 s, the cause of most put_down failures of healthy robots).
+     Higher is less stable with pyramidal cones: at 5, 2 of 128 MJX pin grasps (random offsets and
+     yaws) were lost, one flung away; at 3 none of 128 per class; 20 diverged. -->
 <mujoco model="fleet_robot">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.01" integrator="implicitfast" iterations="4" ls_iterations="8" cone="pyramidal">
+  <option timestep="0.01" integrator="implicitfast" iterations="4" ls_iterations="8" cone="pyramidal" impratio="3">
     <flag eulerdamp="disable"/>
   </option>
   <default>
