@@ -40,9 +40,9 @@ class SimConfig:
 
     Attributes:
       n_steps: observation steps simulated per robot (``T``). The default, 240,
-        fits a one-object fetch-and-place with retries: healthy robots took
-        109-173 steps (one 237, after a retry) in a 32-robot fleet; at 160, 12-25%
-        of healthy plans were still running at the end.
+        fits a one-object fetch-and-place: the 222 fault-free one-object plans of
+        the 768-robot fleet of docs/fleet.md took 111-189 steps (median 150), its
+        173 two-object plans 270-384.
       substeps: physics steps per observation step.
       max_plan_actions: plan actions per robot (``Kp``, padding).
       max_exec_actions: executed actions recorded (``K``; retries add actions).

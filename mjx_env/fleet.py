@@ -201,7 +201,7 @@ def simulate_fleet(key, config: SimConfig = SimConfig(), n_robots: int = 16, rat
     Args:
       key: PRNG key; chunk ``i`` uses ``fold_in(key, i)`` (same key, same traces).
       config: simulator configuration (``n_steps`` must fit the plans: a healthy one-object
-        fetch-and-place takes 109-173 observation steps, more after retries; the default is 240).
+        fetch-and-place takes 111-189 observation steps, more after retries; the default is 240).
       n_robots: fleet size; run in chunks of ``chunk_size`` robots (one compiled shape;
         the last chunk is filled up and trimmed).
       rates: fault rates (validated in ``FaultRates``).

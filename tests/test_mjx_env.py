@@ -111,16 +111,15 @@ def test_localization_and_external_faults(scen):
 @pytest.mark.mjx
 @pytest.mark.timeout(400)
 def test_healthy_fleet_rarely_fails():
-    # A physics regression guard: with no faults, picks and places must hold. Measured with the
-    # pinned model: 0, 3 and 1 failures in 32-robot healthy fleets on three seeds; a solver with
-    # 2 iterations (bench_sim variant iter2, which passes every other test here) failed 8 of 32
-    # (benchmarks/healthy_fleet.py --variant iter2 --seed 1), and 18 of 32 here.
-    # This seed: 25 succeeded, 2 failed, 5 still running at step 160.
+    # A physics regression guard: with no faults, picks and places must hold. Before the issue-16
+    # fixes (docs/fleet.md) this seed gave 25 succeeded, 2 failed, 5 still running at step 160
+    # (grasp creep, short creep stops); now 26 / 0 / 6, and no fault-free plan of the 768-robot
+    # fleet failed. A solver with 2 iterations (variant iter2) failed 18 of 32 here.
     tr = fleet.simulate_fleet(jax.random.key(11), CFG, n_robots=4 * B, rates=F.FaultRates(0.0, 0.0, 0.0, 0.0),
                               chunk_size=B, progress=False)
     st, am = np.asarray(tr.batch.action_status), np.asarray(tr.batch.action_mask)
     last = np.asarray([st[b][am[b]][-1] for b in range(4 * B)])
-    assert np.sum(last == 1) <= 5, f"{np.sum(last == 1)} of {4 * B} healthy plans failed"
+    assert np.sum(last == 1) <= 1, f"{np.sum(last == 1)} of {4 * B} healthy plans failed"
     assert np.sum(last == 0) >= 20, f"only {np.sum(last == 0)} of {4 * B} healthy plans succeeded in 160 steps"
 
 
