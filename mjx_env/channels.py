@@ -39,6 +39,7 @@ class Readings(NamedTuple):
     touch: Any          # [2] measured finger pressures (N)
     expect_grip: Any    # [] bool: the controller expects to hold an object
     grip_settling: Any  # [] bool: the fingers are closing or opening (pressure missing then)
+    finger_q: Any       # [2] finger positions (m from the centre; ~0 closed on nothing)
     scene_dist: Any     # [3] depth-based position vs. the scene map (m)
     map_in_view: Any    # [3] bool: the scene map puts the slot's object in view
 
@@ -70,7 +71,7 @@ CHANNELS: tuple[Channel, ...] = (
     Channel("localization", "pose_offset", ("small", "medium", "large"), False,
             lambda r, th: S.pose_symbol(r.pose_offset, th)),
     Channel("gripper", "pressure", ("expected", "weak", "none"), False,
-            lambda r, th: S.pressure_symbol(r.touch, r.expect_grip, th, r.grip_settling)),
+            lambda r, th: S.pressure_symbol(r.touch, r.expect_grip, th, r.grip_settling, r.finger_q)),
     Channel("external", "scene", ("consistent", "uncertain", "inconsistent"), True,
             lambda r, th: S.scene_symbol(r.scene_dist, r.visible, r.map_in_view, th)),
 )

@@ -73,11 +73,14 @@ def init_ctl(scene_xy) -> CtlState:
                     scene_xy.astype(F32), z - 1, z - 1, jnp.zeros(2, F32))
 
 
-RECOGNITION_GATE = 0.4
+RECOGNITION_GATE = 0.5
 """A recognition of X refines move_to_obj's goal only within this distance (m) of X's mapped
-position."""
-RECOGNITION_GAIN = 0.3
-"""Weight of each confident recognition in move_to_obj's goal (an exponential filter)."""
+position: beyond a vision fault's largest offset (0.38 m), short of an external agent's
+smallest move (0.6 m)."""
+RECOGNITION_GAIN = 0.15
+"""Weight of each confident recognition in move_to_obj's goal (an exponential filter): a
+persistent wrong recognition moves the goal (91 % of its offset in 15 steps), a single outlier
+of a low-similarity fault (at 0.3 one moved the goal 6 cm and failed the approach) does not."""
 
 CREEP_TOL = 0.01
 """Arrival tolerance (m) of the pick-up creep: the gripper centre must end within ~1 cm (plus

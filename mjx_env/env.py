@@ -240,6 +240,7 @@ def step(cfg: SimConfig, plan, faults: Faults, state: EnvState, t):
     scene_map = jnp.where((jnp.arange(3) == ctl.held)[:, None], ctl2.scene_xy, map_before)
     readings = Readings(score=score, visible=vis, size_ratio=size_ratio, pose_offset=S.pose_offset(odom, feature, th),
                         touch=touch, expect_grip=info["expect_grip"], grip_settling=info["settling"],
+                        finger_q=qpos[jnp.array(ix.finger_q)],
                         scene_dist=jnp.linalg.norm(depth_world - scene_map, axis=-1),
                         map_in_view=S.in_view(S.to_frame(feature, scene_map)))
     loc_err = jnp.linalg.norm(belief[:2] - pose[:2]) + 0.3 * jnp.abs(S.wrap(belief[2] - pose[2]))

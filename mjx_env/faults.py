@@ -37,12 +37,14 @@ from mjx_env import world
 
 NEVER = 1 << 30
 
-VIS_OFFSET_BEYOND_EDGE = (0.14, 0.22)
-"""A vision fault's detection lands this far (m, uniform) beyond X's edge, sideways. Closing
-fingers (open to +-0.15 m) sweep an object within reach to the centre and grasp it anyway: at
-0.05-0.09 m beyond the edge a small ball was always grasped, a pin mostly; from 0.13 m on no
-class was grasped (C MuJoCo, fingers closing on an object offset sideways), and at 0.12 m a
-small ball was caught on a retry (MJX)."""
+VIS_OFFSET_BEYOND_EDGE = (0.20, 0.28)
+"""A vision fault's detection lands this far (m, uniform) beyond X's edge, sideways, so that the
+grasp misses X cleanly. Closing fingers (open to +-0.15 m, 2 cm thick) sweep an object within
+reach to the centre and grasp it anyway: at 0.05-0.09 m beyond the edge a small ball was always
+grasped, a pin mostly (C MuJoCo); at 0.12 m a small ball was caught on a retry, and at 0.14-0.16 m
+the finger's outside pushed it aside during the creep, leaving gripper (pressure) and external
+(scene) symptoms, at 0.18 m it still brushed it at times; from 0.20 m on the grasp missed without
+touching it (MJX)."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -15,7 +15,9 @@ vision(X)        size_conflict   relative error of segmented size vs. the class 
 localization     pose_offset     d = |odom_xy - feature_xy| + 0.3 |odom_yaw - feature_yaw|:
                                  ``small`` d < 0.06, ``medium`` d < 0.15, ``large`` otherwise.
 gripper          pressure        touch force of both fingers (N, noise 0.03 N). When a grip
-                                 is expected: ``expected`` min >= 5, ``weak`` max >= 0.1,
+                                 is expected: ``expected`` min >= 5 or the fingers closed
+                                 fully (< 1 cm) on nothing (a grasp that missed: the
+                                 gripper did what it was told), ``weak`` max >= 0.1,
                                  ``none`` otherwise. When no grip is expected: ``expected``
                                  if both < 0.1 N, else ``weak`` (unexpected contact).
                                  Missing (-1) while the fingers settle (the first 4 steps
@@ -50,6 +52,7 @@ class Thresholds:
     pose_yaw_weight: float = 0.3
     press_expected: float = 5.0
     press_contact: float = 0.1
+    finger_empty: float = 0.01
     scene_consistent: float = 0.10
     scene_uncertain: float = 0.25
 
@@ -110,9 +113,10 @@ def pose_symbol(offset, th: Thresholds):
     return jnp.where(offset < th.pose_small, 0, jnp.where(offset < th.pose_medium, 1, 2)).astype(jnp.int8)
 
 
-def pressure_symbol(touch, expect_grip, th: Thresholds, settling=False):
+def pressure_symbol(touch, expect_grip, th: Thresholds, settling=False, finger_q=None):
     lo, hi = jnp.min(touch), jnp.max(touch)
-    grip = jnp.where(lo >= th.press_expected, 0, jnp.where(hi >= th.press_contact, 1, 2))
+    empty = False if finger_q is None else (jnp.max(finger_q) < th.finger_empty) & (hi < th.press_contact)
+    grip = jnp.where((lo >= th.press_expected) | empty, 0, jnp.where(hi >= th.press_contact, 1, 2))
     free = jnp.where(hi < th.press_contact, 0, 1)
     return jnp.where(settling, -1, jnp.where(expect_grip, grip, free)).astype(jnp.int8)
 

@@ -271,7 +271,7 @@ def test_record_symbols_columns():
     th = S.Thresholds()
     r = ch.Readings(score=jnp.array([0.9, 0.7, 0.5]), visible=jnp.array([True, True, False]),
                     size_ratio=jnp.array([1.0, 1.5, 1.0]), pose_offset=jnp.array(0.1), touch=jnp.array([6.0, 0.2]),
-                    expect_grip=jnp.array(True), grip_settling=jnp.array(False), scene_dist=jnp.array([0.05, 0.2, 0.3]),
+                    expect_grip=jnp.array(True), grip_settling=jnp.array(False), finger_q=jnp.array([0.03, 0.03]), scene_dist=jnp.array([0.05, 0.2, 0.3]),
                     map_in_view=jnp.array([True, True, False]))
     out = np.asarray(ch.record_symbols(r, th))
     assert out.dtype == np.int8 and out.shape == (ch.SYMBOL_OFFSETS[-1],)
@@ -371,7 +371,8 @@ def test_lift_command_rate_limited():
 
 def test_pressure_missing_while_fingers_settle():
     """While the fingers close or open the pressure reading is missing (-1): one finger touches first
-    (a healthy closing read 'weak'); outside settling the symbols are unchanged."""
+    (a healthy closing read 'weak'); a grasp that closed fully on nothing reads nominal (a vision
+    fault's missed grasp read 'none', a gripper symptom)."""
     import jax.numpy as jnp
     from mjx_env import sensors as S
     th = S.Thresholds()
@@ -380,24 +381,29 @@ def test_pressure_missing_while_fingers_settle():
                                       ([0.0, 7.5], False, True, 1), ([0.0, 0.0], False, True, 2),
                                       ([0.0, 0.0], False, False, 0)):
         assert int(S.pressure_symbol(jnp.array(touch), jnp.array(expect), th, jnp.array(settle))) == sym
+    # fingers closed fully on nothing (a grasp that missed) read nominal; stopped short (cannot close,
+    # or holding with feedback lost) they read 'none'
+    for q, sym in (([0.002, 0.004], 0), ([0.06, 0.06], 2), ([0.035, 0.035], 2)):
+        assert int(S.pressure_symbol(jnp.zeros(2), jnp.array(True), th, jnp.array(False), jnp.array(q))) == sym
 
 
 def test_vision_offsets_reach_beyond_the_fingers():
-    """Sampled vision faults aim the grasp >= 14 cm beyond the object's edge (at 5-9 cm the closing
-    fingers swept a small ball or pin to the centre and grasped it anyway)."""
+    """Sampled vision faults aim the grasp >= 20 cm beyond the object's edge (at 5-9 cm the closing
+    fingers swept a small ball or pin to the centre and grasped it anyway; at 14-16 cm a finger's
+    outside pushed it aside, leaving symptoms in the gripper's and External's channels)."""
     rng = np.random.default_rng(0)
     f = F.sample_faults(rng, np.ones((400, 3), bool), np.zeros((400, 3, 2)), F.FaultRates(vision=1.0))
     beyond = np.abs(f.vis_offset) - world.OBJECT_RADIUS[None]
     assert beyond.min() >= F.VIS_OFFSET_BEYOND_EDGE[0] - 1e-6 and beyond.max() <= F.VIS_OFFSET_BEYOND_EDGE[1] + 1e-6
-    assert F.VIS_OFFSET_BEYOND_EDGE[0] >= 0.13
+    assert F.VIS_OFFSET_BEYOND_EDGE[0] >= 0.20
 
 
 @pytest.fixture(scope="module")
 def paths(scen):
     """Eight robots (the shape of ``scen``: one compilation): faults' physical paths and healthy symptoms.
 
-    0: small ball, vision fault (low similarity) 14 cm beyond its edge: the grasp misses.
-    1: small ball, vision fault with a confident recognition 14 cm beyond its edge: move_to_obj fails.
+    0: small ball, vision fault (low similarity) 20 cm beyond its edge: the grasp misses cleanly.
+    1: small ball, vision fault with a confident recognition 20 cm beyond its edge: move_to_obj fails.
     2: scenario I's plan, healthy, an external agent due mid-carry: it waits until the ball is put down.
     3-7: healthy robots (pin, small ball, beach ball, pin, small ball).
     """
@@ -424,6 +430,9 @@ def paths(scen):
 def test_fault_paths_and_healthy_symptoms(paths):
     tr, carry = paths
     assert _actions(tr, 0) == [(MOVE_TO_OBJ, 0)] + [(PICK_UP, 1)] * 3          # the grasp misses
+    for m in (2, 3):                                   # ... with no gripper or External symptom
+        g = np.asarray(tr.batch.symbols[0, :, m, 0])
+        assert np.mean(g[g >= 0] == 0) > 0.95, (m, g[g > 0])
     assert _actions(tr, 1) == [(MOVE_TO_OBJ, 1)]                                # misled approach
     assert _actions(tr, 2) == [(MOVE_TO_OBJ, 0), (PICK_UP, 0), (MOVE_TO_LOC, 0), (PUT_DOWN, 0)]
     assert int(tr.extras["ext_event"][2]) >= int(np.asarray(tr.batch.action_end[2, 3])) - 1 > carry
