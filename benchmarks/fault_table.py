@@ -216,7 +216,8 @@ def markdown(doc: dict) -> str:
           "Share of abnormal symbols (symbol > 0) among observed ones, on steps where the fault is active / "
           "not active / no fault of any type is active yet (observed steps in parentheses), in the fault "
           "type's own channels, all steps (also where the model is passive). \"Not active\" includes the "
-          "symptoms other faults cause in this channel (a grasp a vision fault misses reads no pressure).", "",
+          "symptoms other faults cause in this channel (e.g. a grasp that another fault puts beside the object "
+          "may push it, a scene symptom).", "",
           "| fault: channel | " + " | ".join(acts) + " |", "|---|" + "---|" * len(acts)]
     for f in faults:
         for ch, row in t["symptoms"][f].items():
