@@ -22,6 +22,8 @@ nav:
   - The method: method.md
   - File formats: formats.md
   - Benchmarks: benchmarks.md
+  - The MJX fleet's faults: fleet.md
+  - Real data (UCI): uci.md
   # notebooks/*.py (jupytext) mounted as tutorials/ by mkdocs-jupyter below.
   - Tutorials:
       - tutorials/quickstart.py

@@ -325,7 +325,9 @@ def _subset_posterior(prior, candidate, status, strength, leak, r_max: int):
     best = jnp.argmax(post, axis=1)
     map_set = jnp.einsum("br,brm->bm", bits[best].astype(dt), onehot.astype(dt)) > 0
     map_prob = jnp.take_along_axis(post, best[:, None], 1)[:, 0]
-    return SubsetPosterior(marg, map_set, map_prob, z, impossible)
+    # Marginals are sums of subset probabilities and round past 1 in float32 when one cause is near
+    # certain: probabilities are clipped to [0, 1], never raised on (issue 16).
+    return SubsetPosterior(jnp.clip(marg, 0, 1), map_set, jnp.clip(map_prob, 0, 1), z, impossible)
 
 
 _subset_posterior_jit = jax.jit(_subset_posterior, static_argnums=(5,))

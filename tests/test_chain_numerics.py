@@ -387,3 +387,19 @@ def test_package_exports_what_its_docstring_lists():
             "count_states"} <= listed
     for name in listed:
         assert name in hhmm_jax.__all__ and hasattr(hhmm_jax, name), name
+
+
+def test_noisy_or_marginals_never_leave_the_unit_interval_float32():
+    """The failure-conditioned marginals are sums of subset probabilities: with one near-certain cause
+    (a plan of the MJX fleet under its EM CPTs, seed 0) they summed to 1.0000001 in float32, and the
+    metrics then refused the headline method's calibration."""
+    import jax.numpy as jnp
+
+    from hhmm_jax.isolation import noisy_or_posterior
+    prior = np.array([[1.0, 8.0413469e-05, 1.8974493e-04, 1.3462026e-04, 0, 0]], np.float32)
+    cand = np.array([[True, True, True, True, False, False]])
+    post = noisy_or_posterior(prior, cand, np.array([1]), np.full((1, 6), 0.80000001), 0.019999999552965164,
+                              r_max=16, dtype=jnp.float32)
+    m = np.asarray(post.marginal)
+    assert m.min() >= 0.0 and m.max() <= 1.0 and float(np.asarray(post.map_probability).max()) <= 1.0
+    assert m[0, 0] == np.float32(1.0)
