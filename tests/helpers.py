@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
 from hhmm_jax.batch import Action, Plan
 from hhmm_jax.params import HHMMParams
 from hhmm_jax.spec import Spec
+
+# Pallas kernels run in interpret mode on the CPU; on a GPU (JAX_PLATFORMS=cuda pytest ...) the same tests
+# run the compiled kernels.
+INTERPRET = jax.default_backend() != "gpu"
 
 
 def random_params(rng: np.random.Generator, spec: Spec, concentration: float = 1.0,

@@ -26,7 +26,7 @@ from hhmm_jax.sharding import batch_mesh, filter_exact_sharded
 from hhmm_jax.spec import paper_spec
 from learning.estep import e_step
 from learning.estep_pallas import e_step_pallas
-from tests.helpers import cycling_plan
+from tests.helpers import INTERPRET, cycling_plan
 from tests.reference_logdomain import log_domain_reference
 
 SPEC = paper_spec()
@@ -111,11 +111,11 @@ def test_long_action_keeps_the_unlikely_branch_fast_paths(n):
     T = plan.n_steps
     batch = build_batch([plan], SPEC)
     ref = _long_action_reference(n)
-    for kw in (dict(method="scan"),) + ((dict(method="pallas", interpret=True, block_plans=1),) if n == 400 else ()):
+    for kw in (dict(method="scan"),) + ((dict(method="pallas", interpret=INTERPRET, block_plans=1),) if n == 400 else ()):
         f = filter_fast(PARAMS, batch, **kw)
         _check_filtered(f.p_up, f.log_likelihood[0], ref, F32, T)
     if n == 400:
-        counts, ll = e_step_pallas(_as(PARAMS, F32), batch, G, interpret=True, block_plans=1)
+        counts, ll = e_step_pallas(_as(PARAMS, F32), batch, G, interpret=INTERPRET, block_plans=1)
         np.testing.assert_allclose(float(ll), ref["loglik"].sum(), rtol=TOL[F32]["ll"])
         ref_counts, _ = e_step(_as(PARAMS, F64), batch, None, G, F64)
         for a, b in zip(counts, ref_counts):
@@ -168,13 +168,13 @@ def test_long_plan_log_likelihood_float32():
 @pytest.mark.slow
 def test_long_plan_log_likelihood_float32_kernels():
     batch, f64, v64 = _long_plan()
-    f = filter_fast(PARAMS, batch, method="pallas", interpret=True, block_plans=1, outputs=("log_likelihood",))
+    f = filter_fast(PARAMS, batch, method="pallas", interpret=INTERPRET, block_plans=1, outputs=("log_likelihood",))
     _close_sum(f.log_likelihood[0], f64.log_likelihood[0])
-    _, ll = e_step_pallas(_as(PARAMS, F32), batch, G, interpret=True, block_plans=1)
+    _, ll = e_step_pallas(_as(PARAMS, F32), batch, G, interpret=INTERPRET, block_plans=1)
     _close_sum(ll, f64.log_likelihood[0])
     _, ll = e_step(_as(PARAMS, F32), batch, None, G, F32)
     _close_sum(ll, f64.log_likelihood[0])
-    _close_sum(viterbi_fast(PARAMS, batch, method="pallas", interpret=True, block_plans=1).log_prob[0],
+    _close_sum(viterbi_fast(PARAMS, batch, method="pallas", interpret=INTERPRET, block_plans=1).log_prob[0],
                v64.log_prob[0])
 
 
@@ -207,7 +207,7 @@ def test_tiny_emission_products_are_evidence_not_impossible(dtype):
     paths = [filter_exact(params, batch, dtype=dtype)]
     if dtype == F32:
         paths += [filter_fast(params, batch, method="scan"),
-                  filter_fast(params, batch, method="pallas", interpret=True, block_plans=1)]
+                  filter_fast(params, batch, method="pallas", interpret=INTERPRET, block_plans=1)]
     for f in paths:
         np.testing.assert_allclose(_np(f.model_log_likelihood)[0, :M], ref["loglik"], rtol=1e-6, atol=atol)
         for key, got in (("f_low", f.p_low), ("f_up", f.p_up)):
@@ -249,7 +249,7 @@ def test_probabilities_never_exceed_one_float32():
                       g.p_up_action_end)
     assert float(np.asarray(f.p_up).max()) == 1.0          # the plans do saturate
     few = type(batch)(*(None if x is None else x[:32] for x in batch))
-    p = filter_fast(PARAMS, few, method="pallas", interpret=True, block_plans=8)
+    p = filter_fast(PARAMS, few, method="pallas", interpret=INTERPRET, block_plans=8)
     _in_unit_interval(p.p_up, p.p_low, p.p_up_action_end)
     # seed-47 style (issue 16): the filter's beliefs go straight into conditioning
     post = condition_on_action(f.p_up_action_end, batch, PARAMS, at="first")

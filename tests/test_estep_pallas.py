@@ -11,7 +11,7 @@ from hhmm_jax.spec import paper_spec
 from learning.em import choose_engine, expected_counts, fit_em
 from learning.estep import e_step
 from learning.estep_pallas import e_step_pallas
-from tests.helpers import random_params, random_plan, stand_in_h100
+from tests.helpers import INTERPRET, random_params, random_plan, stand_in_h100
 
 SPEC = paper_spec()
 G = len(SPEC.groups)
@@ -44,7 +44,7 @@ def test_kernel_matches_xla_e_step(seed, zeros, kw):
     # block 16 > B masks the last block; chunk_plans=3 pads 7 plans to 9 with empty ones
     params, batch = _case(seed, zeros=zeros)
     ref, ll_ref = e_step(_as(params, jnp.float64), batch, None, G, jnp.float64)
-    got, ll = e_step_pallas(_as(params, jnp.float32), batch, G, interpret=True, **kw)
+    got, ll = e_step_pallas(_as(params, jnp.float32), batch, G, interpret=INTERPRET, **kw)
     _assert_counts_close(got, ref)
     np.testing.assert_allclose(float(ll), float(ll_ref), rtol=1e-6)
 
@@ -57,13 +57,13 @@ def test_loop_shape_gives_the_same_counts():
     params, batch = _case(7, zeros=True)
     p32 = _as(params, jnp.float32)
     for fast in (False, True):
-        ref, ll_ref = e_step_pallas(p32, batch, G, interpret=True, block_plans=4, fast_reciprocal=fast)
-        got, ll = e_step_pallas(p32, batch, G, interpret=True, block_plans=4, fast_reciprocal=fast, unroll=3)
+        ref, ll_ref = e_step_pallas(p32, batch, G, interpret=INTERPRET, block_plans=4, fast_reciprocal=fast)
+        got, ll = e_step_pallas(p32, batch, G, interpret=INTERPRET, block_plans=4, fast_reciprocal=fast, unroll=3)
         for name, a, b in zip(ref._fields, got, ref):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=3e-7, atol=0, err_msg=name)
         np.testing.assert_allclose(float(ll), float(ll_ref), rtol=3e-7)
     with pytest.raises(ValueError, match="unroll"):
-        e_step_pallas(p32, batch, G, interpret=True, unroll=0)
+        e_step_pallas(p32, batch, G, interpret=INTERPRET, unroll=0)
 
 
 @pytest.mark.parametrize("fast_reciprocal", [False, True])
@@ -80,7 +80,7 @@ def test_impossible_models_give_no_counts_and_no_nan(fast_reciprocal):
     sym[..., 0] = np.where(hit, 0, sym[..., 0])
     batch = batch._replace(symbols=sym)
     ref, ll_ref = e_step(_as(params, jnp.float64), batch, None, G, jnp.float64)
-    got, ll = e_step_pallas(_as(params, jnp.float32), batch, G, interpret=True, block_plans=4,
+    got, ll = e_step_pallas(_as(params, jnp.float32), batch, G, interpret=INTERPRET, block_plans=4,
                             fast_reciprocal=fast_reciprocal)
     assert float(ll) == float(ll_ref) == -np.inf
     _assert_counts_close(got, ref)
@@ -141,7 +141,7 @@ def test_kernel_pads_a_partial_last_block():
     params, batch = _case(7)
     part = take_plans(batch, np.arange(6))
     ref, ll_ref = e_step(_as(params, jnp.float64), part, None, G, jnp.float64)
-    got, ll = e_step_pallas(_as(params, jnp.float32), part, G, interpret=True, block_plans=4)
+    got, ll = e_step_pallas(_as(params, jnp.float32), part, G, interpret=INTERPRET, block_plans=4)
     _assert_counts_close(got, ref)
     np.testing.assert_allclose(float(ll), float(ll_ref), rtol=1e-6)
 
@@ -155,7 +155,7 @@ def test_kernel_on_long_plans_of_the_benchmark_workload():
     params = default_params(spec)
     batch = reference_workload(jax.random.key(3), 4, T=256, K=16, M=8)
     ref, ll_ref = e_step(_as(params, jnp.float64), batch, None, g, jnp.float64)
-    got, ll = e_step_pallas(_as(params, jnp.float32), batch, g, interpret=True, block_plans=4)
+    got, ll = e_step_pallas(_as(params, jnp.float32), batch, g, interpret=INTERPRET, block_plans=4)
     for name, a, b in zip(ref._fields, got, ref):
         a, b = np.asarray(a, np.float64), np.asarray(b)
         np.testing.assert_array_less(np.abs(a - b) / np.maximum(1.0, np.abs(b)), 1e-5, err_msg=name)

@@ -10,7 +10,7 @@ from hhmm_jax.batch import build_batch
 from hhmm_jax.fast import ALL_OUTPUTS, choose_method, filter_fast
 from hhmm_jax.inference import filter_exact
 from hhmm_jax.spec import paper_spec
-from tests.helpers import many_actions_case, random_params, random_plan, stand_in_h100
+from tests.helpers import INTERPRET, many_actions_case, random_params, random_plan, stand_in_h100
 
 SPEC = paper_spec()
 SHAPE = (8, 32, 8, 8)
@@ -53,18 +53,18 @@ def test_pallas_kernel_interpret(block_plans):
     # the Pallas kernel's body in interpret mode on the CPU (block 16 > B exercises masking of the last block)
     for seed in (2, 3):
         params, batch = _case(seed, n=7, zeros=seed == 3)
-        got = filter_fast(params, batch, method="pallas", interpret=True, block_plans=block_plans)
+        got = filter_fast(params, batch, method="pallas", interpret=INTERPRET, block_plans=block_plans)
         _assert_close(got, filter_exact(params, batch))
 
 
 def test_reduced_outputs_and_bf16():
     params, batch = _case(4)
     ref = filter_exact(params, batch)
-    for kw in (dict(method="scan"), dict(method="pallas", interpret=True, block_plans=4)):
+    for kw in (dict(method="scan"), dict(method="pallas", interpret=INTERPRET, block_plans=4)):
         got = filter_fast(params, batch, outputs=("p_up_action_end",), **kw)
         assert got.p_up is None and got.p_low is None and got.log_likelihood is None
         _assert_close(got, ref, ("p_up_action_end",))
-    for kw in (dict(method="scan"), dict(method="pallas", interpret=True)):
+    for kw in (dict(method="scan"), dict(method="pallas", interpret=INTERPRET)):
         got = filter_fast(params, batch, outputs=("p_up",), out_dtype=jnp.bfloat16, **kw)
         assert got.p_up.dtype == jnp.bfloat16
         np.testing.assert_allclose(np.asarray(got.p_up, np.float32), np.asarray(ref.p_up), atol=4e-3)
@@ -126,7 +126,7 @@ def test_pallas_loop_shape_gives_the_same_results(block_plans, loop):
     # not the arithmetic
     for seed in (2, 3):
         params, batch = _case(seed, n=7, zeros=seed == 3)
-        kw = dict(method="pallas", interpret=True, block_plans=block_plans)
+        kw = dict(method="pallas", interpret=INTERPRET, block_plans=block_plans)
         ref = filter_fast(params, batch, **kw)
         for outputs in (ALL_OUTPUTS, ("p_up_action_end",)):
             got = filter_fast(params, batch, outputs=outputs, **loop, **kw)
@@ -146,7 +146,7 @@ def test_pallas_action_ending_on_the_last_step():
     assert (np.asarray(batch.step_action)[:, -1] >= 0).any()
     ref = filter_exact(params, batch)
     for unroll in (1, 2):
-        got = filter_fast(params, batch, method="pallas", interpret=True, block_plans=4, unroll=unroll,
+        got = filter_fast(params, batch, method="pallas", interpret=INTERPRET, block_plans=4, unroll=unroll,
                           outputs=("p_up_action_end",))
         _assert_close(got, ref, ("p_up_action_end",))
 
@@ -156,7 +156,7 @@ def test_pallas_pads_a_partial_last_block():
     from hhmm_jax.batch import take_plans
     params, batch = _case(9, n=8)
     part = take_plans(batch, np.arange(6))
-    got = filter_fast(params, part, method="pallas", interpret=True, block_plans=4)
+    got = filter_fast(params, part, method="pallas", interpret=INTERPRET, block_plans=4)
     _assert_close(got, filter_exact(params, part))
     assert got.p_up.shape[0] == 6
 
@@ -167,7 +167,7 @@ def test_default_unroll_depends_on_the_engine(monkeypatch):
     seen = []
     monkeypatch.setattr(fast, "_fast", lambda *a: seen.append((a[2], a[5])))
     params, batch = _case(1, n=2)
-    for kw in (dict(method="pallas", interpret=True), dict(method="scan"), dict(method="pallas", interpret=True,
+    for kw in (dict(method="pallas", interpret=INTERPRET), dict(method="scan"), dict(method="pallas", interpret=INTERPRET,
                                                                                  unroll=2)):
         fast.filter_fast(params, batch, **kw)
     assert seen == [("pallas", fast.PALLAS_UNROLL), ("scan", 1), ("pallas", 2)]

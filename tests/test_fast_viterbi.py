@@ -19,7 +19,7 @@ from hhmm_jax.fast_viterbi import choose_method, viterbi_fast
 from hhmm_jax.inference import viterbi_exact
 from hhmm_jax.params import default_params
 from hhmm_jax.spec import paper_spec
-from tests.helpers import many_actions_case, random_params, random_plan, stand_in_h100, without_low_similarity
+from tests.helpers import INTERPRET, many_actions_case, random_params, random_plan, stand_in_h100, without_low_similarity
 from tests.reference_exact import path_log_prob
 
 SPEC = paper_spec()
@@ -82,7 +82,7 @@ def test_pallas_kernel_interpret(block_plans, fused):
     for seed, zeros in ((2, False), (3, True)):
         params, plans, batch = _case(seed, n=6, zeros=zeros)
         for b in (batch, take_plans(batch, np.arange(6))):
-            got = viterbi_fast(params, b, method="pallas", interpret=True, block_plans=block_plans, fused=fused)
+            got = viterbi_fast(params, b, method="pallas", interpret=INTERPRET, block_plans=block_plans, fused=fused)
             _assert_viterbi(got, viterbi_exact(params, b), params, plans, b)
 
 
@@ -93,8 +93,8 @@ def test_unroll_gives_the_same_paths(unroll):
     # within float32 rounding (XLA fuses an unrolled scan body differently)
     for seed, zeros in ((4, False), (5, True)):
         params, plans, batch = _case(seed, n=6, zeros=zeros)
-        for kw in (dict(method="scan"), dict(method="pallas", interpret=True, block_plans=4),
-                   dict(method="pallas", interpret=True, block_plans=4, fused=False)):
+        for kw in (dict(method="scan"), dict(method="pallas", interpret=INTERPRET, block_plans=4),
+                   dict(method="pallas", interpret=INTERPRET, block_plans=4, fused=False)):
             ref, got = viterbi_fast(params, batch, **kw), viterbi_fast(params, batch, unroll=unroll, **kw)
             for k in LABELS:
                 np.testing.assert_array_equal(np.asarray(getattr(got, k)), np.asarray(getattr(ref, k)), err_msg=k)
@@ -109,7 +109,7 @@ def test_structural_zeros_both_engines():
     for seed in (10, 11, 12):
         params, plans, batch = _case(seed, n=8, zeros=True, missing=0.0)
         ref = viterbi_exact(params, batch)
-        for kw in (dict(method="scan"), dict(method="pallas", interpret=True)):
+        for kw in (dict(method="scan"), dict(method="pallas", interpret=INTERPRET)):
             _assert_viterbi(viterbi_fast(params, batch, **kw), ref, params, plans, batch)
 
 
@@ -125,7 +125,7 @@ def test_impossible_evidence_gives_minus_inf_not_nan():
     batch = build_batch(plans, SPEC, shape=SHAPE)
     ref = viterbi_exact(params, batch)
     assert np.isneginf(float(ref.log_prob[0])) and np.isfinite(float(ref.log_prob[1]))
-    for kw in (dict(method="scan"), dict(method="pallas", interpret=True)):
+    for kw in (dict(method="scan"), dict(method="pallas", interpret=INTERPRET)):
         got = viterbi_fast(params, batch, **kw)
         assert np.isneginf(float(got.log_prob[0]))
         _assert_viterbi(got, ref, params, plans, batch)
@@ -171,7 +171,7 @@ def test_jit():
     params, plans, batch = _case(7)
     eager = viterbi_fast(params, batch, method="scan")
     for fn in (lambda p, b: viterbi_fast(p, b, method="scan"),
-               lambda p, b: viterbi_fast(p, b, method="pallas", interpret=True)):
+               lambda p, b: viterbi_fast(p, b, method="pallas", interpret=INTERPRET)):
         got = jax.jit(fn)(params, batch)
         for k in FIELDS:
             np.testing.assert_array_equal(np.asarray(getattr(got, k)), np.asarray(getattr(eager, k)), err_msg=k)

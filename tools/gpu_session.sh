@@ -112,11 +112,11 @@ case "${1:-jax}" in
     for tree in .wpa/old .; do
       name=$([ $tree = . ] && echo new || echo old)
       script=$(ls $tree/benchmarks/bench_inference.py $tree/experiments/bench_inference.py 2>/dev/null | head -1)
-      (cd $tree && PYTHONPATH=. timeout 200 python3 ${script#$tree/} --sizes 1e5,1e6 --repeat 5 --max-exact 1e5 \
+      (cd $tree && PYTHONPATH=. timeout 130 python3 ${script#$tree/} --sizes 1e5,1e6 --repeat 3 --max-exact 1e5 \
         --variants exact,pallas,pallas_end,viterbi_exact,viterbi_pallas --out "$OUT/gate_inference_$name.json" \
         2>&1 | tee "$OUT/gate_inference_$name.log" | grep -E "^ +(100000|1000000) " | sed "s/^/$name /")
       lscript=$(ls $tree/benchmarks/bench_learning.py $tree/experiments/bench_learning.py 2>/dev/null | head -1)
-      (cd $tree && PYTHONPATH=. timeout 120 python3 ${lscript#$tree/} --no-flat --sizes 1e6 --ref-T 256 --ref-K 16 \
+      (cd $tree && PYTHONPATH=. timeout 60 python3 ${lscript#$tree/} --no-flat --sizes 1e6 --ref-T 256 --ref-K 16 \
         --engines auto --sweep-iters 3 --repeats 2 --out "$OUT/gate_em_$name.json" 2>&1 | tail -3 | sed "s/^/$name /")
     done
     ;;
