@@ -9,6 +9,7 @@
 #   bash tools/gpu_session.sh mjxsweep   # MJX speed levers (model variants), carry .whl
 #   bash tools/gpu_session.sh prefetch   # the filter kernel with prefetch=True against without, B = 1e6 (~1.5 min)
 #   bash tools/gpu_session.sh kernelab   # the filter kernel of .wpa/old_fast.py against this tree's, B = 1e6 (carry .wpa)
+#   bash tools/gpu_session.sh fleet      # the main job at the gpu preset, end to end (issue 16), carry .whl
 #   bash tools/gpu_session.sh gate       # this tree's kernels against an earlier tree's (.wpa/old), one machine
 #   bash tools/gpu_session.sh defaults   # filter and Viterbi with this tree's defaults against the earlier ones (carry .bench_site)
 #   bash tools/gpu_session.sh estep      # the Pallas E-step by loop option, 1e6 plans
@@ -104,6 +105,16 @@ case "${1:-jax}" in
       pallas,pallas_u2,pallas_u2_rcp,pallas_u4_rcp,pallas_end,pallas_end_u2,pallas_end_rcp,pallas_end_u2_rcp,pallas_end_u4_rcp,pallas_end_bb32_u2_rcp,pallas_end_u2_rcp_pf,pallas_end_bb32_u2_rcp_pf
     (PYTHONPATH=. timeout 120 python3 benchmarks/bench_inference.py --sizes 1e5 --repeat 3 --max-exact 1e5 \
       --variants exact,pallas_u2_rcp,pallas_end_u2_rcp --out "$OUT/inference_rcp_check.json" 2>&1 | grep -E "^ +100000 ")
+    ;;
+  fleet)   # issue 16's verdict-sized run: `hhmm-fi run --gpu` end to end (JAX MJX fleet, EM, every method,
+           # scenarios; the UCI study is skipped: its data does not travel), timed; carry .whl (MuJoCo's wheels)
+    install_mujoco
+    start=$(date +%s)
+    PYTHONPATH=/tmp/site:. timeout "${FLEET_LIMIT:-480}" python3 -m experiments.cli run --gpu --heldout "${FLEET_HELDOUT:-16384}" \
+      --labelled "${FLEET_LABELLED:-1000}" --out /tmp/gpurun 2>&1 | tr '\r' '\n' | grep -v "it/s\]\|chunk/s\]\|import warp\|mujoco_warp" \
+      | tee "$OUT/fleet.log" | tail -40
+    echo "fleet run wall s: $(( $(date +%s) - start ))" | tee -a "$OUT/fleet.log"
+    for f in metrics.json metrics.csv manifest.json report.html cases.csv; do cp /tmp/gpurun/$f "$OUT/fleet_$f" 2>/dev/null; done
     ;;
   gate)   # issue 15's gate: this tree's filter, Viterbi and EM kernels against a committed earlier tree's, one
           # machine, side by side; the earlier tree travels in .wpa/old (`rm -rf .wpa/old && mkdir -p .wpa/old &&
