@@ -512,14 +512,14 @@ def _add_uci(sub):
 
 
 def _cmd_uci(a) -> int:
-    from experiments.pipeline import check_uci_dir, default_uci_dir
-    from experiments.uci import run_uci_study
-    from experiments.uci_study import markdown_report, study_settings
+    from experiments.pipeline import check_uci_dir
+    from experiments.uci import default_data_dir
+    from experiments.uci_study import markdown_report, run_uci_study, study_settings
     check_output_path(a.out, a.overwrite, "folder")
     if a.data is not None:
         data = check_uci_dir(a.data, "--data")
     else:
-        data = check_uci_dir(default_uci_dir(), "the default UCI data folder",
+        data = check_uci_dir(default_data_dir(), "the default UCI data folder",
                              "pass --data DIR or set $HHMM_UCI_DATA")
     res = run_uci_study(data, a.out, seed=a.seed, **study_settings(a))
     print(markdown_report(res))

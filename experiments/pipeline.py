@@ -49,7 +49,7 @@ from experiments import metrics as M
 from experiments import plots
 from experiments.methods import MAIN_METHOD, METHODS, Cases, Labelled, evaluation_cases
 from experiments.runfolder import RunFolder
-from hhmm_jax.params import HHMMParams, default_params, load_params, save_params
+from hhmm_jax.params import CPT_FIELDS, HHMMParams, default_params, load_params, save_params
 from hhmm_jax.spec import Spec, paper_spec
 from hhmm_jax.traces import Traces, load_traces, save_traces
 
@@ -59,13 +59,6 @@ SCALES = {
     "gpu": (4096, 4096, 8192, 1024, 60),
     "tiny": (8, 8, 8, 8, 3),
 }
-
-
-def default_uci_dir() -> Path | None:
-    """``$HHMM_UCI_DATA``, else, in a source checkout, ``../shared/data/uci-robot-execution-failures``
-    beside the repository; ``None`` for an installed package without ``$HHMM_UCI_DATA``."""
-    from experiments.uci import default_data_dir
-    return default_data_dir()
 
 
 def check_uci_dir(path: str | Path | None, option: str, fix: str = "give the folder of the UCI robot execution "
@@ -95,7 +88,7 @@ class RunConfig:
       max_objects: objects per random plan (1 to ``max_objects``, random classes); the simulator
         runs ``200 x max_objects`` observation steps (:func:`sim_config`), enough for every object's
         fetch-and-place.
-      uci_data: folder of the UCI data set (``None``: :func:`default_uci_dir`, the study is skipped
+      uci_data: folder of the UCI data set (``None``: :func:`experiments.uci.default_data_dir`, the study is skipped
         if that is absent); a folder given here must exist.
       uci_repeats: repeats of the UCI study's 5-fold grouped CV (``hhmm-fi uci --repeats 10`` for the full table).
       scenarios: reproduce the paper's scenarios and Table 2.
@@ -255,7 +248,7 @@ def cpt_l1_errors(params: HHMMParams, truth: HHMMParams, spec: Spec) -> dict[str
         return x.reshape(int(np.prod(x.shape[:n_lead])), -1) if x.ndim > n_lead else x.reshape(-1, 1)
 
     out = {}
-    for table, lead in (("pi_up", 1), ("A_up", 2), ("pi_low", 2), ("A_low", 3), ("emission", 3)):
+    for table, lead in zip(CPT_FIELDS, (1, 2, 2, 3, 3)):           # leading axes before a row
         p, q = rows(getattr(params, table), lead), rows(getattr(truth, table), lead)
         keep = q.sum(1) > 0                                        # channels a group's type lacks are all zero
         d = np.abs(p - q).sum(1)[keep]
@@ -483,6 +476,17 @@ def _interval_text(ci) -> str:
 
 # ---- the job ---------------------------------------------------------------------------------
 
+def folder_config(config: RunConfig, imported: bool) -> dict:
+    """What a run folder is keyed by (``--resume`` refuses another): ``config`` and, when MJX fleets are
+    simulated, the simulator's source hash (:func:`mjx_env.fleet.simulator_source_hash`): a changed
+    simulator is another run."""
+    doc = config.to_dict()
+    if config.source == "mjx" and not imported:
+        from mjx_env.fleet import simulator_source_hash
+        doc["simulator_sources"] = simulator_source_hash()
+    return doc
+
+
 def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False, resume: bool = False,
                  log=print) -> Path:
     """Run the whole job into ``out``; returns the report's path."""
@@ -494,7 +498,7 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
         spec, parts = imported_parts(config.traces, config.heldout_traces, config.seed)
     else:
         spec = paper_spec()
-    run = RunFolder(out, config.to_dict(), overwrite=overwrite, resume=resume)
+    run = RunFolder(out, folder_config(config, imported=parts is not None), overwrite=overwrite, resume=resume)
     n_train, n_held, n_lab, _, em_iters = config.sizes
     seeds = config.replicates
     multi = len(seeds) > 1
@@ -605,7 +609,8 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
                                    seed=config.seed, source=config.source)
         scen = run.step("paper_scenarios", scenarios_step, log)
 
-    uci_dir = Path(config.uci_data) if config.uci_data else default_uci_dir()
+    from experiments.uci import default_data_dir
+    uci_dir = Path(config.uci_data) if config.uci_data else default_data_dir()
 
     def uci_step():
         if parts is not None:
@@ -615,7 +620,7 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
             reason = f"UCI data: {where}; set --uci-data or HHMM_UCI_DATA"
             log(f"[uci] skipped: {reason}")
             return {"skipped": reason}
-        from experiments.uci import run_uci_study
+        from experiments.uci_study import run_uci_study
         return M.to_jsonable(run_uci_study(uci_dir, run.file("uci"), seed=config.seed, repeats=config.uci_repeats))
     uci = run.step("uci", uci_step, log)
 

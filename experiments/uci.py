@@ -697,14 +697,3 @@ def _plot_confusion(rep: dict, title: str, path: Path) -> None:
     fig.tight_layout()
     from hhmm_jax.fileio import atomic_save_figure
     atomic_save_figure(fig, path, dpi=110)
-
-
-def run_uci_study(*args, **kwargs) -> dict:
-    """The repeated-CV study with baselines: :func:`experiments.uci_study.run_uci_study`."""
-    from experiments.uci_study import run_uci_study as run
-    return run(*args, **kwargs)
-
-
-if __name__ == "__main__":
-    from experiments.uci_study import main
-    main()

@@ -25,11 +25,12 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from hhmm_jax.params import HHMMParams
+from hhmm_jax.params import CPT_FIELDS, HHMMParams
 
 
 class ModelParams(NamedTuple):
-    """Parameters gathered per model (leading axes ``[B, M]``).
+    """Parameters gathered per model (leading axes ``[B, M]``): the :data:`~hhmm_jax.params.CPT_FIELDS`
+    rows of each model's group.
 
     Attributes:
       pi_up: ``[B, M, 2]``; A_up: ``[B, M, 2, 2]``; pi_low: ``[B, M, 2, 2]``;
@@ -46,8 +47,7 @@ class ModelParams(NamedTuple):
 def gather_model_params(params: HHMMParams, model_group: jax.Array, dtype) -> ModelParams:
     """Each model's rows of the group table, cast to ``dtype``. ``model_group``: ``[B, M]``."""
     g = jnp.clip(model_group, 0, None)
-    return ModelParams(*(jnp.asarray(getattr(params, k), dtype)[g]
-                         for k in ("pi_up", "A_up", "pi_low", "A_low", "emission")))
+    return ModelParams(*(jnp.asarray(getattr(params, k), dtype)[g] for k in CPT_FIELDS))
 
 
 def emission_likelihood(emission: jax.Array, symbols_t: jax.Array) -> jax.Array:

@@ -37,7 +37,7 @@ from hhmm_jax.batch import PlanBatch
 from hhmm_jax.chain import (Belief, ModelParams, emission_evidence, emission_log_likelihood, emission_pairs,
                             end_future, filter_step, gather_model_params, kahan_add, log_params, marginals,
                             max_predict, model_rows, predict, smooth_step, start_belief)
-from hhmm_jax.params import HHMMParams
+from hhmm_jax.params import CPT_FIELDS, HHMMParams
 
 
 # ---- results -------------------------------------------------------------------------------
@@ -153,10 +153,6 @@ def check_compatible(params: HHMMParams, batch: PlanBatch) -> None:
     top = _largest(batch.symbols)
     if top is not None and top >= V:
         raise ValueError(f"batch.symbols: symbol {top} but params.emission has only {V} symbols")
-
-
-CPT_FIELDS = ("pi_up", "A_up", "pi_low", "A_low", "emission")
-"""The parameter fields the recursions read: probability tables over their last axis."""
 
 
 def check_param_values(params: HHMMParams, atol: float = 1e-5) -> None:

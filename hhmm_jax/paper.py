@@ -60,7 +60,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hhmm_jax.batch import PlanBatch
-from hhmm_jax.chain import emission_likelihood
+from hhmm_jax.chain import ModelParams, emission_likelihood, gather_model_params
 from hhmm_jax.inference import check_param_values, resolve_dtype
 from hhmm_jax.params import HHMMParams
 
@@ -118,24 +118,6 @@ class PaperCarry(NamedTuple):
     viterbi_score: Any
 
 
-class ModelTables(NamedTuple):
-    """Parameters gathered per model of each plan (``params`` rows of ``model_group``).
-
-    Attributes:
-      pi_up: ``[B, M, 2]``.
-      A_up: ``[B, M, 2, 2]``.
-      pi_low: ``[B, M, 2, 2]``.
-      A_low: ``[B, M, 2, 2, 2]``.
-      emission: ``[B, M, C, 2, V]``.
-    """
-
-    pi_up: Any
-    A_up: Any
-    pi_low: Any
-    A_low: Any
-    emission: Any
-
-
 class StepInput(NamedTuple):
     """One time step of a batch, as the online step consumes it.
 
@@ -165,13 +147,6 @@ class StepOutput(NamedTuple):
 
 # ---- helpers -------------------------------------------------------------------------------
 
-def model_tables(params: HHMMParams, model_group, dtype=jnp.float32) -> ModelTables:
-    """Gather each model's parameter rows: ``model_group [B, M]`` -> :class:`ModelTables`."""
-    g = jnp.clip(jnp.asarray(model_group), 0, None)
-    p = HHMMParams(*(jnp.asarray(x, dtype) for x in params))
-    return ModelTables(p.pi_up[g], p.A_up[g], p.pi_low[g], p.A_low[g], p.emission[g])
-
-
 def _normalise_or(x, fallback):
     """``x / sum(x)`` over the last axis, or ``fallback`` where the sum is 0."""
     s = x.sum(-1, keepdims=True)
@@ -195,7 +170,7 @@ def step_inputs(batch: PlanBatch) -> StepInput:
                      jnp.moveaxis(last, 1, 0))
 
 
-def init_carry(tables: ModelTables) -> PaperCarry:
+def init_carry(tables: ModelParams) -> PaperCarry:
     """The recursion's state before any step: committed belief ``pi_up``."""
     B, M = tables.pi_up.shape[:2]
     dt = tables.pi_up.dtype
@@ -205,11 +180,11 @@ def init_carry(tables: ModelTables) -> PaperCarry:
                       viterbi_score=jnp.zeros((B, M, 2), dt))
 
 
-def paper_step(tables: ModelTables, carry: PaperCarry, x: StepInput) -> tuple[PaperCarry, StepOutput]:
+def paper_step(tables: ModelParams, carry: PaperCarry, x: StepInput) -> tuple[PaperCarry, StepOutput]:
     """One observation step of paper mode for every plan and model (the online form).
 
     Args:
-      tables: per-model parameters (:func:`model_tables`).
+      tables: per-model parameters (:func:`~hhmm_jax.chain.gather_model_params`).
       carry: the state after the previous step (:func:`init_carry` at the start).
       x: this step's symbols and masks.
     Returns:
@@ -279,7 +254,7 @@ def _lower_viterbi_backtrack(x: StepInput, out: StepOutput):
     return labels
 
 
-def _upper_viterbi(tables: ModelTables, related, soft_evidence):
+def _upper_viterbi(tables: ModelParams, related, soft_evidence):
     """Viterbi over each model's upper chain with soft evidence ``[1 - m_k, m_k]``.
 
     Args:
@@ -324,7 +299,7 @@ def _upper_viterbi(tables: ModelTables, related, soft_evidence):
 
 
 def _paper_posterior(params: HHMMParams, batch: PlanBatch, dtype) -> PaperPosterior:
-    tables = model_tables(params, batch.model_group, dtype)
+    tables = gather_model_params(params, batch.model_group, dtype)
     x = step_inputs(batch)
     _, out = jax.lax.scan(lambda c, xi: paper_step(tables, c, xi), init_carry(tables), x)
     lower_labels = jnp.moveaxis(_lower_viterbi_backtrack(x, out), 0, 1)
@@ -377,5 +352,5 @@ def paper_posterior(params: HHMMParams, batch: PlanBatch, dtype=jnp.float32) -> 
     return _paper_posterior_jit(params, batch, dtype)
 
 
-__all__ = ["PaperPosterior", "PaperCarry", "ModelTables", "StepInput", "StepOutput", "paper_posterior",
-           "paper_step", "init_carry", "model_tables", "step_inputs", "emission_likelihood"]
+__all__ = ["PaperPosterior", "PaperCarry", "StepInput", "StepOutput", "paper_posterior",
+           "paper_step", "init_carry", "step_inputs", "emission_likelihood"]

@@ -65,6 +65,11 @@ class HHMMParams(NamedTuple):
         return HHMMParams(*(jnp.asarray(x, dtype) for x in self))
 
 
+CPT_FIELDS: tuple[str, ...] = HHMMParams._fields[:5]
+"""The fields of :class:`HHMMParams` that are probability tables over their last axis (rows sum to one):
+``("pi_up", "A_up", "pi_low", "A_low", "emission")``. The first four are the state tables."""
+
+
 # ---- defaults ------------------------------------------------------------------------------
 
 _DEFAULT_EMISSION = {
@@ -148,7 +153,7 @@ def validate_params(params: HHMMParams, spec: Spec, atol: float = 1e-5) -> None:
             raise ValueError(f"params.{name}{where(idx)}: row sums to {s[idx]:.6g}, not 1; "
                              "normalise the row (each CPT row is a probability distribution)")
 
-    for name in ("pi_up", "A_up", "pi_low", "A_low"):
+    for name in CPT_FIELDS[:4]:
         check_rows(name, arrays[name], lambda idx, n=name: f"[group {groups[idx[0]]!r}]{list(idx[1:])}")
     em = arrays["emission"]
     for g in range(G):
@@ -264,7 +269,7 @@ def params_from_dict(doc: Mapping, source: str = "params") -> tuple[HHMMParams, 
     for g, gname in enumerate(spec.groups):
         gd = _required(groups, gname, "groups.", source)
         where = f"groups[{gname!r}]."
-        for k in ("pi_up", "A_up", "pi_low", "A_low"):
+        for k in CPT_FIELDS[:4]:
             out[k][g] = _table(_required(gd, k, where, source), where + k, out[k].shape[1:], source)
         em = _required(gd, "emission", where, source)
         for c, ch in enumerate(spec.failure_types[gft[g]].channels):
@@ -305,13 +310,5 @@ def load_params(path: str | Path, spec: Spec | None = None) -> tuple[HHMMParams,
     return params, file_spec, prov
 
 
-def replace_group(params: HHMMParams, g: int, **fields) -> HHMMParams:
-    """A copy of NumPy ``params`` with group ``g``'s fields replaced (for building test cases)."""
-    new = {k: np.array(v, copy=True) for k, v in params._asdict().items()}
-    for k, v in fields.items():
-        new[k][g] = v
-    return HHMMParams(**new)
-
-
-__all__ = ["HHMMParams", "default_params", "validate_params", "save_params", "load_params",
-           "params_to_dict", "params_from_dict", "replace_group", "PARAMS_SCHEMA", "PARAMS_VERSION"]
+__all__ = ["HHMMParams", "CPT_FIELDS", "default_params", "validate_params", "save_params", "load_params",
+           "params_to_dict", "params_from_dict", "PARAMS_SCHEMA", "PARAMS_VERSION"]

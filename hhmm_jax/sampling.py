@@ -354,14 +354,12 @@ def sample(key, spec: Spec, params: HHMMParams, n_plans: int, **structure_kwargs
 
 # ---- the benchmark workload ------------------------------------------------------------------------
 
-def reference_spec(n_objects: int = 5) -> Spec:
+def reference_spec() -> Spec:
     """The benchmark spec: the paper's failure types with one 3-symbol channel each.
 
-    With ``n_objects`` objects a plan has ``n_objects + 3`` models (one vision
-    model per object, shared localization, gripper and external), so the
-    default 5 objects give ``M = 8``.
+    A plan with ``n`` objects has ``n + 3`` models (one vision model per object, shared
+    localization, gripper and external); :func:`reference_workload` picks ``n = M - 3``.
     """
-    del n_objects  # the spec does not depend on it; kept for symmetry with reference_workload
     one = lambda name: (ChannelSpec(name, ("nominal", "suspect", "alarm")),)
     return Spec(
         failure_types=(FailureTypeSpec("vision", True, one("vision")),

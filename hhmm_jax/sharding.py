@@ -110,12 +110,6 @@ def process_rows(x: jax.Array) -> np.ndarray:
     return np.concatenate([rows[k] for k in sorted(rows)], axis=0)
 
 
-def replicate(tree, mesh: Mesh | None = None):
-    """Place ``tree`` (e.g. parameters) fully replicated on ``mesh``."""
-    mesh = batch_mesh() if mesh is None else mesh
-    return jax.device_put(tree, NamedSharding(mesh, P()))
-
-
 def sharded(fn, mesh: Mesh | None = None):
     """Wrap ``fn(params, batch) -> pytree`` (per-plan independent) to run per shard of the plan axis.
 
@@ -182,5 +176,5 @@ def viterbi_exact_sharded(params: HHMMParams, batch: PlanBatch, mesh: Mesh | Non
     return _call("viterbi_exact", params, batch, mesh, **kwargs)
 
 
-__all__ = ["AXIS", "batch_mesh", "pad_batch", "shard_batch", "process_rows", "replicate", "sharded",
+__all__ = ["AXIS", "batch_mesh", "pad_batch", "shard_batch", "process_rows", "sharded",
            "filter_sharded", "filter_exact_sharded", "smooth_sharded", "viterbi_sharded", "viterbi_exact_sharded"]

@@ -23,7 +23,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from hhmm_jax.params import HHMMParams, load_params, save_params
+from hhmm_jax.params import CPT_FIELDS, HHMMParams, load_params, save_params
 from hhmm_jax.spec import Spec
 
 
@@ -50,7 +50,7 @@ def save_learned(path: str | Path, params: HHMMParams, spec: Spec, *, method: st
     p = HHMMParams(*(np.asarray(x, np.float64) for x in params))
     # rows computed in float32 may sum to 1 +- 1e-7: renormalise the CPT rows exactly
     fixed = {}
-    for f in ("pi_up", "A_up", "pi_low", "A_low", "emission"):
+    for f in CPT_FIELDS:
         a = getattr(p, f)
         s = a.sum(-1, keepdims=True)
         fixed[f] = np.where(s > 0, a / np.where(s > 0, s, 1), a)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hhmm_jax.params import HHMMParams
+from hhmm_jax.params import CPT_FIELDS, HHMMParams
 from learning.stats import Counts
 
 
@@ -46,7 +46,7 @@ def _stationary_faulty(A):
 
 def canonical_order(params: HHMMParams, structure: Counts | None = None) -> HHMMParams:
     """``params`` with each group's states re-ordered by the module's rule (same array type and dtype)."""
-    keys = ("pi_up", "A_up", "pi_low", "A_low", "emission")
+    keys = CPT_FIELDS
     arr = {k: np.array(getattr(params, k)) for k in keys}
     mask = {k: (np.asarray(getattr(structure, k)) if structure is not None else np.ones(arr[k].shape, bool))
             for k in keys}

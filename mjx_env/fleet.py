@@ -36,6 +36,8 @@ running action; the no-relations baseline reads these).
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -205,13 +207,31 @@ def _key_doc(key) -> dict:
     return {"impl": impl, "data": np.asarray(data).ravel().tolist()}
 
 
+SOURCE_ROOT = Path(__file__).resolve().parent
+
+
+@functools.lru_cache(maxsize=None)
+def simulator_source_hash(root: Path = SOURCE_ROOT) -> str:
+    """SHA-256 (hex) of the simulator's sources: every ``*.py`` file of ``root`` (the ``mjx_env``
+    package) and every file under ``root/assets``, by relative path and bytes, in path order."""
+    files = sorted([*root.glob("*.py"), *(f for f in (root / "assets").rglob("*") if f.is_file())])
+    h = hashlib.sha256()
+    for f in files:
+        data = f.read_bytes()
+        h.update(f"{f.relative_to(root).as_posix()}\0{len(data)}\0".encode())
+        h.update(data)
+    return h.hexdigest()
+
+
 def chunk_key(key, i: int, chunk_size: int, config: SimConfig, rates: FaultRates, spec: Spec,
               min_objects: int, max_objects: int) -> dict:
-    """Everything that determines chunk ``i`` of :func:`simulate_fleet`, as a JSON-normal dict.
+    """Everything that determines chunk ``i`` of :func:`simulate_fleet`, as a JSON-normal dict:
+    the inputs and the simulator's own sources (:func:`simulator_source_hash`).
 
     A cached chunk is reused only if its stored key equals this one.
     """
-    doc = {"simulator": "mjx_env", "hhmm_fi": package_version(), "key": _key_doc(key), "chunk": int(i),
+    doc = {"simulator": "mjx_env", "simulator_sources": simulator_source_hash(),
+           "hhmm_fi": package_version(), "key": _key_doc(key), "chunk": int(i),
            "chunk_size": int(chunk_size), "config": repr(config), "rates": dataclasses.asdict(rates),
            "spec_fingerprint": spec.fingerprint(), "objects": [int(min_objects), int(max_objects)]}
     return json.loads(json.dumps(doc, allow_nan=False))

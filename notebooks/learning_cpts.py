@@ -37,7 +37,7 @@ import jax
 import matplotlib.pyplot as plt
 
 from hhmm_jax.spec import paper_spec
-from hhmm_jax.params import HHMMParams, default_params, validate_params
+from hhmm_jax.params import CPT_FIELDS, HHMMParams, default_params, validate_params
 from hhmm_jax.sampling import sample
 from hhmm_jax.inference import filter_exact
 from learning.counting import fit_supervised
@@ -150,7 +150,7 @@ plt.show()
 
 # %%
 mask = structure_mask(hand, spec)
-fields = ("pi_up", "A_up", "pi_low", "A_low", "emission")
+fields = CPT_FIELDS
 learned = {"hand-set start": hand, "supervised counts": sup.params,
            "EM": HHMMParams(*(np.asarray(x, np.float64) for x in res.params))}
 

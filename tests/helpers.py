@@ -113,3 +113,11 @@ def cycling_plan(rng: np.random.Generator, T: int, n_actions: int, objects=(("A"
     sym = rng.integers(0, 2, size=(T, n_models, 2))
     sym[:, len(objects):, 1] = -1
     return Plan(tuple(objects), actions, sym)
+
+
+def replace_group(params: HHMMParams, g: int, **fields) -> HHMMParams:
+    """A copy of NumPy ``params`` with group ``g``'s fields replaced (for building test cases)."""
+    new = {k: np.array(v, copy=True) for k, v in params._asdict().items()}
+    for k, v in fields.items():
+        new[k][g] = v
+    return HHMMParams(**new)

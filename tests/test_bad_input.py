@@ -5,8 +5,9 @@ import pytest
 
 from hhmm_jax.batch import Action, Plan, build_batch, validate_plan
 from hhmm_jax.fileio import FileFormatError
-from hhmm_jax.params import default_params, load_params, replace_group, save_params, validate_params
+from hhmm_jax.params import default_params, load_params, save_params, validate_params
 from hhmm_jax.spec import paper_spec
+from tests.helpers import replace_group
 
 SPEC = paper_spec()
 OBJECTS = (("A", "pin"),)

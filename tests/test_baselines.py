@@ -12,7 +12,7 @@ from experiments import methods
 from experiments import metrics as M
 from experiments import pipeline as P
 from experiments.methods import METHODS, Labelled, evaluation_cases, symptom_feature_names, symptom_features
-from hhmm_jax.params import default_params, save_params
+from hhmm_jax.params import HHMMParams, default_params, save_params
 from hhmm_jax.sampling import sample
 from hhmm_jax.spec import paper_spec
 from hhmm_jax.traces import Traces, save_traces
@@ -181,7 +181,7 @@ def test_cpt_l1_errors_by_hand():
     assert err["emission"]["mean"] == pytest.approx(moved / real_rows)
     assert err["leak"] == {"rows": 1, "max": pytest.approx(0.02), "mean": pytest.approx(0.02)}
     assert err["A_low"] == {"rows": len(SPEC.groups) * 4, "max": 0.0, "mean": 0.0}
-    assert set(err) == {"pi_up", "A_up", "pi_low", "A_low", "emission", "cause_strength", "leak"}
+    assert set(err) == set(HHMMParams._fields)
 
 
 def _tiny(tmp_path, monkeypatch, source):

@@ -1,5 +1,6 @@
 """Safe with a user's own data (issue 14): run folders, locks, chunk keys, atomic writes, provenance."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -226,6 +227,52 @@ def test_chunk_key_names_every_input():
         assert fleet.chunk_key(*args[:i], other, *args[i + 1:]) != key, i
 
 
+def test_a_changed_simulator_source_recomputes_a_cached_chunk(tmp_path, monkeypatch, fleet_stub):
+    fleet, fake, calls = fleet_stub
+    monkeypatch.setattr(fleet, "simulate", fake)
+    calls.clear()
+
+    def run():
+        fleet.simulate_fleet(jax.random.PRNGKey(0), n_robots=4, chunk_size=4, out_dir=tmp_path, progress=False)
+        return len(calls)
+
+    assert run() == 1 and run() == 1                          # same sources: reused
+    monkeypatch.setattr(fleet, "simulator_source_hash", lambda: "0" * 64)
+    assert run() == 2                                         # an edited simulator: recomputed
+
+
+def test_the_simulator_source_hash_covers_its_python_files_and_assets(tmp_path):
+    from mjx_env import fleet
+    (tmp_path / "assets").mkdir()
+    (tmp_path / "env.py").write_text("x = 1\n")
+    (tmp_path / "assets" / "robot.xml").write_text("<mujoco/>")
+    (tmp_path / "notes.txt").write_text("not a source")
+    h = fleet.simulator_source_hash.__wrapped__
+    base = h(tmp_path)
+    assert base == h(tmp_path) and len(base) == 64
+    (tmp_path / "notes.txt").write_text("still not a source")
+    assert h(tmp_path) == base
+    for edit in (tmp_path / "env.py", tmp_path / "assets" / "robot.xml"):
+        old = edit.read_text()
+        edit.write_text(old + " ")
+        assert h(tmp_path) != base, edit.name
+        edit.write_text(old)
+    assert fleet.simulator_source_hash() == h(fleet.SOURCE_ROOT)
+
+
+def test_a_run_folder_of_mjx_fleets_is_keyed_by_the_simulator_sources(monkeypatch):
+    from experiments import pipeline
+    from mjx_env import fleet
+    cfg = pipeline.RunConfig(scale="tiny")
+    key = pipeline.folder_config(cfg, imported=False)
+    assert key == {**cfg.to_dict(), "simulator_sources": fleet.simulator_source_hash()}
+    monkeypatch.setattr(fleet, "simulator_source_hash", lambda: "0" * 64)
+    assert pipeline.folder_config(cfg, imported=False) != key
+    assert pipeline.folder_config(cfg, imported=True) == cfg.to_dict()       # imported traces: no simulator
+    model = dataclasses.replace(cfg, source="model")
+    assert pipeline.folder_config(model, imported=False) == model.to_dict()
+
+
 # ---- 12. every write is atomic, respects the umask, and leaves no temp file ----------------------
 
 FULL_DISK = """
@@ -275,14 +322,14 @@ UCI_DATA = Path(os.environ.get("HHMM_UCI_DATA") or ROOT / ".." / "shared" / "dat
 
 @pytest.mark.skipif(not (UCI_DATA / "lp1.data").is_file(), reason=f"UCI data not found at {UCI_DATA}")
 def test_the_uci_study_writes_through_the_atomic_helpers(tmp_path, monkeypatch):
-    from experiments import uci
+    from experiments import uci_study
     from hhmm_jax import provenance
     written, real = [], fileio.atomic_write
     monkeypatch.setattr(fileio, "atomic_write", lambda path, *a, **kw: written.append(Path(path).name)
                         or real(path, *a, **kw))
-    uci.run_uci_study(UCI_DATA, tmp_path, seed=0, n_folds=2, problems=["lp1"], lp4_lp5=False, repeats=1,
-                      n_iter=2, bins=(4,), thresholds=("quantile",), n_estimators=5,
-                      baselines=("random_forest", "majority"))
+    uci_study.run_uci_study(UCI_DATA, tmp_path, seed=0, n_folds=2, problems=["lp1"], lp4_lp5=False, repeats=1,
+                            n_iter=2, bins=(4,), thresholds=("quantile",), n_estimators=5,
+                            baselines=("random_forest", "majority"))
     assert set(written) == {p.name for p in tmp_path.iterdir()} >= {"summary.json", "uci.md", "per_class.csv",
                                                                   "predictions.csv", "confusion_lp1.png"}
     assert json.loads((tmp_path / "summary.json").read_text())["written_by"] == provenance.environment_info()

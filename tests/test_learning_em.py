@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 from hhmm_jax.batch import build_batch
 from hhmm_jax.inference import filter_exact, smooth_exact
-from hhmm_jax.params import default_params
+from hhmm_jax.params import CPT_FIELDS, default_params
 from hhmm_jax.sampling import reference_spec, sample
 from hhmm_jax.spec import paper_spec
 from learning.counting import label_counts
@@ -71,7 +71,7 @@ def test_log_likelihood_never_decreases(seed, zeros):
     assert np.all(np.diff(h) >= -1e-8 * np.abs(h[:-1])), h
     assert float(res.final_log_likelihood) >= h[-1] - 1e-8 * abs(h[-1])
     # structural zeros survive
-    for f in ("pi_up", "A_up", "pi_low", "A_low", "emission"):
+    for f in CPT_FIELDS:
         assert np.all(np.asarray(getattr(res.params, f))[np.asarray(getattr(params, f)) == 0] == 0)
         assert np.all(np.isfinite(np.asarray(getattr(res.params, f))))
 
@@ -138,7 +138,7 @@ def test_empty_group_keeps_prior_and_no_nan():
     groups = spec.groups
     for name in ("vision:beach_ball", "vision:small_ball"):
         g = groups.index(name)
-        for f in ("pi_up", "A_up", "pi_low", "A_low", "emission"):
+        for f in CPT_FIELDS:
             np.testing.assert_array_equal(np.asarray(getattr(res.params, f))[g], getattr(params, f)[g])
     assert all(np.all(np.isfinite(np.asarray(x))) for x in res.params)
 

@@ -245,11 +245,12 @@ def test_boundary_errors():
 
 def test_online_step_form_matches_batch():
     import jax
-    from hhmm_jax.paper import init_carry, model_tables, paper_step, step_inputs, StepInput
+    from hhmm_jax.chain import gather_model_params
+    from hhmm_jax.paper import init_carry, paper_step, step_inputs, StepInput
     plans, params = make_case(21)
     batch = build_batch(plans, SPEC, shape=SHAPE)
     full = paper_posterior(params, batch, dtype=jnp.float64)
-    tables = model_tables(params, batch.model_group, jnp.float64)
+    tables = gather_model_params(params, batch.model_group, jnp.float64)
     xs = step_inputs(batch)
     step = jax.jit(paper_step)
     carry = init_carry(tables)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import uci
+from experiments import uci, uci_study
 from tests.reference_flat_em import flat_map_em
 
 DATA = Path(os.environ.get(uci.DATA_ENV) or
@@ -208,7 +208,6 @@ TINY = dict(n_folds=3, repeats=1, bins=(4,), feature_kinds=("force_torque",), n_
 def test_nested_selection_never_sees_the_test_fold(data, monkeypatch):
     """Every fit (outer, inner selection, baselines, discretisers) of outer fold f excludes fold f's test
     traces; inner validation traces come from the outer training fold only."""
-    from experiments import uci_study
     lp2 = data.problem("lp2")
     calls, fits, base = [], [], []
     real_score, real_fit, real_base = uci.hmm_fit_score, uci.Discretiser.fit, uci_study.run_baselines
@@ -288,9 +287,9 @@ def test_reference_em_likelihood_matches_engine_and_improves():
 
 @needs_data
 def test_end_to_end_lp1_beats_majority(tmp_path):
-    s = uci.run_uci_study(DATA, tmp_path, seed=0, n_folds=2, problems=["lp1"], lp4_lp5=False, repeats=2,
-                          n_iter=8, bins=(4,), thresholds=("quantile",), n_estimators=5,
-                          baselines=("random_forest", "majority"))
+    s = uci_study.run_uci_study(DATA, tmp_path, seed=0, n_folds=2, problems=["lp1"], lp4_lp5=False, repeats=2,
+                                n_iter=8, bins=(4,), thresholds=("quantile",), n_estimators=5,
+                                baselines=("random_forest", "majority"))
     assert s["schema"] == "hhmm_fi.uci" and s["config"]["repeats"] == 2
     e = s["problems"]["lp1"]
     h, b = e["methods"]["hmm_current"], e["methods"]["majority"]
@@ -317,9 +316,9 @@ def test_end_to_end_lp1_beats_majority(tmp_path):
 
 @needs_data
 def test_two_stage_and_transfer_well_formed(tmp_path, data):
-    s = uci.run_uci_study(DATA, tmp_path, seed=1, n_folds=2, problems=["lp5"], lp4_lp5=True, repeats=1,
-                          n_iter=3, bins=(4,), thresholds=("supervised",), n_estimators=5,
-                          baselines=("random_forest", "majority"))
+    s = uci_study.run_uci_study(DATA, tmp_path, seed=1, n_folds=2, problems=["lp5"], lp4_lp5=True, repeats=1,
+                                n_iter=3, bins=(4,), thresholds=("supervised",), n_estimators=5,
+                                baselines=("random_forest", "majority"))
     h = s["two_stage_lp5"]
     assert h["n"] == 164 and np.asarray(h["confusion"]).shape == (5, 5)
     assert h["refinement_map"]["bottom_obstruction"] == "obstruction"
