@@ -52,7 +52,7 @@ from hhmm_jax.batch import PlanBatch
 from hhmm_jax.fast import choose_method, filter_fast
 from hhmm_jax.inference import filter_exact
 from hhmm_jax.params import default_params
-from hhmm_jax.sampling import TASK_ACTIONS, reference_spec, structure_from_arrays
+from hhmm_jax.sampling import reference_spec, reference_structure
 
 
 # ---- workload ---------------------------------------------------------------------------------------
@@ -67,17 +67,7 @@ def make_workload(B: int, T: int = 256, K: int = 16, M: int = 8, seed: int = 0, 
     spec = reference_spec()
     rng = np.random.default_rng(seed)
     n = min(B, unique)
-    n_obj = M - 3
-    task_types = np.asarray([spec.action_types.index(a) for a in TASK_ACTIONS])
-    k = np.arange(K)
-    object_class = rng.integers(0, len(spec.object_classes), size=(n, n_obj))
-    visit = np.argsort(rng.random((n, n_obj)), axis=1)
-    act_type = np.broadcast_to(task_types[k % 4], (n, K))
-    act_obj = visit[:, (k // 4) % n_obj]
-    base = max(1, T // (2 * K))
-    durations = base + rng.multinomial(T - base * K, np.full(K, 1.0 / K), size=n)
-    sk = structure_from_arrays(spec, object_class, np.full(n, n_obj), act_type, act_obj, durations,
-                               shape=(n, T, K, M))
+    sk = reference_structure(rng, n, T, K, M)
     if B > n:
         idx = np.arange(B) % n
         sk = PlanBatch(*(x[idx] for x in sk))

@@ -23,7 +23,7 @@ agent moved X); on ``move_to_loc``, which has no object, any of the plan's
 objects. The shared External model's label counts an event on any object.
 
 Writes a JSON document (schema ``hhmm-fi/fault-table``) and a Markdown
-report, atomically. Example (2-core CPU, ~25 min for 256 robots)::
+report, atomically (its run time: docs/benchmarks.md). Example::
 
     PYTHONPATH=. nice .venv/bin/python benchmarks/fault_table.py --robots 256 --seed 0 \\
         --json benchmarks/results/fault_table.json --md benchmarks/results/fault_table.md \\

@@ -10,10 +10,9 @@ the time loop (the longest backward branch), divided by the lane steps one
 thread does per iteration (``unroll`` x lanes a thread). Also reported:
 registers a thread (``cuobjdump -res-usage``).
 
-On the H100 the measured plans/s of the kernels timed so far times their
-instructions a lane step was about constant (8.4-9.4e9, benchmarks/LOG.md), so a
-count predicts a variant's speed before a GPU call; it is a proxy, not a
-measurement (XLA compiles the kernel with its own Triton, not this one).
+The count is a proxy for a variant's speed before a GPU call (benchmarks/LOG.md
+compares it with the measured speeds), not a measurement: XLA compiles the kernel
+with its own Triton, not this one.
 
 Needs the ``triton`` wheel (about 1 GB installed; not a project dependency),
 e.g. ``pip install --target /tmp/tsite triton==3.9.0``::

@@ -38,7 +38,7 @@ right side), so values outside the training range fall in the end bins.
 
 Models and classification
 -------------------------
-Each trace is one plan of a *flat* spec: one failure type ``ft`` with one
+Each trace is one plan of a *flat* spec (:func:`learning.flat.flat_spec`): one failure type with one
 channel per feature, always active over one action of 15 steps. With one
 action the upper state ``u`` is drawn once and stays fixed, so each class model
 is a two-component mixture (``u``) of 2-state HMMs over ``z`` whose emissions
@@ -453,17 +453,7 @@ def grouped_stratified_folds(labels: Sequence[str], groups: Sequence[str], n_fol
     return [np.flatnonzero(fold_of == f) for f in range(n_folds)]
 
 
-# ---- the flat spec, plans and EM -------------------------------------------------------------------
-
-def flat_spec(n_channels: int, n_bins: int, names: Sequence[str] | None = None):
-    """One always-active failure type ``ft`` with ``n_channels`` channels of ``n_bins`` symbols."""
-    from hhmm_jax.spec import ChannelSpec, FailureTypeSpec, Spec
-    names = list(names) if names else [f"ch{c}" for c in range(n_channels)]
-    syms = tuple(f"q{v}" for v in range(n_bins))
-    chans = tuple(ChannelSpec(str(n), syms) for n in names)
-    return Spec(failure_types=(FailureTypeSpec("ft", False, chans),),
-                relations=(("move_to_loc", ("ft",)),), object_classes=("part",))
-
+# ---- flat plans (on learning.flat.flat_spec) and EM -----------------------------------------------
 
 #: Plans per batch at least: with sizes 16, 32, 64, 128 only, the study's fits and scores share a few
 #: compiled EM loops and filters per (channels, symbols); larger pads cost compute on tiny classes.
@@ -642,9 +632,10 @@ def hmm_fit_score(train_traces: np.ndarray, train_labels: np.ndarray, train_ids:
     Returns:
       ``([M, K] log p(y | class) + log prior, the fitted discretiser)``.
     """
+    from learning.flat import flat_spec
     train_labels = np.asarray(train_labels)
     disc = Discretiser(cfg.n_bins, cfg.features, cfg.thresholds).fit(train_traces, train_ids, train_labels)
-    spec = flat_spec(len(disc.edges), cfg.n_bins, disc.names)
+    spec = flat_spec(cfg.n_bins, disc.names)
     models = _fit_classes(disc.transform(train_traces), train_labels, classes, spec, rng, n_iter,
                           n_restarts, info_sink)
     ll = _scores(models, disc.transform(test_traces), spec, classes)

@@ -56,11 +56,14 @@ TASK_ACTIONS: tuple[str, ...] = ("move_to_obj", "pick_up", "move_to_loc", "put_d
 
 # ---- host-side structure ---------------------------------------------------------------------------
 
-def _host_rng(key) -> np.random.Generator:
+def host_rng(key) -> np.random.Generator:
     """A NumPy generator seeded from a JAX key (typed or raw ``uint32[2]``)."""
     key = jnp.asarray(key) if not hasattr(key, "dtype") else key
     data = jax.random.key_data(key) if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) else key
     return np.random.default_rng(np.asarray(data, np.uint32).ravel().tolist())
+
+
+_host_rng = host_rng    # the name learning/em.py imports until it imports host_rng
 
 
 def _model_table(spec: Spec, object_class: np.ndarray, n_objects: np.ndarray):
@@ -202,7 +205,7 @@ def sample_plan_structure(key, spec: Spec, n_plans: int, *, max_objects: int = 2
     missing = [a for a in TASK_ACTIONS if a not in spec.action_types]
     if missing:
         raise ValueError(f"spec.action_types: lacks {missing}, which sampled plans use")
-    rng = _host_rng(key)
+    rng = host_rng(key)
     B0, O = int(n_plans), int(max_objects)
     n_obj = rng.integers(min_objects, max_objects + 1, size=B0)
     object_class = rng.integers(0, len(spec.object_classes), size=(B0, O))
@@ -382,14 +385,24 @@ def reference_workload(key, B: int, T: int = 256, K: int = 16, M: int = 8,
     :func:`sample_traces` with ``params`` (default: :func:`default_params`).
     Use :func:`reference_spec` as the spec for inference on it.
     """
+    key_structure, key_traces = jax.random.split(key)
+    spec = reference_spec()
+    structure = reference_structure(host_rng(key_structure), B, T, K, M)
+    if params is None:
+        params = default_params(spec)
+    return sample_traces(key_traces, spec, params, structure).batch
+
+
+def reference_structure(rng: np.random.Generator, B: int, T: int = 256, K: int = 16, M: int = 8) -> PlanBatch:
+    """The plan structures of :func:`reference_workload` (no symbols), drawn with NumPy's ``rng``:
+    ``M - 3`` objects of random classes, the :data:`TASK_ACTIONS` in a random object order, cycling,
+    and ``T // (2K)`` steps an action plus a multinomial share of the rest."""
     if M < 4:
         raise ValueError(f"M: the reference spec needs M >= 4 (>= 1 object + 3 shared models), got {M}")
     if T < K:
         raise ValueError(f"T: need at least one step per action (T={T} < K={K})")
     spec = reference_spec()
     n_obj = M - 3
-    key_structure, key_traces = jax.random.split(key)
-    rng = _host_rng(key_structure)
     object_class = rng.integers(0, len(spec.object_classes), size=(B, n_obj))
     visit = np.argsort(rng.random((B, n_obj)), axis=1)
     k = np.arange(K)
@@ -398,12 +411,9 @@ def reference_workload(key, B: int, T: int = 256, K: int = 16, M: int = 8,
     act_obj = visit[:, (k // 4) % n_obj]
     base = max(1, T // (2 * K))
     durations = base + rng.multinomial(T - base * K, np.full(K, 1.0 / K), size=B)
-    structure = structure_from_arrays(spec, object_class, np.full(B, n_obj), act_type, act_obj,
-                                      durations, shape=(B, T, K, M))
-    if params is None:
-        params = default_params(spec)
-    return sample_traces(key_traces, spec, params, structure).batch
+    return structure_from_arrays(spec, object_class, np.full(B, n_obj), act_type, act_obj,
+                                 durations, shape=(B, T, K, M))
 
 
-__all__ = ["TASK_ACTIONS", "sample_plan_structure", "structure_from_arrays", "sample_traces", "sample",
-           "reference_spec", "reference_workload"]
+__all__ = ["TASK_ACTIONS", "host_rng", "sample_plan_structure", "structure_from_arrays", "sample_traces", "sample",
+           "reference_spec", "reference_structure", "reference_workload"]

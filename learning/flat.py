@@ -9,6 +9,8 @@ and emission ``emission[0, 0]``. Used to compare with hmmlearn and dynamax
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 
 from hhmm_jax.batch import PlanBatch, derive_masks
@@ -16,10 +18,12 @@ from hhmm_jax.params import HHMMParams
 from hhmm_jax.spec import ChannelSpec, FailureTypeSpec, Spec
 
 
-def flat_spec(n_symbols: int = 3) -> Spec:
-    """One failure type ``sensor`` with one channel of ``n_symbols`` symbols, related to ``move_to_loc``."""
+def flat_spec(n_symbols: int = 3, channels: Sequence[str] = ("y",)) -> Spec:
+    """One failure type ``sensor`` related to ``move_to_loc``, with one channel of ``n_symbols`` symbols
+    per name in ``channels`` (default: one channel ``y``)."""
     names = tuple(f"s{i}" for i in range(n_symbols))
-    return Spec(failure_types=(FailureTypeSpec("sensor", False, (ChannelSpec("y", names),)),),
+    chans = tuple(ChannelSpec(str(c), names) for c in channels)
+    return Spec(failure_types=(FailureTypeSpec("sensor", False, chans),),
                 relations=(("move_to_loc", ("sensor",)),), object_classes=("pin",))
 
 

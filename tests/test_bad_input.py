@@ -41,27 +41,15 @@ def test_unknown_object_class():
         build_batch([plan(objects=(("A", "cube"),))], SPEC)
 
 
-def test_action_on_missing_object():
-    p = plan((Action("move_to_obj", "A", 0, 2), Action("pick_up", "B", 2, 4)))
-    with pytest.raises(ValueError, match=r"actions\[1\]: pick_up\(B\) acts on an object the plan does not have"):
-        validate_plan(p, SPEC)
-
-
-def test_overlapping_step_ranges():
-    p = plan((Action("move_to_obj", "A", 0, 3), Action("pick_up", "A", 2, 4)))
-    with pytest.raises(ValueError, match=r"actions\[1\]: step range \[2, 4\) overlaps the previous action"):
-        validate_plan(p, SPEC)
-
-
-def test_gap_between_actions():
-    p = plan((Action("move_to_obj", "A", 0, 2), Action("pick_up", "A", 3, 4)))
-    with pytest.raises(ValueError, match=r"actions\[1\]: step range \[3, 4\) leaves a gap"):
-        validate_plan(p, SPEC)
-
-
-def test_empty_step_range():
-    p = plan((Action("move_to_obj", "A", 0, 2), Action("pick_up", "A", 2, 2)))
-    with pytest.raises(ValueError, match=r"actions\[1\]: empty step range"):
+@pytest.mark.parametrize("first_end, second, match", [
+    (2, Action("pick_up", "B", 2, 4), r"actions\[1\]: pick_up\(B\) acts on an object the plan does not have"),
+    (3, Action("pick_up", "A", 2, 4), r"actions\[1\]: step range \[2, 4\) overlaps the previous action"),
+    (2, Action("pick_up", "A", 3, 4), r"actions\[1\]: step range \[3, 4\) leaves a gap"),
+    (2, Action("pick_up", "A", 2, 2), r"actions\[1\]: empty step range"),
+], ids=["action_on_missing_object", "overlapping_step_ranges", "gap_between_actions", "empty_step_range"])
+def test_second_action_refused(first_end, second, match):
+    p = plan((Action("move_to_obj", "A", 0, first_end), second))
+    with pytest.raises(ValueError, match=match):
         validate_plan(p, SPEC)
 
 

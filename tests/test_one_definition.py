@@ -66,3 +66,34 @@ def test_no_pass_through_to_the_uci_study_or_its_data_folder():
     from experiments import pipeline, uci, uci_study
     assert not hasattr(uci, "run_uci_study") and not hasattr(pipeline, "default_uci_dir")
     assert callable(uci_study.run_uci_study) and callable(uci.default_data_dir)
+
+
+def test_one_flat_spec_serves_the_hmm_comparisons_and_the_uci_study():
+    from experiments import uci
+    from learning.flat import flat_spec
+    assert not hasattr(uci, "flat_spec")
+    one, two = flat_spec(3), flat_spec(4, ("fx", "fy"))
+    assert [c.name for c in one.failure_types[0].channels] == ["y"] and one.n_symbols_max == 3
+    assert [c.name for c in two.failure_types[0].channels] == ["fx", "fy"] and two.n_symbols_max == 4
+    assert two.n_channels == 2 and two.groups == one.groups
+
+
+def test_the_reference_workload_draws_its_plans_with_reference_structure():
+    import jax
+    import numpy as np
+    key = jax.random.key(0)
+    batch = sampling.reference_workload(key, 3, T=32, K=8, M=5)
+    structure = sampling.reference_structure(sampling.host_rng(jax.random.split(key)[0]), 3, T=32, K=8, M=5)
+    for f in ("step_action", "action_type", "action_object", "action_end", "model_group", "active"):
+        np.testing.assert_array_equal(np.asarray(getattr(batch, f)), np.asarray(getattr(structure, f)), err_msg=f)
+    with pytest.raises(ValueError, match="M:"):
+        sampling.reference_structure(np.random.default_rng(0), 1, M=3)
+
+
+def test_package_sources_carry_no_device_speeds_or_dated_runs():
+    import re
+    pattern = re.compile(r"H100|H200|A100|plans/s|\d(\.\d+)?x (faster|slower)|% (faster|slower)|\b20\d\d-\d\d-\d\d\b")
+    hits = [f"{f.relative_to(ROOT).as_posix()}:{i}" for d in PACKAGES for f in sorted((ROOT / d).glob("*.py"))
+            if f.relative_to(ROOT).as_posix() not in NOT_YET
+            for i, line in enumerate(f.read_text(encoding="utf-8").splitlines(), 1) if pattern.search(line)]
+    assert hits == [], f"speeds and device figures belong in docs/benchmarks.md: {hits}"

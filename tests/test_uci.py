@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from experiments import uci, uci_study
+from learning.flat import flat_spec
 from tests.reference_flat_em import flat_map_em
 
 DATA = Path(os.environ.get(uci.DATA_ENV) or
@@ -273,7 +274,7 @@ def test_reference_em_likelihood_matches_engine_and_improves():
     rng = np.random.default_rng(0)
     sym = rng.integers(0, 3, size=(12, 15, 2))
     sym[:6, :, 0] = 0                                   # some structure to learn
-    spec = uci.flat_spec(2, 3)
+    spec = flat_spec(3, ("ch0", "ch1"))
     p0 = uci.init_params(spec, sym, rng)
     batch = uci.make_batch(sym, spec)
     p, ll = flat_map_em(p0, batch, n_iter=15)
@@ -339,7 +340,7 @@ def test_learning_em_agrees_with_reference_em():
     rng = np.random.default_rng(1)
     sym = rng.integers(0, 3, size=(10, 15, 2))
     sym[:5, :, 1] = 2
-    spec = uci.flat_spec(2, 3)
+    spec = flat_spec(3, ("ch0", "ch1"))
     p0 = uci.init_params(spec, sym, rng)
     batch = uci.make_batch(sym, spec)
     p_fb, ll_fb = flat_map_em(p0, batch, n_iter=6)
