@@ -29,6 +29,9 @@ def test_the_cpt_fields_are_the_first_five_fields_of_the_params_and_of_the_per_m
     assert CPT_FIELDS == ("pi_up", "A_up", "pi_low", "A_low", "emission") == HHMMParams._fields[:5]
     assert chain.ModelParams._fields == CPT_FIELDS
     assert inference.CPT_FIELDS is CPT_FIELDS
+    from learning.gradient import Logits
+    from learning.stats import Counts
+    assert Logits._fields == Counts._fields == CPT_FIELDS          # logits and counts of the same tables
 
 
 def test_the_cpt_field_names_are_spelled_out_nowhere_else():
