@@ -566,6 +566,23 @@ def choose_method(params: HHMMParams, batch: PlanBatch, method: str = "auto", dt
     return ("pallas", "GPU") if ok and masks == "derive" else ("scan", why or "masks='given'")
 
 
+def check_outputs(outputs: Sequence[str], out_dtype) -> tuple[tuple[str, ...], np.dtype]:
+    """``(outputs, out_dtype)`` of a fast filter call, checked: the fields in :data:`ALL_OUTPUTS` order and
+    the dtype one of :data:`OUT_DTYPES`; ``ValueError`` naming the argument otherwise."""
+    unknown = set(outputs) - set(ALL_OUTPUTS)
+    fields = tuple(o for o in ALL_OUTPUTS if o in set(outputs))
+    if unknown or not fields:
+        raise ValueError(f"outputs: unknown fields {sorted(unknown)}; choose from {ALL_OUTPUTS}")
+    try:
+        out_dt = jnp.dtype(out_dtype)
+    except TypeError:
+        out_dt = None
+    if out_dt not in OUT_DTYPES:
+        raise ValueError(f"out_dtype: {out_dtype!r} is not supported; use jnp.float32 or jnp.bfloat16 "
+                         "(the probability outputs)")
+    return fields, out_dt
+
+
 def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] = ALL_OUTPUTS,
                 out_dtype=jnp.float32, method: str = "auto", dtype=jnp.float32, unroll: int | None = None,
                 masks: str = "derive", block_plans: int = 16, num_warps: int = 4,
@@ -605,20 +622,10 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
         p_up to the bit as the division over 1e6 plans). ``False``: the
         division. Interpret mode always divides.
     """
-    unknown = set(outputs) - set(ALL_OUTPUTS)
-    outputs = tuple(o for o in ALL_OUTPUTS if o in set(outputs))
-    if unknown or not outputs:
-        raise ValueError(f"outputs: unknown fields {sorted(unknown)}; choose from {ALL_OUTPUTS}")
+    outputs, out_dt = check_outputs(outputs, out_dtype)
     if masks not in ("derive", "given"):
         raise ValueError(f"masks: {masks!r}; use 'derive' or 'given'")
     check_method(method)
-    try:
-        out_dt = jnp.dtype(out_dtype)
-    except TypeError:
-        out_dt = None
-    if out_dt not in OUT_DTYPES:
-        raise ValueError(f"out_dtype: {out_dtype!r} is not supported; use jnp.float32 or jnp.bfloat16 "
-                         "(the probability outputs)")
     dtype = resolve_dtype(dtype)
     check_unroll(unroll, allow_none=True)
     check_compatible(params, batch)
