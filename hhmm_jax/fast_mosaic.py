@@ -60,16 +60,6 @@ from hhmm_jax.params import HHMMParams
 WARPGROUP = 128
 """Threads of one Mosaic GPU program (a warpgroup); a block has a multiple of this many lanes."""
 
-BACKENDS = ("triton", "mosaic_gpu")
-"""The Pallas backends of the fast filter's GPU kernel: Triton (:func:`hhmm_jax.fast.filter_fast`)
-and Mosaic GPU (:func:`filter_mosaic`)."""
-
-
-def check_backend(pallas_backend) -> None:
-    """``ValueError`` naming ``pallas_backend`` unless it is one of :data:`BACKENDS`."""
-    if not isinstance(pallas_backend, str) or pallas_backend not in BACKENDS:
-        raise ValueError(f"pallas_backend: {pallas_backend!r}; use one of {', '.join(repr(b) for b in BACKENDS)}")
-
 
 def mosaic_block(block_plans: int, M: int) -> int:
     """Plans a program: ``block_plans`` rounded up to a multiple of ``128 / gcd(M, 128)``, so that
@@ -243,4 +233,4 @@ def filter_mosaic(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str
                            "(method='pallas': Triton, or method='scan')") from e
 
 
-__all__ = ["filter_mosaic", "mosaic_applicable", "mosaic_block", "check_backend", "BACKENDS", "WARPGROUP"]
+__all__ = ["filter_mosaic", "mosaic_applicable", "mosaic_block", "WARPGROUP"]
