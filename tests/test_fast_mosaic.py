@@ -14,9 +14,9 @@ from hhmm_jax.fast_mosaic import _mosaic, filter_mosaic, mosaic_applicable, mosa
 from hhmm_jax.inference import filter_exact
 from hhmm_jax.spec import paper_spec
 from tests.helpers import INTERPRET, many_actions_case, random_params, random_plan, without_low_similarity
+from tests.test_fast import _assert_close
 
 SPEC = paper_spec()
-FIELDS = ("p_up", "p_low", "p_up_action_end", "log_likelihood", "model_log_likelihood")
 
 
 def _case(seed, n=19, shape=(19, 32, 8, 8), zeros=False, max_len=4, max_objects=3):
@@ -24,17 +24,6 @@ def _case(seed, n=19, shape=(19, 32, 8, 8), zeros=False, max_len=4, max_objects=
     params = random_params(rng, SPEC, concentration=0.7, structural_zeros=zeros)
     plans = [random_plan(rng, SPEC, max_objects=max_objects, max_actions=8, max_len=max_len) for _ in range(n)]
     return params, build_batch(plans, SPEC, shape=shape)
-
-
-def _assert_close(got, ref, fields=FIELDS, atol=2e-6):
-    for k in fields:
-        a, b = np.asarray(getattr(got, k), np.float64), np.asarray(getattr(ref, k), np.float64)
-        assert a.shape == b.shape, k
-        np.testing.assert_array_equal(np.isinf(a), np.isinf(b), err_msg=k)
-        fin = np.isfinite(b)
-        assert np.isfinite(a[fin]).all(), k
-        scale = np.maximum(1.0, np.abs(b[fin]))
-        np.testing.assert_array_less(np.abs(a[fin] - b[fin]) / scale, atol, err_msg=k)
 
 
 def test_block_fills_warpgroups():
