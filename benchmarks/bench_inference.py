@@ -17,6 +17,8 @@ Variants (``--variants``):
   per step in float32 / bfloat16, or only p_up at each action's end; further
   options as suffixes (``pallas_end_bb32_pf_u2``: 32 plans a program, prefetch,
   2 steps a loop iteration; see :func:`pallas_variant`).
+- ``pallas_mosaic``, ``pallas_mosaic_end``, ...: the same filter by the Mosaic GPU kernel
+  (:func:`hhmm_jax.fast_mosaic.filter_mosaic`, Hopper GPUs), with the options that apply to it.
 - ``dynamax``: ``dynamax.hidden_markov_model.hmm_filter`` vmapped over the
   ``B*M`` flattened 4-state chains, on prebuilt ``[T-1, 4, 4]`` transition
   matrices and ``[T, 4]`` log-likelihoods (building them is not timed).
@@ -50,6 +52,7 @@ import numpy as np
 
 from hhmm_jax.batch import PlanBatch
 from hhmm_jax.fast import choose_method, filter_fast
+from hhmm_jax.fast_mosaic import filter_mosaic
 from hhmm_jax.inference import filter_exact
 from hhmm_jax.params import default_params
 from hhmm_jax.sampling import TASK_ACTIONS, reference_spec, structure_from_arrays
@@ -219,7 +222,7 @@ VARIANTS = {
 
 
 PALLAS_EXAMPLES = ("pallas", "pallas_bf16", "pallas_end", "pallas_end_bb32", "pallas_end_bb32_pf_u2",
-                   "pallas_bb32_w8", "pallas_u1_div")
+                   "pallas_bb32_w8", "pallas_u1_div", "pallas_mosaic", "pallas_mosaic_end")
 
 
 def pallas_variant(name: str):
@@ -227,15 +230,18 @@ def pallas_variant(name: str):
     ``None``: ``end`` (p_up at each action's end only), ``bf16`` (bfloat16 output), ``bbN`` (N plans a
     program), ``wN`` (N warps a program), ``pf`` (prefetch), ``uN`` (N steps a loop iteration), ``rcp``
     / ``div`` (``fast_reciprocal`` on / off). Options left out take :func:`filter_fast`'s defaults
-    (``pallas_u1_div`` is the kernel as it was before those defaults changed)."""
+    (``pallas_u1_div`` is the kernel as it was before those defaults changed). ``mosaic``: ``("mosaic",
+    kwargs)`` of :func:`~hhmm_jax.fast_mosaic.filter_mosaic` (``end``, ``bf16``, ``bbN``, ``uN`` only)."""
     parts = name.split("_")
     if parts[0] != "pallas":
         return None
-    kw = dict(method="pallas")
+    kw, mosaic = dict(method="pallas"), False
     for opt in parts[1:]:
         num = opt[2:] if opt.startswith("bb") else opt[1:]
         if not opt:
             return None
+        elif opt == "mosaic":
+            mosaic = True
         elif opt == "end":
             kw["outputs"] = ("p_up_action_end",)
         elif opt == "bf16":
@@ -250,6 +256,9 @@ def pallas_variant(name: str):
             kw["num_warps" if opt[0] == "w" else "unroll"] = int(num)
         else:
             return None
+    if mosaic:
+        del kw["method"]
+        return None if {"num_warps", "prefetch", "fast_reciprocal"} & set(kw) else ("mosaic", kw)
     return "fast", kw
 
 
@@ -283,7 +292,7 @@ def run_viterbi(B, batch_np, variants, repeat, params, max_exact, record):
         del out, full
 
 
-def run_size(B, variants, repeat, params, max_exact, max_dynamax, max_numpy, log, whole=None):
+def run_size(B, variants, repeat, params, max_exact, max_dynamax, max_numpy, log, whole=None, interpret=False):
     batch_np = PlanBatch(*(x[:B] for x in whole)) if whole is not None else make_workload(B)[1]
     rows = []
     sb = slim(batch_np)
@@ -323,8 +332,11 @@ def run_size(B, variants, repeat, params, max_exact, max_dynamax, max_numpy, log
         kind, kw = variant(name)
         kw = dict(kw)
         outputs = kw.pop("outputs", ("p_up",))
+        if interpret and (kind == "mosaic" or kw.get("method") == "pallas"):
+            kw["interpret"] = True
         b_dev = jax.device_put(sb, dev)
-        fn = lambda p, b, kw=kw, outputs=outputs: filter_fast(p, b, outputs=outputs, **kw)
+        filt = filter_mosaic if kind == "mosaic" else filter_fast
+        fn = lambda p, b, kw=kw, outputs=outputs, filt=filt: filt(p, b, outputs=outputs, **kw)
         try:
             c, med, ts, out, pb = time_jitted(fn, (params, b_dev), repeat)
         except Exception as e:
@@ -339,7 +351,12 @@ def run_size(B, variants, repeat, params, max_exact, max_dynamax, max_numpy, log
                 idx = jnp.clip(jnp.asarray(batch_np.action_end) - 1, 0, T - 1)[:, :, None]
                 ref_end = jnp.take_along_axis(ref_up[1], idx, axis=1)
                 err = float(jnp.max(jnp.abs(out.p_up_action_end - ref_end)))
-        engine = choose_method(params, sb, kw.get("method", "auto"))
+        if kind == "mosaic":
+            engine = ("mosaic_gpu", "filter_mosaic")
+        elif kw.get("interpret"):
+            engine = ("pallas", "interpret mode")
+        else:
+            engine = choose_method(params, sb, kw.get("method", "auto"))
         record(name, c, med, ts, pb, nbytes(b_dev), nbytes(out), err,
                f"engine={engine[0]} ({engine[1]}) outputs={outputs} {kw} vs {ref_up and ref_up[0]}")
         if ref_up is None and out.p_up is not None and out.p_up.dtype == jnp.float32:
@@ -381,12 +398,16 @@ def main(argv=None):
     ap.add_argument("--sizes", default="1e3,1e4", help="comma-separated plan counts, e.g. 1e3,1e4,1e5,1e6")
     ap.add_argument("--variants", default="exact,numpy,scan,dynamax",
                     help=f"comma-separated: exact, numpy, dynamax, {', '.join(VARIANTS)}, and Pallas filters "
-                         f"named pallas[_end][_bf16][_bbN][_wN][_pf][_uN][_rcp] (e.g. {', '.join(PALLAS_EXAMPLES)})")
+                         f"named pallas[_mosaic][_end][_bf16][_bbN][_wN][_pf][_uN][_rcp] "
+                         f"(e.g. {', '.join(PALLAS_EXAMPLES)})")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--max-exact", type=float, default=1e5, help="largest B for the exact path")
     ap.add_argument("--max-dynamax", type=float, default=1e5, help="largest B for dynamax")
     ap.add_argument("--max-numpy", type=float, default=1e3, help="largest B for the NumPy reference")
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
+    ap.add_argument("--interpret", action="store_true",
+                    help="run the Pallas kernels in interpret mode (a CPU check of the variants; the timings "
+                         "mean nothing)")
     args = ap.parse_args(argv)
     sizes = [int(float(s)) for s in args.sizes.split(",") if s]
     variants = [v for v in args.variants.split(",") if v]
@@ -410,7 +431,7 @@ def main(argv=None):
     print(f"workload of {max(sizes)} plans built in {time.perf_counter() - t0:.1f} s", flush=True)
     for B in sizes:
         rows += run_size(B, variants, args.repeat, params, args.max_exact, args.max_dynamax, args.max_numpy, log,
-                         whole)
+                         whole, args.interpret)
     # the table
     print(f"\ndevice: {info['device']} ({info['platform']}), jax {info['jax']}")
     hdr = f"{'B':>8} {'variant':<16} {'plans/s':>10} {'median s':>9} {'compile s':>9} " \

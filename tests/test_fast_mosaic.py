@@ -100,3 +100,15 @@ def test_kernel_lowers_to_mosaic_gpu():
                                 (("p_up_action_end",), jnp.float32, 1)):
         low = _mosaic.trace(params, batch, outputs, jnp.dtype(od), 16, unroll, False)
         assert "mosaic_gpu" in low.lower(lowering_platforms=("cuda",)).as_text()
+
+
+def test_benchmark_mosaic_variant_names():
+    # benchmarks/bench_inference.py times the Mosaic kernel beside the Triton one under pallas_mosaic* names
+    from benchmarks.bench_inference import pallas_variant
+    assert pallas_variant("pallas_mosaic") == ("mosaic", {})
+    assert pallas_variant("pallas_mosaic_end_bb32_u2") == ("mosaic", dict(outputs=("p_up_action_end",),
+                                                                          block_plans=32, unroll=2))
+    assert pallas_variant("pallas_mosaic_bf16")[1] == dict(out_dtype=jnp.bfloat16)
+    for bad in ("pallas_mosaic_w8", "pallas_mosaic_pf", "pallas_mosaic_rcp", "pallas_mosaic_x"):
+        assert pallas_variant(bad) is None, bad
+    assert pallas_variant("pallas_end") == ("fast", dict(method="pallas", outputs=("p_up_action_end",)))

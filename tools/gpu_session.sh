@@ -15,6 +15,7 @@
 #   bash tools/gpu_session.sh sharded    # the sharded entry points against the unsharded ones, 1e6 plans
 #   bash tools/gpu_session.sh ptx        # the PTX of both per-action kernels (carry .wpa)
 #   bash tools/gpu_session.sh emcheck    # EM's Pallas E-step against the XLA E-step on the GPU, 1e5 plans
+#   bash tools/gpu_session.sh mosaic     # the Mosaic GPU filter kernel: its tests compiled, then timed beside Triton (~6 min)
 #   bash tools/gpu_session.sh mjxscale   # base and valid at 16384 and 65536 robots, carry .whl
 #   bash tools/gpu_session.sh warpstage  # then, on the same warm machine (within its 30 s idle time):
 #   bash tools/gpu_session.sh warp       # MJX's Warp backend (impl="warp"). warp-lang is 150 MB, over one
@@ -147,6 +148,15 @@ case "${1:-jax}" in
     PYTHONPATH=. timeout 200 python3 benchmarks/bench_inference.py --sizes 1e6 --repeat 5 \
       --variants pallas,pallas_pf,pallas_end,pallas_end_pf,pallas_end_bb32,pallas_end_bb32_pf \
       --out "$OUT/inference_prefetch.json" 2>&1 | tee "$OUT/inference_prefetch.log" | grep -E "^ +1000000 |device"
+    ;;
+  mosaic)   # issue 18 item 2: the Mosaic GPU port of the filter kernel (hhmm_jax/fast_mosaic.py), Hopper only. Its
+            # tests run the compiled kernel against filter_exact and the scan engine; then bench_inference times it
+            # beside the Triton kernel in one process (same workload, same card), B = 1e5 and 1e6, within 6 minutes
+    PYTHONPATH=. timeout 150 python3 -m pytest -q -x -p no:cacheprovider tests/test_fast_mosaic.py 2>&1 \
+      | tee "$OUT/mosaic_tests.log" | tail -15
+    PYTHONPATH=. timeout 190 python3 benchmarks/bench_inference.py --sizes 1e5,1e6 --repeat 3 --max-exact 1e5 \
+      --variants exact,pallas,pallas_end,pallas_mosaic,pallas_mosaic_end --out "$OUT/inference_mosaic.json" 2>&1 \
+      | tee "$OUT/inference_mosaic.log" | grep -v Warning | tail -14
     ;;
   emcheck)   # the Pallas E-step against the XLA E-step on the GPU (same data, start, iterations)
     em 90 1e5 auto,xla 2 1 em_gpu_check
