@@ -100,6 +100,17 @@ class _LaneBlock:
         return plgpu.load(self.ref.at[idx], layout=self.layout)
 
 
+def _store(view, value) -> None:
+    """``view[...] = value`` without reading ``view``: by ``plgpu.store`` where this JAX has it (a ref
+    assignment lowers to a swap, which also loads the old value; the compiler should drop that unused
+    load, but need not), else by the assignment (JAX 0.11)."""
+    from jax.experimental.pallas import mosaic_gpu as plgpu
+    if hasattr(plgpu, "store"):
+        plgpu.store(view, value)
+    else:
+        view[...] = value
+
+
 def _mosaic_kernel(sym_ref, sa_ref, rel_ref, prm_ref, *out_refs, BB, K, M, C, V, P, T, flags, out_dtype, unroll):
     """One program: ``BB`` plans x ``M`` models, all ``T`` steps.
 
@@ -136,9 +147,9 @@ def _mosaic_kernel(sym_ref, sa_ref, rel_ref, prm_ref, *out_refs, BB, K, M, C, V,
         p_up, p_low = marginals(bel)
         p_up = jnp.where(valid, p_up, 0.0)
         if want_up:
-            up_ref[plans, t, :] = p_up.astype(out_dtype)
+            _store(up_ref.at[plans, t, :], p_up.astype(out_dtype))
         if want_low:
-            low_ref[plans, t, :] = jnp.where(valid, p_low, 0.0).astype(out_dtype)
+            _store(low_ref.at[plans, t, :], jnp.where(valid, p_low, 0.0).astype(out_dtype))
         if want_end:   # the last step whose action is k is k's end: keep overwriting
             ends = tuple(jnp.where(sa_t == k, p_up, e) for k, e in enumerate(ends))
         return bel, ll, comp, started, sa_t, ends
@@ -150,9 +161,9 @@ def _mosaic_kernel(sym_ref, sa_ref, rel_ref, prm_ref, *out_refs, BB, K, M, C, V,
     init = jax.tree_util.tree_map(lanes, init)
     _, ll, _, _, _, ends = fori_unrolled(T, body, init, unroll)
     for k, e in enumerate(ends):
-        end_ref[plans, k, :] = e.astype(out_dtype)
+        _store(end_ref.at[plans, k, :], e.astype(out_dtype))
     if want_ll:
-        ll_ref[plans, :] = jnp.where(mm, ll, 0.0)
+        _store(ll_ref.at[plans, :], jnp.where(mm, ll, 0.0))
 
 
 def _mosaic_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, unroll, interpret):
