@@ -231,7 +231,7 @@ def pallas_variant(name: str):
     program), ``wN`` (N warps a program), ``pf`` (prefetch), ``uN`` (N steps a loop iteration), ``rcp``
     / ``div`` (``fast_reciprocal`` on / off). Options left out take :func:`filter_fast`'s defaults
     (``pallas_u1_div`` is the kernel as it was before those defaults changed). ``mosaic``: ``("mosaic",
-    kwargs)`` of :func:`~hhmm_jax.fast_mosaic.filter_mosaic` (``end``, ``bf16``, ``bbN``, ``uN`` only)."""
+    kwargs)`` of :func:`~hhmm_jax.fast_mosaic.filter_mosaic` (not ``wN`` or ``pf``)."""
     parts = name.split("_")
     if parts[0] != "pallas":
         return None
@@ -258,7 +258,7 @@ def pallas_variant(name: str):
             return None
     if mosaic:
         del kw["method"]
-        return None if {"num_warps", "prefetch", "fast_reciprocal"} & set(kw) else ("mosaic", kw)
+        return None if {"num_warps", "prefetch"} & set(kw) else ("mosaic", kw)
     return "fast", kw
 
 

@@ -29,9 +29,10 @@ Design (what differs from the Triton kernel):
   addresses, so ``p_up_action_end`` is kept in ``K`` register arrays (``end[k] = p_up``
   where the step's action is ``k``; the last such step is the action's end) and written
   once after the loop, instead of the Triton kernel's masked scatter a step.
-- **Reciprocal.** Normalisers are divided (``1 / x``); there is no counterpart here of the
-  Triton kernel's ``rcp.approx`` inline assembly (``fast_reciprocal``). Mosaic's
-  ``approx_math`` is left off: it would also approximate ``exp`` and ``log``.
+- **Reciprocal.** As in the Triton kernel, the normalisers' reciprocals are taken by the GPU's
+  1-ulp ``rcp.approx.ftz.f32`` by default (``fast_reciprocal``; here inline Mosaic GPU code,
+  :func:`mgpu_reciprocal`, not Triton inline assembly), else divided; interpret mode always
+  divides. Mosaic's ``approx_math`` is left off: it would also approximate ``exp`` and ``log``.
 - **No automatic barriers** (``unsafe_no_auto_barriers``): a thread never reads memory that
   any thread writes (inputs are only read, outputs only written), so the barrier Mosaic
   puts before every store by default is not needed.
@@ -53,7 +54,7 @@ import jax.numpy as jnp
 from hhmm_jax.batch import PlanBatch
 from hhmm_jax.chain import marginals
 from hhmm_jax.fast import (ALL_OUTPUTS, MAX_K_BITS, PALLAS_UNROLL, _step_math, check_outputs, check_unroll,
-                           fori_unrolled, kernel_inputs, kernel_lanes, pad_to_blocks)
+                           exact_reciprocal, fori_unrolled, kernel_inputs, kernel_lanes, pad_to_blocks)
 from hhmm_jax.inference import FilterResult, check_compatible, check_param_values
 from hhmm_jax.params import HHMMParams
 
@@ -100,6 +101,21 @@ class _LaneBlock:
         return plgpu.load(self.ref.at[idx], layout=self.layout)
 
 
+def mgpu_reciprocal(layout):
+    """``1 / x`` of ``float32`` lane arrays in ``layout`` by the GPU's special-function unit (PTX
+    ``rcp.approx.ftz.f32``, 1 ulp, one instruction; denormal ``x`` flushes to 0), as inline Mosaic GPU
+    code: compiled kernels only (interpret mode cannot run it). Relies on Mosaic's private
+    ``FragmentedArray._lift_fast_instr`` (present in JAX 0.11.2 and 0.12.1)."""
+    from jax.experimental.pallas import mosaic_gpu as plgpu
+
+    def reciprocal(x):
+        @plgpu.inline_mgpu(arg_types=(layout,), return_type=plgpu.ShapeDtypeStruct(x.shape, x.dtype, layout))
+        def rcp(ctx, xs):
+            return xs._pointwise(xs._lift_fast_instr("rcp.approx.ftz.f32"))
+        return rcp(x)
+    return reciprocal
+
+
 def _store(view, value) -> None:
     """``view[...] = value`` without reading ``view``: by ``plgpu.store`` where this JAX has it (a ref
     assignment lowers to a swap, which also loads the old value; the compiler should drop that unused
@@ -111,13 +127,15 @@ def _store(view, value) -> None:
         view[...] = value
 
 
-def _mosaic_kernel(sym_ref, sa_ref, rel_ref, prm_ref, *out_refs, BB, K, M, C, V, P, T, flags, out_dtype, unroll):
+def _mosaic_kernel(sym_ref, sa_ref, rel_ref, prm_ref, *out_refs, BB, K, M, C, V, P, T, flags, out_dtype, unroll,
+                   fast_reciprocal):
     """One program: ``BB`` plans x ``M`` models, all ``T`` steps.
 
     Refs (global memory): ``sym [B, T, M(, C)]`` int8, ``sa [B, T, M]`` int8 step action per lane,
     ``rel [B, M]`` int32 related-action bits, ``prm [P, B, M]`` float32 lane parameters
     (:func:`~hhmm_jax.fast.kernel_inputs`), then the outputs asked for in ``flags`` order:
     ``p_up``/``p_low [B, T, M]``, ``p_up_action_end [B, K, M]`` (``out_dtype``), ``ll [B, M]``.
+    ``fast_reciprocal``: normalise with :func:`mgpu_reciprocal`, else divide.
     """
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import mosaic_gpu as plgpu
@@ -126,6 +144,7 @@ def _mosaic_kernel(sym_ref, sa_ref, rel_ref, prm_ref, *out_refs, BB, K, M, C, V,
     layout = plgpu.Layout.WG_STRIDED((BB, M), vec_size=1)
     lanes = lambda x: plgpu.layout_cast(x, layout)
     load = lambda view: plgpu.load(view, layout=layout)
+    reciprocal = mgpu_reciprocal(layout) if fast_reciprocal else exact_reciprocal
     mm, rows, rel, bel0 = kernel_lanes(_LaneBlock(prm_ref, plans, layout), _LaneBlock(rel_ref, plans, layout), P, C, V)
     outs = list(out_refs)
     up_ref = outs.pop(0) if want_up else None
@@ -142,7 +161,7 @@ def _mosaic_kernel(sym_ref, sa_ref, rel_ref, prm_ref, *out_refs, BB, K, M, C, V,
         bel, ll, comp, started, sa_prev, ends = carry
         sa_t = load(sa_ref.at[plans, t, :]).astype(jnp.int32)
         bel, ll, comp, started, step_ok = _step_math(bel, ll, comp, started, sa_t, sa_prev, rel, None, None,
-                                                     symbols(t), rows, V, want_ll)
+                                                     symbols(t), rows, V, want_ll, reciprocal)
         valid = step_ok & mm
         p_up, p_low = marginals(bel)
         p_up = jnp.where(valid, p_up, 0.0)
@@ -166,7 +185,7 @@ def _mosaic_kernel(sym_ref, sa_ref, rel_ref, prm_ref, *out_refs, BB, K, M, C, V,
         _store(ll_ref.at[plans, :], jnp.where(mm, ll, 0.0))
 
 
-def _mosaic_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, unroll, interpret):
+def _mosaic_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, unroll, interpret, fast_reciprocal):
     from jax.experimental.pallas import mosaic_gpu as plgpu
     B, T, K, M, C = batch.shape
     sym, sa, rel, lane, V = kernel_inputs(params, batch)
@@ -179,7 +198,8 @@ def _mosaic_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, unro
     out_type = tuple(jax.ShapeDtypeStruct(shapes[o], jnp.float32 if o == "log_likelihood" else out_dtype)
                      for o in names)
     body = functools.partial(_mosaic_kernel, BB=BB, K=K, M=M, C=C, V=V, P=P, T=T,
-                             flags=tuple(o in outputs for o in ALL_OUTPUTS), out_dtype=out_dtype, unroll=unroll)
+                             flags=tuple(o in outputs for o in ALL_OUTPUTS), out_dtype=out_dtype, unroll=unroll,
+                             fast_reciprocal=fast_reciprocal and not interpret)
     params_gpu = plgpu.CompilerParams(lowering_semantics=plgpu.LoweringSemantics.Lane, unsafe_no_auto_barriers=True)
     call = plgpu.kernel(body, out_type=out_type, grid=(Bp // BB,), grid_names=("plans",),
                         compiler_params=params_gpu, interpret=plgpu.InterpretGPUParams() if interpret else None)
@@ -190,9 +210,10 @@ def _mosaic_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, unro
     return res
 
 
-@functools.partial(jax.jit, static_argnames=("outputs", "out_dtype", "block_plans", "unroll", "interpret"))
-def _mosaic(params, batch, outputs, out_dtype, block_plans, unroll, interpret):
-    res = _mosaic_impl(params, batch, outputs, out_dtype, block_plans, unroll, interpret)
+@functools.partial(jax.jit, static_argnames=("outputs", "out_dtype", "block_plans", "unroll", "interpret",
+                                             "fast_reciprocal"))
+def _mosaic(params, batch, outputs, out_dtype, block_plans, unroll, interpret, fast_reciprocal=True):
+    res = _mosaic_impl(params, batch, outputs, out_dtype, block_plans, unroll, interpret, fast_reciprocal)
     return FilterResult(res.get("p_up"), res.get("p_low"), res.get("p_up_action_end"), res.get("log_likelihood"),
                         res.get("model_log_likelihood"))
 
@@ -201,7 +222,7 @@ def _mosaic(params, batch, outputs, out_dtype, block_plans, unroll, interpret):
 
 def filter_mosaic(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] = ALL_OUTPUTS,
                   out_dtype=jnp.float32, unroll: int | None = None, block_plans: int = 16,
-                  interpret: bool = False) -> FilterResult:
+                  interpret: bool = False, fast_reciprocal: bool = True) -> FilterResult:
     """Filtered beliefs by the Mosaic GPU kernel: :func:`~hhmm_jax.fast.filter_fast` with
     ``method="pallas"`` on the Mosaic GPU backend (this module's docstring says how it differs).
 
@@ -214,6 +235,8 @@ def filter_mosaic(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str
       block_plans: plans a program, rounded up so that plans x models fill whole warpgroups
         (:func:`mosaic_block`: 16 plans for ``M = 8``).
       interpret: run the kernel in Mosaic GPU interpret mode (any backend; tests on a CPU).
+      fast_reciprocal: normalise by the GPU's 1-ulp reciprocal instruction (:func:`mgpu_reciprocal`)
+        instead of a division, as the Triton kernel's default; interpret mode always divides.
 
     Raises ``ValueError`` for bad arguments (as :func:`~hhmm_jax.fast.filter_fast`) or
     ``K > 31``; ``RuntimeError`` where the compiled kernel cannot run (no Hopper GPU:
@@ -235,7 +258,7 @@ def filter_mosaic(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str
             raise RuntimeError(f"filter_mosaic: {why}; use hhmm_jax.fast.filter_fast (Triton or scan engine)")
     steps = PALLAS_UNROLL if unroll is None else int(unroll)
     try:
-        return _mosaic(params, batch, outputs, out_dt, int(block_plans), steps, bool(interpret))
+        return _mosaic(params, batch, outputs, out_dt, int(block_plans), steps, bool(interpret), bool(fast_reciprocal))
     except Exception as e:  # noqa: BLE001 -- any failure to lower, compile or launch the kernel
         if interpret:
             raise
@@ -244,4 +267,4 @@ def filter_mosaic(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str
                            "(method='pallas': Triton, or method='scan')") from e
 
 
-__all__ = ["filter_mosaic", "mosaic_applicable", "mosaic_block", "WARPGROUP"]
+__all__ = ["filter_mosaic", "mosaic_applicable", "mosaic_block", "mgpu_reciprocal", "WARPGROUP"]

@@ -96,10 +96,11 @@ def test_kernel_lowers_to_mosaic_gpu():
     # running need the GPU (tools/gpu_session.sh mosaic).
     params, batch = _case(10, n=3)
     params = type(params)(*(np.asarray(x, np.float32) for x in params))
-    for outputs, od, unroll in ((ALL_OUTPUTS, jnp.float32, 4), (("p_up",), jnp.bfloat16, 3),
-                                (("p_up_action_end",), jnp.float32, 1)):
-        low = _mosaic.trace(params, batch, outputs, jnp.dtype(od), 16, unroll, False)
-        assert "mosaic_gpu" in low.lower(lowering_platforms=("cuda",)).as_text()
+    for outputs, od, unroll, rcp in ((ALL_OUTPUTS, jnp.float32, 4, True), (("p_up",), jnp.bfloat16, 3, False),
+                                     (("p_up_action_end",), jnp.float32, 1, True)):
+        low = _mosaic.trace(params, batch, outputs, jnp.dtype(od), 16, unroll, False, rcp)
+        text = low.lower(lowering_platforms=("cuda",)).as_text()
+        assert "mosaic_gpu" in text and ("rcp.approx.ftz.f32" in text) == rcp
 
 
 def test_benchmark_mosaic_variant_names():
@@ -109,6 +110,7 @@ def test_benchmark_mosaic_variant_names():
     assert pallas_variant("pallas_mosaic_end_bb32_u2") == ("mosaic", dict(outputs=("p_up_action_end",),
                                                                           block_plans=32, unroll=2))
     assert pallas_variant("pallas_mosaic_bf16")[1] == dict(out_dtype=jnp.bfloat16)
-    for bad in ("pallas_mosaic_w8", "pallas_mosaic_pf", "pallas_mosaic_rcp", "pallas_mosaic_x"):
+    assert pallas_variant("pallas_mosaic_div")[1] == dict(fast_reciprocal=False)
+    for bad in ("pallas_mosaic_w8", "pallas_mosaic_pf", "pallas_mosaic_x"):
         assert pallas_variant(bad) is None, bad
     assert pallas_variant("pallas_end") == ("fast", dict(method="pallas", outputs=("p_up_action_end",)))
