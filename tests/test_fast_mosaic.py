@@ -90,6 +90,15 @@ def test_compiled_kernel_off_hopper_is_a_clear_error():
         filter_mosaic(params, batch)
 
 
+def test_only_hopper_or_newer_gpus_run_the_compiled_kernel():
+    from types import SimpleNamespace as Dev
+    assert mosaic_applicable(Dev(platform="gpu", compute_capability="9.0", device_kind="NVIDIA H100 80GB HBM3"))[0]
+    ok, why = mosaic_applicable(Dev(platform="gpu", compute_capability="8.0", device_kind="NVIDIA A100"))
+    assert not ok and "8.0" in why and "Hopper" in why
+    ok, why = mosaic_applicable(Dev(platform="gpu", compute_capability=None, device_kind="AMD MI300X"))
+    assert not ok and "sm_90" in why
+
+
 def test_kernel_lowers_to_mosaic_gpu():
     # No GPU needed: lower the compiled (not interpreted) kernel for CUDA, which runs Pallas' Mosaic GPU
     # lowering (unsupported primitives and register-layout mismatches fail here). PTX compilation and
