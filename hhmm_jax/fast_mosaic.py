@@ -190,7 +190,7 @@ def _mosaic_impl(params, batch: PlanBatch, outputs, out_dtype, block_plans, unro
     B, T, K, M, C = batch.shape
     sym, sa, rel, lane, V = kernel_inputs(params, batch)
     P = lane.shape[0]
-    BB = mosaic_block(block_plans, M)
+    BB = mosaic_block(min(block_plans, B), M)       # no larger than the batch needs
     Bp, (sym, sa, rel, lane) = pad_to_blocks(BB, sym, sa, rel, lane)
     sa_lane = jnp.broadcast_to(sa[:, :, None], (Bp, T, M)).astype(jnp.int8)     # K <= 31
     names = [o for o in ALL_OUTPUTS if o in outputs]
