@@ -77,7 +77,7 @@ def mosaic_block(block_plans: int, M: int) -> int:
 
 def mosaic_applicable(device=None) -> tuple[bool, str]:
     """Whether the compiled Mosaic GPU kernel can run on ``device`` (default: the first device), and
-    why not: it needs a CUDA GPU of compute capability 9.0 or newer (Hopper: H100/H200)."""
+    why not: it needs a CUDA GPU of compute capability 9.0 or newer (Hopper or later)."""
     dev = device if device is not None else jax.devices()[0]
     if dev.platform != "gpu":
         return False, f"device {dev} is not a GPU (platform {dev.platform}); pass interpret=True off the GPU"
