@@ -227,6 +227,7 @@ def _add_run(sub):
                         "../shared/data/uci-robot-execution-failures beside the repository; the study is "
                         "skipped if the default folder is missing, an error if the folder given here is)")
     p.add_argument("--no-scenarios", action="store_true", help="skip the paper's scenarios and Table 2")
+    p.add_argument("--no-uci", action="store_true", help="skip the UCI study (hhmm-fi uci runs it on its own)")
     p.add_argument("--traces", type=Path, default=None,
                    help="learn and evaluate on this trace file (e.g. from hhmm-fi import) instead of simulating; "
                         "its plans are split into training and held-out plans by --seed; the scenarios and the "
@@ -252,6 +253,8 @@ def _cmd_run(a) -> int:
                            f"leave {given[0]} out")
     check_output_path(a.out, True, "folder")      # where only: RunFolder refuses or resumes an existing run
     if a.uci_data is not None:
+        if a.no_uci:
+            raise CLIError("--uci-data and --no-uci: give one of them")
         check_uci_dir(a.uci_data, "--uci-data")
     seed = a.seeds[0] if a.seeds else (a.seed or 0)
     cfg = RunConfig(seed=seed, scale="gpu" if a.gpu else a.scale, source=a.source, theta=a.theta, at=a.at,
@@ -262,7 +265,7 @@ def _cmd_run(a) -> int:
                     prior=a.prior, em_setting=a.em_setting, tol=a.tol, max_iter=a.max_iter, train=a.train,
                     heldout=a.heldout,
                     labelled=a.labelled, seeds=a.seeds if a.seeds and len(a.seeds) > 1 else None,
-                    uci_repeats=a.uci_repeats)
+                    uci_repeats=a.uci_repeats, uci=not a.no_uci)
     report = run_pipeline(cfg, a.out, overwrite=a.overwrite, resume=a.resume)
     doc = json.loads((a.out / "metrics.json").read_text())
     summary = doc["summary"]

@@ -90,6 +90,7 @@ class RunConfig:
         fetch-and-place.
       uci_data: folder of the UCI data set (``None``: :func:`experiments.uci.default_data_dir`, the study is skipped
         if that is absent); a folder given here must exist.
+      uci: study the UCI data (``False``: the step is skipped and the report says so).
       uci_repeats: repeats of the UCI study's 5-fold grouped CV (``hhmm-fi uci --repeats 10`` for the full table).
       scenarios: reproduce the paper's scenarios and Table 2.
       traces: a trace file to learn and evaluate on instead of simulated fleets
@@ -129,6 +130,7 @@ class RunConfig:
     labelled: int | None = None
     seeds: tuple[int, ...] | None = None
     uci_repeats: int = 2
+    uci: bool = True
 
     def __post_init__(self):
         if self.scale not in SCALES:
@@ -170,6 +172,10 @@ class RunConfig:
             if self.seed != self.seeds[0]:
                 raise ValueError(f"seed: {self.seed} is not seeds[0] = {self.seeds[0]}; with seeds, seed is the "
                                  "first of them (it seeds the bootstrap intervals)")
+        if not isinstance(self.uci, bool):
+            raise ValueError(f"uci: {self.uci!r} is not True or False (study the UCI data or skip it)")
+        if not self.uci and self.uci_data is not None:
+            raise ValueError("uci_data: given with uci=False; leave uci_data out or study the UCI data")
         if isinstance(self.uci_repeats, bool) or not isinstance(self.uci_repeats, int) or self.uci_repeats < 1:
             raise ValueError(f"uci_repeats: need an integer >= 1 repeat of the UCI cross-validation, "
                              f"got {self.uci_repeats!r}")
@@ -615,6 +621,9 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
     def uci_step():
         if parts is not None:
             return {"skipped": "not run on imported traces (hhmm-fi uci runs the UCI study on its own)"}
+        if not config.uci:
+            log("[uci] skipped: --no-uci")
+            return {"skipped": "not asked for (--no-uci; hhmm-fi uci runs the UCI study on its own)"}
         if uci_dir is None or not uci_dir.exists():
             where = "no default folder in an installed package" if uci_dir is None else f"not found at {uci_dir}"
             reason = f"UCI data: {where}; set --uci-data or HHMM_UCI_DATA"

@@ -49,12 +49,26 @@ def test_pipeline_outputs(tiny_run):
     assert "UCI data: not found at" in html
 
 
-def test_same_seed_same_numbers(tiny_run, tmp_path):
+def test_same_seed_same_numbers(tiny_run, tmp_path, monkeypatch):
     out = tmp_path / "again"
-    assert _run(TINY + ["--out", out]) == 0
+    monkeypatch.setenv("HHMM_UCI_DATA", str(tmp_path))          # a UCI folder exists; --no-uci skips the study anyway
+    assert _run(TINY + ["--no-uci", "--out", out]) == 0
     a = json.loads((tiny_run / "metrics.json").read_text())["summary"]
     b = json.loads((out / "metrics.json").read_text())["summary"]
     assert a == b
+    uci = json.loads((out / "manifest.json").read_text())["steps"]["uci"]["result"]
+    assert "--no-uci" in uci["skipped"]
+
+
+def test_no_uci_with_uci_data_is_one_line_error(tmp_path, capsys):
+    assert _run(TINY + ["--no-uci", "--uci-data", tmp_path, "--out", tmp_path / "r"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: --uci-data and --no-uci: give one of them"]
+    from experiments.pipeline import RunConfig
+    with pytest.raises(ValueError, match="uci: 1 is not True or False"):
+        RunConfig(uci=1)
+    with pytest.raises(ValueError, match="uci_data: given with uci=False"):
+        RunConfig(uci=False, uci_data=str(tmp_path))
 
 
 def test_existing_folder_refused_then_resumed(tiny_run, tmp_path):
