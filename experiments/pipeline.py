@@ -56,7 +56,7 @@ from hhmm_jax.traces import Traces, load_traces, save_traces
 SCALES = {
     # name: (train, held-out, labelled robots, chunk size, EM iterations); RunConfig overrides each
     "cpu": (64, 96, 96, 32, 40),
-    "gpu": (4096, 4096, 8192, 1024, 60),
+    "gpu": (8192, 16384, 1000, 8192, 60),      # >= 5000 held-out failures; one chunk shape for train and held-out
     "tiny": (8, 8, 8, 8, 3),
 }
 

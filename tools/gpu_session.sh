@@ -24,7 +24,7 @@
 #                                              # .wpb; warpstage carries .whl and .wpa, warp carries .wpb
 # Results land in $OUT (JSON + logs). See benchmarks/LOG.md for the figures.
 set -u
-export PYTHONUNBUFFERED=1 JAX_PLATFORMS=cuda XLA_PYTHON_CLIENT_PREALLOCATE=false
+export PYTHONUNBUFFERED=1 JAX_PLATFORMS=cuda,cpu XLA_PYTHON_CLIENT_PREALLOCATE=false   # cpu: host callbacks (progress bars)
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi -L | tee "$OUT/device.txt"
 
@@ -111,8 +111,8 @@ case "${1:-jax}" in
            # scenarios; the UCI study is skipped: its data does not travel), timed; carry .whl (MuJoCo's wheels)
     install_mujoco
     start=$(date +%s)
-    PYTHONPATH=/tmp/site:. timeout "${FLEET_LIMIT:-480}" python3 -m experiments.cli run --gpu --heldout "${FLEET_HELDOUT:-16384}" \
-      --labelled "${FLEET_LABELLED:-1000}" --out /tmp/gpurun 2>&1 | tr '\r' '\n' | grep -v "it/s\]\|chunk/s\]\|import warp\|mujoco_warp" \
+    PYTHONPATH=/tmp/site:. timeout "${FLEET_LIMIT:-480}" python3 -m experiments.cli run --gpu --heldout "${FLEET_HELDOUT:-16384}" --no-uci \
+      --out /tmp/gpurun 2>&1 | tr '\r' '\n' | grep -v "it/s\]\|chunk/s\]\|import warp\|mujoco_warp" \
       | tee "$OUT/fleet.log" | tail -40
     echo "fleet run wall s: $(( $(date +%s) - start ))" | tee -a "$OUT/fleet.log"
     for f in metrics.json metrics.csv manifest.json report.html cases.csv; do cp /tmp/gpurun/$f "$OUT/fleet_$f" 2>/dev/null; done
