@@ -1,4 +1,4 @@
-"""Seconds per E-step of the Pallas E-step kernel (``learning.estep_pallas``) by loop option.
+"""Seconds per E-step of the Pallas E-step kernel (``hhmm_jax.estep_pallas``) by loop option.
 
 The reference workload of ``bench_inference.py`` (T = 256, K = 16, M = 8, default parameters);
 variants named ``uN`` (N time steps a loop iteration) + ``_div`` / ``_rcp`` (the normaliser by
@@ -26,9 +26,9 @@ import numpy as np  # noqa: E402
 
 from benchmarks.bench_inference import make_workload  # noqa: E402
 from hhmm_jax.batch import PlanBatch  # noqa: E402
+from hhmm_jax.estep_pallas import e_step_pallas  # noqa: E402
 from hhmm_jax.fileio import atomic_write_json  # noqa: E402
 from hhmm_jax.params import HHMMParams, default_params  # noqa: E402
-from learning.estep_pallas import e_step_pallas  # noqa: E402
 
 
 def parse_variant(name: str) -> dict:

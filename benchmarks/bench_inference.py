@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hhmm_jax.batch import PlanBatch
-from hhmm_jax.fast import choose_method, filter_fast
+from hhmm_jax.fast import choose_engine, filter_fast
 from hhmm_jax.inference import filter_exact
 from hhmm_jax.params import default_params
 from hhmm_jax.sampling import TASK_ACTIONS, reference_spec, structure_from_arrays
@@ -201,20 +201,20 @@ def time_jitted(fn, args, repeat: int):
 
 VARIANTS = {
     # name: (kind, kwargs)
-    "scan": ("fast", dict(method="scan")),
-    "scan_u2": ("fast", dict(method="scan", unroll=2)),
-    "scan_c256": ("fast", dict(method="scan", chunk_plans=256)),
-    "scan_c4096": ("fast", dict(method="scan", chunk_plans=4096)),
-    "scan_nochunk": ("fast", dict(method="scan", chunk_plans=None)),
-    "scan_u4": ("fast", dict(method="scan", unroll=4)),
-    "scan_u8": ("fast", dict(method="scan", unroll=8)),
-    "scan_end": ("fast", dict(method="scan", outputs=("p_up_action_end",))),
+    "scan": ("fast", dict(engine="xla")),
+    "scan_u2": ("fast", dict(engine="xla", unroll=2)),
+    "scan_c256": ("fast", dict(engine="xla", chunk_plans=256)),
+    "scan_c4096": ("fast", dict(engine="xla", chunk_plans=4096)),
+    "scan_nochunk": ("fast", dict(engine="xla", chunk_plans=None)),
+    "scan_u4": ("fast", dict(engine="xla", unroll=4)),
+    "scan_u8": ("fast", dict(engine="xla", unroll=8)),
+    "scan_end": ("fast", dict(engine="xla", outputs=("p_up_action_end",))),
     # Viterbi (hhmm_jax.fast_viterbi): all ViterbiResult fields; checked against viterbi_exact's log_prob
-    "viterbi_exact": ("viterbi", dict(method="exact")),
-    "viterbi_scan": ("viterbi", dict(method="scan")),
-    "viterbi_pallas": ("viterbi", dict(method="pallas")),
-    "viterbi_pallas_u2": ("viterbi", dict(method="pallas", unroll=2)),
-    "viterbi_pallas_u4": ("viterbi", dict(method="pallas", unroll=4)),
+    "viterbi_exact": ("viterbi", dict(reference=True)),      # hhmm_jax.inference.viterbi_exact
+    "viterbi_scan": ("viterbi", dict(engine="xla")),
+    "viterbi_pallas": ("viterbi", dict(engine="pallas")),
+    "viterbi_pallas_u2": ("viterbi", dict(engine="pallas", unroll=2)),
+    "viterbi_pallas_u4": ("viterbi", dict(engine="pallas", unroll=4)),
 }
 
 
@@ -231,7 +231,7 @@ def pallas_variant(name: str):
     parts = name.split("_")
     if parts[0] != "pallas":
         return None
-    kw = dict(method="pallas")
+    kw = dict(engine="pallas")
     for opt in parts[1:]:
         num = opt[2:] if opt.startswith("bb") else opt[1:]
         if not opt:
@@ -260,7 +260,8 @@ def variant(name: str):
 
 def run_viterbi(B, batch_np, variants, repeat, params, max_exact, record):
     """The Viterbi rows (full batch: the result's -1 conventions read the batch's masks)."""
-    from hhmm_jax.fast_viterbi import choose_method as choose_viterbi, viterbi_fast
+    from hhmm_jax.fast_viterbi import choose_engine as choose_viterbi, viterbi_fast
+    from hhmm_jax.inference import viterbi_exact
     dev = jax.devices()[0]
     ref = None
     for name in variants:
@@ -268,7 +269,7 @@ def run_viterbi(B, batch_np, variants, repeat, params, max_exact, record):
         if name == "viterbi_exact" and B > max_exact:
             continue
         full = jax.device_put(batch_np, dev)
-        fn = lambda p, b, kw=kw: viterbi_fast(p, b, **kw)
+        fn = viterbi_exact if kw.get("reference") else (lambda p, b, kw=kw: viterbi_fast(p, b, **kw))
         try:
             c, med, ts, out, pb = time_jitted(fn, (params, full), repeat)
         except Exception as e:
@@ -277,7 +278,7 @@ def run_viterbi(B, batch_np, variants, repeat, params, max_exact, record):
         err = None if ref is None else float(jnp.max(jnp.abs(out.log_prob - ref) / jnp.maximum(1.0, jnp.abs(ref))))
         if ref is None:
             ref = out.log_prob
-        engine = choose_viterbi(params, full, kw["method"])
+        engine = ("exact", "reference") if kw.get("reference") else choose_viterbi(params, full, kw["engine"])
         record(name, c, med, ts, pb, nbytes(full), nbytes(out), err,
                f"engine={engine[0]} ({engine[1]}); max_abs_err = max relative log_prob difference from the first row")
         del out, full
@@ -339,7 +340,7 @@ def run_size(B, variants, repeat, params, max_exact, max_dynamax, max_numpy, log
                 idx = jnp.clip(jnp.asarray(batch_np.action_end) - 1, 0, T - 1)[:, :, None]
                 ref_end = jnp.take_along_axis(ref_up[1], idx, axis=1)
                 err = float(jnp.max(jnp.abs(out.p_up_action_end - ref_end)))
-        engine = choose_method(params, sb, kw.get("method", "auto"))
+        engine = choose_engine(params, sb, kw.get("engine", "auto"))
         record(name, c, med, ts, pb, nbytes(b_dev), nbytes(out), err,
                f"engine={engine[0]} ({engine[1]}) outputs={outputs} {kw} vs {ref_up and ref_up[0]}")
         if ref_up is None and out.p_up is not None and out.p_up.dtype == jnp.float32:

@@ -24,7 +24,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.bench_inference import make_workload, slim  # noqa: E402
-from hhmm_jax.fast import choose_method, filter_fast  # noqa: E402
+from hhmm_jax.fast import choose_engine, filter_fast  # noqa: E402
 from hhmm_jax.fast_viterbi import viterbi_fast  # noqa: E402
 from hhmm_jax.fileio import atomic_write_json  # noqa: E402
 from hhmm_jax.params import default_params  # noqa: E402
@@ -63,7 +63,7 @@ def main(argv=None):
         a, b = np.asarray(direct(), np.float64), np.asarray(split(), np.float64)
         fin = np.isfinite(a)
         row = dict(check=name, B=int(full.symbols.shape[0]), devices=mesh.size,
-                   device=str(jax.devices()[0].device_kind), engine=choose_method(params, one)[0],
+                   device=str(jax.devices()[0].device_kind), engine=choose_engine(params, one)[0],
                    same_infinities=bool(np.array_equal(np.isinf(a), np.isinf(b))),
                    max_abs_diff=float(np.max(np.abs(a - b)[fin], initial=0.0)),
                    max_rel_diff=float(np.max((np.abs(a - b) / np.maximum(1.0, np.abs(a)))[fin], initial=0.0)),

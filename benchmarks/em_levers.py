@@ -50,7 +50,7 @@ from hhmm_jax.provenance import environment_info
 from hhmm_jax.spec import paper_spec
 from hhmm_jax.traces import Traces, load_traces
 from learning.em import DirichletPrior, fit_em, label_fraction
-from learning.stats import CPT_FIELDS
+from hhmm_jax.counts import CPT_FIELDS
 
 SCHEMA, VERSION = "em_levers", 1
 MAX_ITER, TOL = 40, 1e-5          # the cpu preset's EM iterations and the main job's tolerance

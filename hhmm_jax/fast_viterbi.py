@@ -4,22 +4,23 @@
 returns (a :class:`~hhmm_jax.inference.ViterbiResult`: ``u``, ``z`` ``[B, T, M]``
 int8, ``u_action`` ``[B, K, M]`` int8, ``log_prob`` ``[B]``; same ``-1``
 conventions, same first-maximum tie rule), in the lane layout of
-:mod:`hhmm_jax.fast`: the carry is four ``[B, M]`` arrays of log-delta (states
+:mod:`hhmm_jax.lanes`: the carry is four ``[B, M]`` arrays of log-delta (states
 ``(u, z) = 00, 01, 10, 11``) plus the per-lane offset and "started" flag, and
 ``active``/``boundary`` are derived from ``step_action`` and the related-action
 bit mask (``K <= 31``; see that module's docstring for the batch invariants).
+The step (:func:`lane_max_step`) is the lanes form of :func:`hhmm_jax.chain.max_predict`.
 The backpointers of a step are packed 2 bits per state into one int8 per lane
 (bits ``2s, 2s+1`` hold the predecessor of state ``s``).
 
-Engines: ``method="scan"``, a ``lax.scan`` over time writing ``[T, B, M]`` int8
+Engines (:data:`~hhmm_jax.fast.ENGINES`): ``engine="xla"``, a ``lax.scan`` over time writing ``[T, B, M]`` int8
 backpointers, then a reverse scan to backtrack (every backend);
-``method="pallas"``, one Pallas (Triton) GPU kernel per block of plans that
+``engine="pallas"``, one Pallas (Triton) GPU kernel per block of plans that
 runs the forward max-product loop with the carry in registers, writes each
 step's backpointer byte to a ``[B, T, M]`` int8 buffer and, in the same
 program, reads them back for t = T-1..0 to emit the state path ``[B, T, M]``
-(``fused=False``: a forward and a backward kernel). Plans are padded to a
-multiple of the block.
-``method="auto"`` picks Pallas on a GPU where it applies, else the scan;
+(``fused=False``: a forward and a backward kernel; ``interpret=True``: in Pallas'
+interpreter). Plans are padded to a multiple of the block.
+``engine="auto"`` picks Pallas on a GPU where it applies, else XLA;
 float64 or ``K > 31`` fall back to :func:`viterbi_exact`.
 """
 
@@ -32,15 +33,13 @@ import jax.numpy as jnp
 
 from hhmm_jax.batch import PlanBatch
 from hhmm_jax.chain import emission_log_likelihood, kahan_add
-from hhmm_jax.fast import (MAX_K_BITS, _emission_rows, _triton_params, _unpack, block_size, check_method, check_unroll,
-                           default_chunk_plans, fori_unrolled, kernel_in_specs, kernel_inputs, over_plan_chunks,
-                           pad_to_blocks, pallas_applicable, step_masks, symbols_at, with_scan_fallback)
+from hhmm_jax.fast import check_engine, rejects_method, with_scan_fallback
 from hhmm_jax.inference import (ViterbiResult, check_compatible, check_param_values, resolve_dtype, viterbi_exact,
                                 viterbi_result)
+from hhmm_jax.lanes import (MAX_K_BITS, block_size, check_unroll, default_chunk_plans, emission_rows, fori_unrolled,
+                            kernel_in_specs, kernel_inputs, lane_masks, over_plan_chunks, pad_to_blocks,
+                            pallas_applicable, row_layout, symbols_at, transition_rows, triton_compiler_params)
 from hhmm_jax.params import HHMMParams
-
-N_TRANS = 18
-"""Rows of the parameter table before the emissions (pi_up, A_up, pi_low, A_low)."""
 
 
 # ---- one max-product step on lanes (shared by both engines) ----------------------------------------------
@@ -55,18 +54,18 @@ def _first_max(x0, x1):
     return jnp.where(pick, x1, x0), pick
 
 
-def _vstep(d, offset, comp, started, sa_t, sa_prev, rel, ys, lprm, LE, V):
-    """One Viterbi step, as :func:`~hhmm_jax.chain.max_predict` plus the evidence and the shift.
+def lane_max_step(d, offset, comp, started, sa_t, sa_prev, rel, ys, lprm, LE, V):
+    """One Viterbi step on lanes: the lanes form of :func:`hhmm_jax.chain.max_predict`, then the step's
+    emission log-likelihood (:func:`~hhmm_jax.chain.emission_log_likelihood`) and the shift.
 
     ``d``: 4 lane arrays of log-delta at ``t - 1``; ``offset``/``comp`` (float32: the shifts so far,
     summed with compensation), ``started`` (bool) lane arrays; ``sa_t``/``sa_prev``: step actions
     broadcasting to the lanes; ``rel``: related bits; ``ys``: ``C`` int32 symbol arrays; ``lprm``:
-    :func:`~hhmm_jax.fast._unpack` of the log-parameters; ``LE``: log-emission rows ``[c][z][v]``.
+    :func:`~hhmm_jax.lanes.transition_rows` of the log-parameters; ``LE``: log-emission rows ``[c][z][v]``.
     Returns ``(d, offset, comp, started, bp)`` with ``bp`` the packed backpointers (int32 in 0..255).
     """
     pi_up, A_up, pi_low, A_low = lprm
-    act, bnd, _ = step_masks(sa_t, sa_prev, rel)
-    start = bnd & jnp.logical_not(started)
+    act, bnd, start, _ = lane_masks(started, sa_t, sa_prev, rel)
     # boundary: best z for each u, then the best u for each u'
     top = [_first_max(d[2 * u], d[2 * u + 1]) for u in range(2)]
     up_val, up_prev = [], []
@@ -103,10 +102,11 @@ def _back(bp_int8, s):
 
 
 def _log_rows(lane, C, V):
-    """``(lprm, LE)``: the log transition rows (:func:`~hhmm_jax.fast._unpack`) and log-emission rows
+    """``(lprm, LE)``: the log transition rows (:func:`~hhmm_jax.lanes.transition_rows`) and log-emission rows
     ``[c][z][v]`` of a parameter stack (``log 0 = -inf``)."""
-    return _unpack([jnp.log(x) for x in lane[:N_TRANS]]), [[[jnp.log(x) for x in z] for z in c]
-                                                           for c in _emission_rows(lane, C, V)]
+    n = row_layout(C, V).n_transition
+    return transition_rows([jnp.log(x) for x in lane[:n]]), [[[jnp.log(x) for x in z] for z in c]
+                                                             for c in emission_rows(lane, C, V)]
 
 
 def _start_delta(lprm):
@@ -136,7 +136,7 @@ def _scan_impl(params, batch: PlanBatch, unroll=1):
         d, off, comp, started, sa_prev = carry
         sym_t, sa_t = x[0], x[1][:, None]
         ys = [sym_t[..., c].astype(jnp.int32) for c in range(C)]
-        d, off, comp, started, bp = _vstep(d, off, comp, started, sa_t, sa_prev, rel, ys, lprm, LE, V)
+        d, off, comp, started, bp = lane_max_step(d, off, comp, started, sa_t, sa_prev, rel, ys, lprm, LE, V)
         return (d, off, comp, started, sa_t), _to_int8(bp)
 
     d0 = tuple(jnp.broadcast_to(x, (B, M)) for x in _start_delta(lprm))
@@ -164,7 +164,7 @@ def _forward_part(sym_ref, sa_ref, rel_ref, prm_ref, bp_ref, T, C, V, P, unroll)
         d, off, comp, started, sa_prev = carry
         sa_t = sa_ref[:, t][:, None]                              # [BB, 1]
         ys = symbols_at(sym_ref, t, C)
-        d, off, comp, started, bp = _vstep(d, off, comp, started, sa_t, sa_prev, rel, ys, lprm, LE, V)
+        d, off, comp, started, bp = lane_max_step(d, off, comp, started, sa_t, sa_prev, rel, ys, lprm, LE, V)
         bp_ref[:, t, :] = _to_int8(bp)
         return d, off, comp, started, jnp.broadcast_to(sa_t, (BB, M))
 
@@ -205,8 +205,7 @@ def _pallas_impl(params, batch: PlanBatch, block_plans, num_warps, interpret=Fal
     """``(backpointers [B, T, M] int8, states [B, T, M] int8, best [B, M] float32)``: one kernel per
     block of plans (``fused``), or a forward and a backward kernel.
 
-    The plans are padded to a multiple of the block: on an H100, a masked last block (``B`` not a
-    multiple of the block) corrupted rows of other blocks in the outputs."""
+    The plans are padded to a multiple of the block (:func:`~hhmm_jax.lanes.pad_to_blocks`)."""
     from jax.experimental import pallas as pl
     B, T, K, M, C = batch.shape
     sym, sa, rel, lane, V = kernel_inputs(params, batch)                    # lane [P, B, M]
@@ -219,7 +218,7 @@ def _pallas_impl(params, batch: PlanBatch, block_plans, num_warps, interpret=Fal
     int8_btm = jax.ShapeDtypeStruct((Bp, T, M), jnp.int8)
     best_shape = jax.ShapeDtypeStruct((Bp, M), jnp.float32)
     call = functools.partial(pl.pallas_call, grid=(pl.cdiv(Bp, BB),), interpret=interpret,
-                             **({} if interpret else {"compiler_params": _triton_params(num_warps)}))
+                             **({} if interpret else {"compiler_params": triton_compiler_params(num_warps)}))
     static = dict(T=T, C=C, V=V, P=P, unroll=unroll)
     if fused:
         outs = call(functools.partial(_fused_kernel, **static), in_specs=in_specs, out_specs=[btm, btm, bm],
@@ -237,36 +236,36 @@ def _pallas_impl(params, batch: PlanBatch, block_plans, num_warps, interpret=Fal
 
 # ---- labels, the entry point ------------------------------------------------------------------------------
 
-@functools.partial(jax.jit, static_argnames=("method", "block_plans", "num_warps", "interpret", "fused",
+@functools.partial(jax.jit, static_argnames=("engine", "block_plans", "num_warps", "interpret", "fused",
                                              "chunk_plans", "unroll"))
-def _fast_viterbi(params, batch, method, block_plans, num_warps, interpret, fused, chunk_plans=0, unroll=1):
-    if method == "pallas":
+def _fast_viterbi(params, batch, engine, block_plans, num_warps, interpret, fused, chunk_plans=0, unroll=1):
+    if engine == "pallas":
         _, states, best = _pallas_impl(params, batch, block_plans, num_warps, interpret, fused, unroll)
     else:
         states, best = over_plan_chunks(lambda b: _scan_impl(params, b, unroll), batch, chunk_plans)
     return viterbi_result(batch, states, best)
 
 
-def choose_method(params: HHMMParams, batch: PlanBatch, method: str = "auto",
+def choose_engine(params: HHMMParams, batch: PlanBatch, engine: str = "auto",
                   dtype=jnp.float32) -> tuple[str, str]:
-    """The engine :func:`viterbi_fast` will use: ``("pallas" | "scan" | "exact", reason)``."""
-    check_method(method)
+    """The engine :func:`viterbi_fast` will use: ``("pallas" | "xla" | "exact", reason)`` (``"exact"``:
+    float64 or ``K > 31``, run :func:`viterbi_exact`)."""
+    check_engine(engine)
     K = batch.shape[2]
     if jnp.dtype(dtype) != jnp.float32:
         return "exact", f"dtype {jnp.dtype(dtype)}: the fast engines are float32"
-    if method == "exact":
-        return "exact", "asked for"
     if K > MAX_K_BITS:
         return "exact", f"K={K} > {MAX_K_BITS}: the related-action bit mask does not fit"
-    if method == "scan":
-        return "scan", "asked for"
+    if engine == "xla":
+        return "xla", "asked for"
     ok, why = pallas_applicable(batch, params)
     if ok:
-        return "pallas", "asked for" if method == "pallas" else "GPU"
-    return "scan", f"Pallas does not apply: {why}"
+        return "pallas", "asked for" if engine == "pallas" else "GPU"
+    return "xla", f"Pallas does not apply: {why}"
 
 
-def viterbi_fast(params: HHMMParams, batch: PlanBatch, *, method: str = "auto", dtype=jnp.float32,
+@rejects_method
+def viterbi_fast(params: HHMMParams, batch: PlanBatch, *, engine: str = "auto", dtype=jnp.float32,
                  block_plans: int = 16, num_warps: int = 4, interpret: bool = False,
                  fused: bool = True, chunk_plans: int | None = -1, unroll: int = 1) -> ViterbiResult:
     """Jointly most probable ``(u, z)`` paths, as :func:`~hhmm_jax.inference.viterbi_exact`, faster.
@@ -274,11 +273,11 @@ def viterbi_fast(params: HHMMParams, batch: PlanBatch, *, method: str = "auto", 
     Args:
       params, batch: as for :func:`viterbi_exact` (``batch`` with ``B`` plans, ``T`` steps,
         ``K`` actions, ``M`` models).
-      method: ``"auto"`` (Pallas on a GPU where it applies, else the scan), ``"pallas"``,
-        ``"scan"`` or ``"exact"`` (the reference path).
+      engine: :data:`~hhmm_jax.fast.ENGINES`: ``"auto"`` (Pallas on a GPU where it applies, else
+        XLA; a kernel that cannot be built falls back with a warning), ``"xla"`` or ``"pallas"``.
       dtype: ``float32`` (fast engines) or ``float64`` (falls back to :func:`viterbi_exact`).
       block_plans, num_warps: Pallas launch shape (plans per program, warps per program).
-      interpret: run the Pallas kernel in interpret mode (tests on a CPU).
+      interpret: with ``engine="pallas"``, run the kernel in Pallas' interpreter (any backend).
       fused: Pallas: forward and backtrack in one kernel (default), or in two (the backpointers
         pass through global memory between launches).
       chunk_plans: the scan engine runs over chunks of about this many plans (as
@@ -291,19 +290,19 @@ def viterbi_fast(params: HHMMParams, batch: PlanBatch, *, method: str = "auto", 
       within float32 rounding.
     """
     dtype = resolve_dtype(dtype)
-    check_method(method)
+    check_engine(engine, interpret)
     check_unroll(unroll)
     check_compatible(params, batch)
     check_param_values(params)
-    if interpret and method == "pallas" and dtype == jnp.float32 and batch.shape[2] <= MAX_K_BITS:
+    if interpret and engine == "pallas" and dtype == jnp.float32 and batch.shape[2] <= MAX_K_BITS:
         chosen = "pallas"
     else:
-        chosen, _ = choose_method(params, batch, method, dtype)
+        chosen, _ = choose_engine(params, batch, engine, dtype)
     if chosen == "exact":
         return viterbi_exact(params, batch, dtype=dtype)
-    return with_scan_fallback("viterbi_fast", method, chosen, lambda engine: _fast_viterbi(
-        params, batch, engine, int(block_plans), int(num_warps), bool(interpret), bool(fused),
+    return with_scan_fallback("viterbi_fast", engine, chosen, lambda which: _fast_viterbi(
+        params, batch, which, int(block_plans), int(num_warps), bool(interpret), bool(fused),
         default_chunk_plans(chunk_plans), int(unroll)))
 
 
-__all__ = ["viterbi_fast", "choose_method"]
+__all__ = ["viterbi_fast", "choose_engine", "lane_max_step"]

@@ -34,6 +34,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from hhmm_jax.batch import PlanBatch
+from hhmm_jax.fast import check_engine, rejects_method
 from hhmm_jax.inference import check_param_values, filter_exact, smooth_exact, viterbi_exact
 from hhmm_jax.params import HHMMParams
 
@@ -157,9 +158,13 @@ def _call(name, params: HHMMParams, batch: PlanBatch, mesh, **kwargs):
     return _cached(name, mesh, tuple(sorted(kwargs.items())))(params, batch)
 
 
-def filter_sharded(params: HHMMParams, batch: PlanBatch, mesh: Mesh | None = None, **kwargs):
-    """:func:`hhmm_jax.fast.filter_fast` per shard (``kwargs`` go to it); results sharded over ``"batch"``."""
-    return _call("filter_fast", params, batch, mesh, **kwargs)
+@rejects_method
+def filter_sharded(params: HHMMParams, batch: PlanBatch, mesh: Mesh | None = None, *, engine: str = "auto",
+                   interpret: bool = False, **kwargs):
+    """:func:`hhmm_jax.fast.filter_fast` per shard (``engine``, ``interpret`` and ``kwargs`` go to it);
+    results sharded over ``"batch"``."""
+    check_engine(engine, interpret)
+    return _call("filter_fast", params, batch, mesh, engine=engine, interpret=interpret, **kwargs)
 
 
 def filter_exact_sharded(params: HHMMParams, batch: PlanBatch, mesh: Mesh | None = None, **kwargs):
@@ -172,9 +177,12 @@ def smooth_sharded(params: HHMMParams, batch: PlanBatch, mesh: Mesh | None = Non
     return _call("smooth_exact", params, batch, mesh, **kwargs)
 
 
-def viterbi_sharded(params: HHMMParams, batch: PlanBatch, mesh: Mesh | None = None, **kwargs):
-    """:func:`hhmm_jax.fast_viterbi.viterbi_fast` per shard (``kwargs`` go to it)."""
-    return _call("viterbi_fast", params, batch, mesh, **kwargs)
+@rejects_method
+def viterbi_sharded(params: HHMMParams, batch: PlanBatch, mesh: Mesh | None = None, *, engine: str = "auto",
+                    interpret: bool = False, **kwargs):
+    """:func:`hhmm_jax.fast_viterbi.viterbi_fast` per shard (``engine``, ``interpret`` and ``kwargs`` go to it)."""
+    check_engine(engine, interpret)
+    return _call("viterbi_fast", params, batch, mesh, engine=engine, interpret=interpret, **kwargs)
 
 
 def viterbi_exact_sharded(params: HHMMParams, batch: PlanBatch, mesh: Mesh | None = None, **kwargs):

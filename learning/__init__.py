@@ -2,7 +2,7 @@
 
 from learning.counting import SupervisedFit, estimate_noisy_or, fit_supervised, label_counts
 from learning.em import EMResult, expected_counts, fit_em
-from learning.stats import Counts, full_structure, normalise, pseudo_counts, structure_mask
+from learning.stats import full_structure, normalise, pseudo_counts, structure_mask
 
-__all__ = ["Counts", "structure_mask", "full_structure", "pseudo_counts", "normalise", "fit_supervised",
+__all__ = ["structure_mask", "full_structure", "pseudo_counts", "normalise", "fit_supervised",
            "label_counts", "estimate_noisy_or", "SupervisedFit", "fit_em", "expected_counts", "EMResult"]

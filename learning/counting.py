@@ -40,9 +40,10 @@ from hhmm_jax.params import HHMMParams
 from hhmm_jax.spec import Spec
 from hhmm_jax.traces import Labels, Traces
 from learning.inputs import check_batch, check_labels
-from learning.stats import (Counts, DirichletPrior, check_counts, check_group_coverage, check_has_plans, check_params_for,
-                            check_structure, models_per_group, normalise, observations_per_group, pool_by_group,
-                            resolve_prior, structure_mask)
+from hhmm_jax.counts import Counts, pool_by_group
+from learning.stats import (DirichletPrior, check_counts, check_group_coverage, check_has_plans, check_params_for,
+                            check_structure, models_per_group, normalise, observations_per_group, resolve_prior,
+                            structure_mask)
 
 
 def _onehot(x, n, dtype):

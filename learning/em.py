@@ -1,25 +1,11 @@
 """EM (Baum-Welch) on the flattened two-level chain of every failure model.
 
-E-step (:func:`expected_counts`, implemented in :mod:`learning.estep`): the
-engine's normalised forward recursion gives filtered ``alpha_t`` and
-normalisers ``c_t``; a reverse scan then runs the scaled backward recursion
-(``beta_t`` with ``sum alpha_t beta_t = 1``, as
-:func:`~hhmm_jax.inference.backward_scan`) and accumulates the expected counts
-in its carry, so no ``[T, B, M, 2, 2, 2]`` array is built. (The recursions are
-re-laid out state-major for speed; tests check them against
-:func:`~hhmm_jax.inference.filter_exact` / :func:`~hhmm_jax.inference.smooth_exact`.) With
-``w_t = beta_t * lik_t / c_t`` (``lik_t [z']`` the emission likelihood):
-
-- lower ``xi[u, z, z'] = alpha_{t-1}[u, z] A_low[u, z, z'] w_t[u, z']`` on
-  active non-boundary steps;
-- upper ``xi[u, u'] = (sum_z alpha_{t-1}[u, z]) A_up[u, u'] sum_z' pi_low[u', z'] w_t[u', z']``
-  at boundary steps after the first;
-- ``pi_low[u, z]`` from ``gamma_t = alpha_t beta_t`` at boundary steps,
-  ``pi_up[u]`` from ``gamma_t`` summed over ``z`` at the first boundary step;
-- ``emission[c, z, y]`` from ``gamma_t`` summed over ``u`` on active steps where ``y_t[c]`` is observed.
-
-Per-model statistics ``[B, M, ...]`` are pooled by group with segment sums
-over ``model_group``. A model whose evidence is impossible under the current
+E-step (:func:`expected_counts`): forward-backward with the expected counts
+accumulated in the backward carry, in the engine: :mod:`hhmm_jax.estep` (XLA,
+every case) or :mod:`hhmm_jax.estep_pallas` (the Pallas kernel), chosen by
+:func:`hhmm_jax.estep.choose_engine` from ``engine=`` and ``interpret=``; those
+modules give the recursions and the counts. Per-model statistics ``[B, M, ...]``
+are pooled by group. A model whose evidence is impossible under the current
 parameters (log-likelihood ``-inf``) contributes no counts.
 
 M-step: :func:`learning.stats.normalise` with the structure mask and the
@@ -61,17 +47,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from hhmm_jax.batch import PlanBatch
+from hhmm_jax.counts import CPT_FIELDS, Counts
+from hhmm_jax.estep import choose_engine, e_step, log_likelihood
+from hhmm_jax.estep_pallas import e_step_pallas
 from hhmm_jax.inference import resolve_dtype
 from hhmm_jax.params import HHMMParams
 from hhmm_jax.spec import Spec
 from hhmm_jax.traces import Labels
-from learning.estep import e_step, log_likelihood
-from learning.estep_pallas import e_step_pallas
 from learning.inputs import check_batch, check_labels, check_loop_settings, checked_fit_inputs
 from learning.order import canonical_order
-from learning.stats import (CPT_FIELDS, Counts, DirichletPrior, check_group_coverage, check_has_plans,
-                            check_params_for, check_tie, log_prior, normalise, observations_per_group,
-                            resolve_prior, structure_mask, tie_groups)
+from learning.stats import (DirichletPrior, check_group_coverage, check_has_plans, check_params_for, check_tie,
+                            log_prior, normalise, observations_per_group, resolve_prior, structure_mask, tie_groups)
 
 TRACE_COUNT = {"fit_em": 0, "expected_counts": 0}
 """How often the jitted functions were traced (a test checks that a second call does not retrace)."""
@@ -118,63 +104,33 @@ def clamp_from_labels(batch: PlanBatch, labels: Labels, dtype=jnp.float32) -> ja
     return (ok | passive).astype(dtype)
 
 
-ENGINES = ("auto", "xla", "pallas", "pallas_interpret")
-"""E-step engines: ``"xla"`` (:mod:`learning.estep`, every case), ``"pallas"`` (the GPU
-kernel of :mod:`learning.estep_pallas`), ``"pallas_interpret"`` (that kernel in Pallas'
-interpreter, for tests on a CPU), ``"auto"`` (Pallas where it applies, else XLA)."""
-
-
-def choose_engine(batch: PlanBatch, labels: Labels | None, dtype, engine: str = "auto") -> tuple[str, str]:
-    """The E-step engine that will run: ``("xla" | "pallas" | "pallas_interpret", reason)``."""
-    from hhmm_jax.fast import MAX_K_BITS, pallas_applicable
-    if engine not in ENGINES:
-        raise ValueError(f"engine: {engine!r}; choose from {ENGINES}")
-    if engine == "xla":
-        return "xla", "asked for"
-    if labels is not None:
-        why = "labels clamp the evidence (the kernel has no evidence input)"
-    elif jnp.dtype(dtype) != jnp.float32:
-        why = f"dtype {jnp.dtype(dtype)}: the kernel is float32"
-    elif batch.shape[2] > MAX_K_BITS:
-        why = f"K={batch.shape[2]} > {MAX_K_BITS} (related-action bit mask)"
-    elif engine == "pallas_interpret":
-        return engine, "asked for"
-    else:
-        ok, why = pallas_applicable(batch)
-        if ok:
-            return "pallas", "GPU" if engine == "auto" else "asked for"
-    if engine == "auto":
-        return "xla", why
-    raise ValueError(f"engine={engine!r} does not apply: {why}; use engine='auto' or 'xla'")
-
-
-def _e_step(params, batch, clamp, n_groups, dtype, engine="xla"):
+def _e_step(params, batch, clamp, n_groups, dtype, engine="xla", interpret=False):
     if engine == "xla":
         return e_step(params, batch, None if clamp is None else jnp.asarray(clamp, dtype), n_groups, dtype)
-    return e_step_pallas(params, batch, n_groups, interpret=engine == "pallas_interpret")
+    return e_step_pallas(params, batch, n_groups, interpret=interpret)
 
 
-def _log_likelihood(params, batch, clamp, dtype, engine):
+def _log_likelihood(params, batch, clamp, dtype, engine, interpret=False):
     if engine == "xla":
         return log_likelihood(params, batch, None if clamp is None else jnp.asarray(clamp, dtype), dtype)
     from hhmm_jax.fast import filter_fast
-    res = filter_fast(params, batch, outputs=("log_likelihood",), method="pallas",
-                      interpret=engine == "pallas_interpret")
+    res = filter_fast(params, batch, outputs=("log_likelihood",), engine="pallas", interpret=interpret)
     return res.log_likelihood.sum()
 
 
-@functools.partial(jax.jit, static_argnames=("n_groups", "dtype", "engine"))
-def _expected_counts_jit(params, batch, clamp, n_groups, dtype, engine):
+@functools.partial(jax.jit, static_argnames=("n_groups", "dtype", "engine", "interpret"))
+def _expected_counts_jit(params, batch, clamp, n_groups, dtype, engine, interpret=False):
     TRACE_COUNT["expected_counts"] += 1
     params = HHMMParams(*(jnp.asarray(x, dtype) for x in params))
-    return _e_step(params, batch, clamp, n_groups, dtype, engine)
+    return _e_step(params, batch, clamp, n_groups, dtype, engine, interpret)
 
 
 def expected_counts(params: HHMMParams, batch: PlanBatch, spec: Spec, labels: Labels | None = None,
-                    dtype=None, validate: bool = True, engine: str = "auto") -> tuple[Counts, jax.Array]:
-    """One E-step: expected :class:`Counts` ``[G, ...]`` and the log-likelihood ``[]`` (jitted).
+                    dtype=None, validate: bool = True, engine: str = "auto",
+                    interpret: bool = False) -> tuple[Counts, jax.Array]:
+    """One E-step: expected :class:`~hhmm_jax.counts.Counts` ``[G, ...]`` and the log-likelihood ``[]`` (jitted).
 
-    ``engine``: see :data:`ENGINES` and :func:`choose_engine`.
+    ``engine``, ``interpret``: as :func:`fit_em` (:func:`hhmm_jax.estep.choose_engine`).
     """
     dtype = resolve_dtype(dtype)
     if validate:
@@ -182,9 +138,9 @@ def expected_counts(params: HHMMParams, batch: PlanBatch, spec: Spec, labels: La
         check_batch(batch, spec, "batch")
         if labels is not None:
             check_labels(batch, labels, "labels")
-    engine, _ = choose_engine(batch, labels, dtype, engine)
+    engine, _ = choose_engine(batch, labels, dtype, engine, interpret)
     clamp = None if labels is None else clamp_from_labels(batch, labels, dtype)
-    return _expected_counts_jit(params, batch, clamp, len(spec.groups), dtype, engine)
+    return _expected_counts_jit(params, batch, clamp, len(spec.groups), dtype, engine, interpret)
 
 
 _PROGRESS: dict = {"bar": None}
@@ -199,9 +155,10 @@ def _tick(ll) -> None:
         bar.update(1)
 
 
-@functools.partial(jax.jit, static_argnames=("n_groups", "max_iter", "dtype", "engine", "tie", "progress"))
+@functools.partial(jax.jit, static_argnames=("n_groups", "max_iter", "dtype", "engine", "tie", "progress",
+                                             "interpret"))
 def _fit_em_jit(params0, batch, clamp, structure, prior, tol, n_groups, max_iter, dtype, engine, tie=(),
-                progress=False):
+                progress=False, interpret=False):
     TRACE_COUNT["fit_em"] += 1
     params0 = HHMMParams(*(jnp.asarray(x, dtype) for x in params0))
     tol = jnp.asarray(tol, dtype)
@@ -212,7 +169,7 @@ def _fit_em_jit(params0, batch, clamp, structure, prior, tol, n_groups, max_iter
 
     def body(state):
         p, it, hist, _ = state
-        counts, ll = _e_step(p, batch, clamp, n_groups, dtype, engine)
+        counts, ll = _e_step(p, batch, clamp, n_groups, dtype, engine, interpret)
         new = normalise(tie_groups(counts, tie), structure, p, prior)
         prev = hist[jnp.maximum(it - 1, 0)]
         rel = jnp.abs(ll - prev) / jnp.maximum(jnp.abs(prev), jnp.finfo(dtype).tiny)
@@ -224,15 +181,15 @@ def _fit_em_jit(params0, batch, clamp, structure, prior, tol, n_groups, max_iter
     hist0 = jnp.full((max_iter,), jnp.nan, dtype)
     params, n_iter, hist, done = jax.lax.while_loop(cond, body, (params0, jnp.asarray(0), hist0,
                                                                  jnp.asarray(False)))
-    final_ll = _log_likelihood(params, batch, clamp, dtype, engine)
+    final_ll = _log_likelihood(params, batch, clamp, dtype, engine, interpret)
     return EMResult(params, hist, n_iter, done, final_ll, final_ll + log_prior(params, prior))
 
 
 def fit_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels | None = None,
            tol: float = 1e-6, max_iter: int = 100, prior: float | Counts | DirichletPrior | None = None,
            structure: Counts | None = None, on_empty: str = "keep", reorder: bool = True,
-           dtype=None, engine: str = "auto", tie: tuple[str, ...] = (), restarts: int = 0,
-           key: jax.Array | None = None, restart_concentration: float = 30.0,
+           dtype=None, engine: str = "auto", interpret: bool = False, tie: tuple[str, ...] = (),
+           restarts: int = 0, key: jax.Array | None = None, restart_concentration: float = 30.0,
            noisy_or: bool = False, progress: bool = False) -> EMResult:
     """Fit the CPTs by EM from ``init`` (unsupervised, or semi-supervised with ``labels``).
 
@@ -257,9 +214,11 @@ def fit_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels | N
         initial CPTs (``"keep"``) or is refused (``"error"``).
       reorder: apply :func:`learning.order.canonical_order` to the result (label switching).
       dtype: float32 or float64 (default float64 if x64 is enabled).
-      engine: the E-step (:data:`ENGINES`): ``"auto"`` runs the Pallas kernel on a
-        GPU for float32 fits without labels, else the XLA E-step; if the kernel
-        fails (compilation or run), ``"auto"`` warns and reruns with the XLA E-step.
+      engine: the E-step (:data:`hhmm_jax.fast.ENGINES`, :func:`hhmm_jax.estep.choose_engine`):
+        ``"auto"`` runs the Pallas kernel on a GPU for float32 fits without labels, else the
+        XLA E-step; if the kernel fails (compilation or run), ``"auto"`` warns and reruns
+        with the XLA E-step. ``"xla"`` or ``"pallas"``: that E-step.
+      interpret: with ``engine="pallas"``, run the kernel in Pallas' interpreter (any backend).
       tie: fields of :data:`~learning.stats.TIEABLE` whose expected counts are
         pooled over all groups, so every group shares one row set (and one prior row).
       restarts: ``R`` >= 0 extra starts drawn around ``init``
@@ -281,7 +240,7 @@ def fit_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels | N
     if not isinstance(progress, bool):
         raise ValueError(f"progress: expected True or False, got {progress!r}")
     kw = dict(labels=labels, tol=tol, max_iter=max_iter, prior=prior, structure=structure, on_empty=on_empty,
-              dtype=dtype, tie=tie)
+              dtype=dtype, tie=tie, interpret=interpret)
     prepared = prepare_em(init, batch, spec, engine=engine, **kw)
     starts = [None] + (restart_inits(key, init, prepared.structure, restarts, restart_concentration)
                        if restarts else [])
@@ -432,12 +391,13 @@ class PreparedEM(NamedTuple):
     dtype: object
     engine: str
     tie: tuple[str, ...] = ()
+    interpret: bool = False
 
 
 def prepare_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels | None = None,
                tol: float = 1e-6, max_iter: int = 100, prior: float | Counts | DirichletPrior | None = None,
                structure: Counts | None = None, on_empty: str = "keep", dtype=None, engine: str = "auto",
-               validate: bool = True, tie: tuple[str, ...] = ()) -> PreparedEM:
+               validate: bool = True, tie: tuple[str, ...] = (), interpret: bool = False) -> PreparedEM:
     """The host-side half of :func:`fit_em` (same arguments): checks, masks, engine choice, device transfer.
 
     ``validate=False`` skips the checks of the batch, labels and ``init``
@@ -453,7 +413,7 @@ def prepare_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels
     elif structure is None:
         structure = structure_mask(init, spec)
     tie = check_tie(tie, structure)
-    engine, _ = choose_engine(batch, labels, dtype, engine)
+    engine, _ = choose_engine(batch, labels, dtype, engine, interpret)
     a = resolve_prior(prior, structure, init)
     a = None if a is None else tie_groups(a, tie, xp=np, mean=True)
     check_has_plans(batch)
@@ -464,7 +424,8 @@ def prepare_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels
     if engine != "xla":
         batch = batch._replace(active=None, boundary=None, step_mask=None)
     batch = PlanBatch(*(None if x is None else jnp.asarray(x) for x in batch))
-    return PreparedEM(init, batch, clamp, structure, a, tol, len(spec.groups), max_iter, dtype, engine, tie)
+    return PreparedEM(init, batch, clamp, structure, a, tol, len(spec.groups), max_iter, dtype, engine, tie,
+                      interpret)
 
 
 def run_prepared(p: PreparedEM, progress: bool = False) -> EMResult:
@@ -472,12 +433,12 @@ def run_prepared(p: PreparedEM, progress: bool = False) -> EMResult:
     ``progress``: a tqdm bar of the iterations."""
     if not progress:
         return _fit_em_jit(p.init, p.batch, p.clamp, p.structure, p.prior, p.tol, p.n_groups, p.max_iter,
-                           p.dtype, p.engine, p.tie)
+                           p.dtype, p.engine, p.tie, interpret=p.interpret)
     from tqdm.auto import tqdm
     _PROGRESS["bar"] = bar = tqdm(total=p.max_iter, desc="EM", unit="iter")
     try:
         res = _fit_em_jit(p.init, p.batch, p.clamp, p.structure, p.prior, p.tol, p.n_groups, p.max_iter,
-                          p.dtype, p.engine, p.tie, progress=True)
+                          p.dtype, p.engine, p.tie, progress=True, interpret=p.interpret)
         jax.block_until_ready(res.n_iter)
         jax.effects_barrier()                  # every iteration's callback has run
     finally:
@@ -487,5 +448,5 @@ def run_prepared(p: PreparedEM, progress: bool = False) -> EMResult:
 
 
 __all__ = ["EMResult", "fit_em", "prepare_em", "run_prepared", "PreparedEM", "expected_counts", "clamp_from_labels",
-           "choose_engine", "ENGINES", "TRACE_COUNT", "DirichletPrior", "restart_inits", "label_fraction",
+           "TRACE_COUNT", "DirichletPrior", "restart_inits", "label_fraction",
            "fit_noisy_or", "EM_SETTINGS", "DEFAULT_EM_SETTING", "em_settings"]

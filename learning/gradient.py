@@ -47,7 +47,7 @@ from hhmm_jax.params import HHMMParams
 from hhmm_jax.spec import STATUS_CODES, Spec
 from hhmm_jax.traces import Labels
 from learning.inputs import checked_fit_inputs
-from learning.stats import CPT_FIELDS, Counts
+from hhmm_jax.counts import CPT_FIELDS, Counts
 
 OBJECTIVES = ("likelihood", "isolation")
 

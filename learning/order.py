@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from hhmm_jax.params import HHMMParams
-from learning.stats import Counts
+from hhmm_jax.counts import Counts
 
 
 def _swap_low(d):

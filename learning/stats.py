@@ -1,8 +1,8 @@
 """Sufficient statistics of the two-level chain and their normalisation into CPTs.
 
 Every estimator of this package (supervised counting, EM, and the checks of
-the gradient fit) produces or consumes :class:`Counts`: (expected) counts of
-each CPT entry, pooled over the models of a parameter group. :func:`normalise`
+the gradient fit) produces or consumes :class:`~hhmm_jax.counts.Counts`:
+(expected) counts of each CPT entry, pooled over the models of a parameter group. :func:`normalise`
 turns counts into :class:`~hhmm_jax.params.HHMMParams` row by row:
 
     theta[row, j] = (n[row, j] + a[row, j]) / sum_j' (n[row, j'] + a[row, j'])
@@ -26,36 +26,15 @@ row set).
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hhmm_jax.counts import CPT_FIELDS, Counts
 from hhmm_jax.params import HHMMParams, validate_params
 from hhmm_jax.spec import Spec
-
-CPT_FIELDS: tuple[str, ...] = ("pi_up", "A_up", "pi_low", "A_low", "emission")
-"""The fields of :class:`HHMMParams` that are CPTs (rows sum to one)."""
-
-
-class Counts(NamedTuple):
-    """(Expected) counts of every CPT entry, per group (a pytree of arrays).
-
-    Attributes:
-      pi_up: ``[G, 2]`` upper state at a model's first active action.
-      A_up: ``[G, 2, 2]`` upper transitions ``u -> u'`` between active actions.
-      pi_low: ``[G, 2, 2]`` ``(u, z)`` at the first step of an active action.
-      A_low: ``[G, 2, 2, 2]`` ``(u, z, z')`` inside an action.
-      emission: ``[G, C, 2, V]`` ``(channel, z, symbol)`` on active steps with an observed symbol.
-    """
-
-    pi_up: Any
-    A_up: Any
-    pi_low: Any
-    A_low: Any
-    emission: Any
-
 
 def structure_mask(params: HHMMParams, spec: Spec | None = None) -> Counts:
     """The structure of ``params``: True where an entry may be non-zero.
@@ -294,17 +273,6 @@ def normalise(counts: Counts, structure: Counts, fallback: HHMMParams, prior: Co
                       leak=xp.asarray(fallback.leak, dt))
 
 
-def pool_by_group(per_model: Counts, model_group: jax.Array, model_mask: jax.Array, n_groups: int) -> Counts:
-    """Sum per-model statistics ``[B, M, ...]`` into groups ``[G, ...]`` (segment sums over ``model_group``)."""
-    ids = jnp.where(model_mask, model_group, n_groups).reshape(-1)       # padded models -> dropped segment
-
-    def seg(x):
-        flat = x.reshape((-1,) + x.shape[2:])
-        return jax.ops.segment_sum(flat, ids, num_segments=n_groups + 1)[:n_groups]
-
-    return Counts(*(seg(x) for x in per_model))
-
-
 def empty_groups(per_group: np.ndarray) -> list[int]:
     """Indices of the groups whose count is 0 (``per_group [G]``: models or observations)."""
     return [int(g) for g in np.flatnonzero(np.asarray(per_group) == 0)]
@@ -365,7 +333,7 @@ def check_group_coverage(spec: Spec, n_observations: np.ndarray, on_empty: str) 
                          "parameters")
 
 
-__all__ = ["Counts", "CPT_FIELDS", "DirichletPrior", "prior_strengths", "centred_pseudo_counts", "resolve_prior",
+__all__ = ["DirichletPrior", "prior_strengths", "centred_pseudo_counts", "resolve_prior",
            "log_prior", "TIEABLE", "check_tie", "tie_groups", "structure_mask", "full_structure", "emission_support", "pseudo_counts",
-           "check_counts", "check_structure", "normalise", "pool_by_group", "models_per_group",
+           "check_counts", "check_structure", "normalise", "models_per_group",
            "observations_per_group", "check_has_plans", "check_params_for", "check_group_coverage"]

@@ -27,8 +27,8 @@ def main(pid: int, n: int, port: int, out: str) -> None:
     per = batch.symbols.shape[0] // n
     mesh = batch_mesh()
     local = shard_batch(take_plans(batch, np.arange(pid * per, (pid + 1) * per)), mesh, local=True)
-    filt = filter_sharded(params, local, mesh, method="scan")
-    vit = viterbi_sharded(params, local, mesh, method="scan")
+    filt = filter_sharded(params, local, mesh, engine="xla")
+    vit = viterbi_sharded(params, local, mesh, engine="xla")
     rows = {f"filter_{k}": process_rows(v) for k, v in filt._asdict().items() if v is not None}
     rows.update({f"viterbi_{k}": process_rows(v) for k, v in vit._asdict().items()})
     rows["devices"] = np.array(sorted({s.device.id for s in filt.p_up.addressable_shards}))

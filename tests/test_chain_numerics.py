@@ -15,6 +15,8 @@ import pytest
 
 import hhmm_jax
 from hhmm_jax.batch import Action, Plan, build_batch
+from hhmm_jax.estep import e_step
+from hhmm_jax.estep_pallas import e_step_pallas
 from hhmm_jax.fast import filter_fast
 from hhmm_jax.fast_viterbi import viterbi_fast
 from hhmm_jax.inference import filter_exact, filter_update, init_filter_state, smooth_exact, viterbi_exact
@@ -24,8 +26,6 @@ from hhmm_jax.params import HHMMParams, default_params
 from hhmm_jax.sampling import sample
 from hhmm_jax.sharding import batch_mesh, filter_exact_sharded
 from hhmm_jax.spec import paper_spec
-from learning.estep import e_step
-from learning.estep_pallas import e_step_pallas
 from tests.helpers import INTERPRET, cycling_plan
 from tests.reference_logdomain import log_domain_reference
 
@@ -111,7 +111,7 @@ def test_long_action_keeps_the_unlikely_branch_fast_paths(n):
     T = plan.n_steps
     batch = build_batch([plan], SPEC)
     ref = _long_action_reference(n)
-    for kw in (dict(method="scan"),) + ((dict(method="pallas", interpret=INTERPRET, block_plans=1),) if n == 400 else ()):
+    for kw in (dict(engine="xla"),) + ((dict(engine="pallas", interpret=INTERPRET, block_plans=1),) if n == 400 else ()):
         f = filter_fast(PARAMS, batch, **kw)
         _check_filtered(f.p_up, f.log_likelihood[0], ref, F32, T)
     if n == 400:
@@ -157,24 +157,24 @@ def _close_sum(got, want, rel=2e-7):
 
 def test_long_plan_log_likelihood_float32():
     batch, f64, v64 = _long_plan()
-    for f in (filter_exact(PARAMS, batch), filter_fast(PARAMS, batch, method="scan")):
+    for f in (filter_exact(PARAMS, batch), filter_fast(PARAMS, batch, engine="xla")):
         _close_sum(f.log_likelihood[0], f64.log_likelihood[0])
         np.testing.assert_allclose(_np(f.p_up), _np(f64.p_up), atol=2e-5)
     _close_sum(smooth_exact(PARAMS, batch).log_likelihood[0], f64.log_likelihood[0])
-    for v in (viterbi_exact(PARAMS, batch), viterbi_fast(PARAMS, batch, method="scan")):
+    for v in (viterbi_exact(PARAMS, batch), viterbi_fast(PARAMS, batch, engine="xla")):
         _close_sum(v.log_prob[0], v64.log_prob[0])
 
 
 @pytest.mark.slow
 def test_long_plan_log_likelihood_float32_kernels():
     batch, f64, v64 = _long_plan()
-    f = filter_fast(PARAMS, batch, method="pallas", interpret=INTERPRET, block_plans=1, outputs=("log_likelihood",))
+    f = filter_fast(PARAMS, batch, engine="pallas", interpret=INTERPRET, block_plans=1, outputs=("log_likelihood",))
     _close_sum(f.log_likelihood[0], f64.log_likelihood[0])
     _, ll = e_step_pallas(_as(PARAMS, F32), batch, G, interpret=INTERPRET, block_plans=1)
     _close_sum(ll, f64.log_likelihood[0])
     _, ll = e_step(_as(PARAMS, F32), batch, None, G, F32)
     _close_sum(ll, f64.log_likelihood[0])
-    _close_sum(viterbi_fast(PARAMS, batch, method="pallas", interpret=INTERPRET, block_plans=1).log_prob[0],
+    _close_sum(viterbi_fast(PARAMS, batch, engine="pallas", interpret=INTERPRET, block_plans=1).log_prob[0],
                v64.log_prob[0])
 
 
@@ -206,8 +206,8 @@ def test_tiny_emission_products_are_evidence_not_impossible(dtype):
     atol = 1e-5 if dtype == F32 else 1e-10
     paths = [filter_exact(params, batch, dtype=dtype)]
     if dtype == F32:
-        paths += [filter_fast(params, batch, method="scan"),
-                  filter_fast(params, batch, method="pallas", interpret=INTERPRET, block_plans=1)]
+        paths += [filter_fast(params, batch, engine="xla"),
+                  filter_fast(params, batch, engine="pallas", interpret=INTERPRET, block_plans=1)]
     for f in paths:
         np.testing.assert_allclose(_np(f.model_log_likelihood)[0, :M], ref["loglik"], rtol=1e-6, atol=atol)
         for key, got in (("f_low", f.p_low), ("f_up", f.p_up)):
@@ -215,7 +215,7 @@ def test_tiny_emission_products_are_evidence_not_impossible(dtype):
     assert float(paths[0].p_low[0, 1, 0]) > 0.5           # the rare symbols point at z = faulty
     s = smooth_exact(params, batch, dtype=dtype)
     np.testing.assert_allclose(_np(s.p_low)[0, :T, 0], ref["s_low"][:, 0], atol=atol)
-    for v in [viterbi_exact(params, batch, dtype=dtype)] + ([viterbi_fast(params, batch, method="scan")]
+    for v in [viterbi_exact(params, batch, dtype=dtype)] + ([viterbi_fast(params, batch, engine="xla")]
                                                              if dtype == F32 else []):
         np.testing.assert_allclose(float(v.log_prob[0]), ref["v_logp"].sum(), rtol=1e-6)
     _, ll = e_step(_as(params, dtype), batch, None, G, dtype)
@@ -244,12 +244,12 @@ def test_probabilities_never_exceed_one_float32():
     batch = _default_plans()
     f = filter_exact(PARAMS, batch)
     s = smooth_exact(PARAMS, batch)
-    g = filter_fast(PARAMS, batch, method="scan")
+    g = filter_fast(PARAMS, batch, engine="xla")
     _in_unit_interval(f.p_up, f.p_low, f.p_up_action_end, s.p_up, s.p_low, s.p_up_action, g.p_up, g.p_low,
                       g.p_up_action_end)
     assert float(np.asarray(f.p_up).max()) == 1.0          # the plans do saturate
     few = type(batch)(*(None if x is None else x[:32] for x in batch))
-    p = filter_fast(PARAMS, few, method="pallas", interpret=INTERPRET, block_plans=8)
+    p = filter_fast(PARAMS, few, engine="pallas", interpret=INTERPRET, block_plans=8)
     _in_unit_interval(p.p_up, p.p_low, p.p_up_action_end)
     # seed-47 style (issue 16): the filter's beliefs go straight into conditioning
     post = condition_on_action(f.p_up_action_end, batch, PARAMS, at="first")
@@ -324,8 +324,8 @@ def _entry_points():
         "filter_exact": lambda p: filter_exact(p, batch),
         "smooth_exact": lambda p: smooth_exact(p, batch),
         "viterbi_exact": lambda p: viterbi_exact(p, batch),
-        "filter_fast": lambda p: filter_fast(p, batch, method="scan"),
-        "viterbi_fast": lambda p: viterbi_fast(p, batch, method="scan"),
+        "filter_fast": lambda p: filter_fast(p, batch, engine="xla"),
+        "viterbi_fast": lambda p: viterbi_fast(p, batch, engine="xla"),
         "paper_posterior": lambda p: paper_posterior(p, batch),
         "init_filter_state": lambda p: init_filter_state(p, jnp.asarray(batch.model_group)),
         "filter_update": lambda p: filter_update(p, state, batch.model_group, batch.symbols[:, 0],
@@ -365,19 +365,19 @@ def test_checks_skip_traced_values_and_pass_good_ones():
     # under jit (internal callers, sharding) the values are tracers: no check, no error
     jitted = jax.jit(lambda p: filter_exact(p, batch).p_up)
     assert np.all(np.isfinite(np.asarray(jitted(_as(PARAMS, F32)))))
-    jax.jit(lambda p: filter_fast(p, batch, method="scan").p_up)(_as(PARAMS, F32))
+    jax.jit(lambda p: filter_fast(p, batch, engine="xla").p_up)(_as(PARAMS, F32))
 
 
 def test_bad_method_and_out_dtype():
     batch, _ = _entry_points()
-    with pytest.raises(ValueError, match=r"method: 'bogus'; use one of 'auto', 'pallas', 'scan', 'exact'"):
-        filter_fast(PARAMS, batch, method="bogus")
-    with pytest.raises(ValueError, match="method: 'bogus'"):
-        viterbi_fast(PARAMS, batch, method="bogus")
+    with pytest.raises(ValueError, match=r"engine: 'bogus'; use one of 'auto', 'xla', 'pallas'"):
+        filter_fast(PARAMS, batch, engine="bogus")
+    with pytest.raises(ValueError, match="engine: 'bogus'"):
+        viterbi_fast(PARAMS, batch, engine="bogus")
     for dt in (jnp.int8, "bogus", np.float64):
         with pytest.raises(ValueError, match="out_dtype: .* use jnp.float32 or jnp.bfloat16"):
-            filter_fast(PARAMS, batch, method="scan", out_dtype=dt)
-    assert filter_fast(PARAMS, batch, method="scan", out_dtype=jnp.bfloat16).p_up.dtype == jnp.bfloat16
+            filter_fast(PARAMS, batch, engine="xla", out_dtype=dt)
+    assert filter_fast(PARAMS, batch, engine="xla", out_dtype=jnp.bfloat16).p_up.dtype == jnp.bfloat16
 
 
 def test_package_exports_what_its_docstring_lists():

@@ -173,7 +173,7 @@ def test_learn_each_method_from_the_command_line(small_traces, tmp_path, method,
 def test_learn_warns_and_keeps_the_initial_cpts_of_unobserved_groups(tmp_path, capsys):
     import jax
 
-    from learning.stats import CPT_FIELDS
+    from hhmm_jax.counts import CPT_FIELDS
     spec = paper_spec(vision_by_class=True)
     traces = tmp_path / "t.npz"
     save_traces(traces, _np_traces(sample(jax.random.key(1), spec, default_params(spec), 6, max_objects=1)), spec)

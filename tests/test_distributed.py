@@ -54,8 +54,8 @@ def test_two_processes_each_with_its_own_plans(tmp_path):
         assert p.returncode == 0, f"process {i} failed:\n{logs[i][-3000:]}"
 
     params, batch = case()
-    ref_f = filter_fast(params, batch, method="scan")
-    ref_v = viterbi_fast(params, batch, method="scan")
+    ref_f = filter_fast(params, batch, engine="xla")
+    ref_v = viterbi_fast(params, batch, engine="xla")
     got = [np.load(o) for o in outs]
     per = batch.symbols.shape[0] // N_PROCESSES
     devices = [set(g["devices"].tolist()) for g in got]      # each process ran on its own two devices

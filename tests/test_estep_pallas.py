@@ -1,4 +1,4 @@
-"""The Pallas E-step kernel (learning.estep_pallas, interpret mode on the CPU) against the XLA E-step."""
+"""The Pallas E-step kernel (hhmm_jax.estep_pallas, interpret mode on the CPU) against the XLA E-step."""
 
 import jax
 import jax.numpy as jnp
@@ -8,9 +8,9 @@ import pytest
 from hhmm_jax.batch import build_batch
 from hhmm_jax.params import HHMMParams
 from hhmm_jax.spec import paper_spec
-from learning.em import choose_engine, expected_counts, fit_em
-from learning.estep import e_step
-from learning.estep_pallas import e_step_pallas
+from hhmm_jax.estep import choose_engine, e_step
+from hhmm_jax.estep_pallas import e_step_pallas
+from learning.em import expected_counts, fit_em
 from tests.helpers import INTERPRET, random_params, random_plan, stand_in_h100
 
 SPEC = paper_spec()
@@ -94,26 +94,35 @@ def test_em_with_the_kernel_matches_xla_em():
     init = random_params(np.random.default_rng(40), SPEC, concentration=2.0)
     kw = dict(tol=0.0, max_iter=3, reorder=False, dtype=jnp.float32)
     a = fit_em(init, batch, SPEC, engine="xla", **kw)
-    b = fit_em(init, batch, SPEC, engine="pallas_interpret", **kw)
+    b = fit_em(init, batch, SPEC, engine="pallas", interpret=INTERPRET, **kw)
     np.testing.assert_allclose(np.asarray(b.log_likelihood), np.asarray(a.log_likelihood), rtol=2e-6)
     np.testing.assert_allclose(float(b.final_log_likelihood), float(a.final_log_likelihood), rtol=2e-6)
     for name, x, y in zip(a.params._fields, b.params, a.params):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=5e-5, err_msg=name)
-    counts, ll = expected_counts(init, batch, SPEC, dtype=jnp.float32, engine="pallas_interpret")
+    counts, ll = expected_counts(init, batch, SPEC, dtype=jnp.float32, engine="pallas", interpret=INTERPRET)
     ref, ll_ref = expected_counts(init, batch, SPEC, dtype=jnp.float64, engine="xla")
     _assert_counts_close(counts, ref)
 
 
 def test_engine_choice():
     params, batch = _case(5)
-    assert choose_engine(batch, None, jnp.float32, "auto")[0] == "xla"            # no GPU here
-    assert choose_engine(batch, None, jnp.float32, "pallas_interpret")[0] == "pallas_interpret"
-    with pytest.raises(ValueError, match="engine='pallas' does not apply"):
-        choose_engine(batch, None, jnp.float32, "pallas")
+    on_gpu = not INTERPRET
+    assert choose_engine(batch, None, jnp.float32, "auto")[0] == ("pallas" if on_gpu else "xla")
+    assert choose_engine(batch, None, jnp.float32, "pallas", interpret=True)[0] == "pallas"
+    if not on_gpu:
+        with pytest.raises(ValueError, match="engine='pallas' does not apply"):
+            choose_engine(batch, None, jnp.float32, "pallas")
     with pytest.raises(ValueError, match="dtype float64"):
-        choose_engine(batch, None, jnp.float64, "pallas_interpret")
+        choose_engine(batch, None, jnp.float64, "pallas", interpret=True)
     with pytest.raises(ValueError, match="engine: 'nope'"):
         choose_engine(batch, None, jnp.float32, "nope")
+    # the old spellings name the new ones
+    with pytest.raises(ValueError, match="engine='pallas_interpret' is now engine='pallas', interpret=True"):
+        choose_engine(batch, None, jnp.float32, "pallas_interpret")
+    with pytest.raises(ValueError, match="engine='pallas_interpret' is now engine='pallas', interpret=True"):
+        fit_em(params, batch, SPEC, engine="pallas_interpret", max_iter=1)
+    with pytest.raises(ValueError, match="interpret: expected True or False"):
+        expected_counts(params, batch, SPEC, engine="pallas", interpret="yes")
     from hhmm_jax.traces import Labels
     B, T, K, M, C = batch.shape
     labels = Labels(np.full((B, T, M), -1, np.int8), np.full((B, T, M), -1, np.int8), np.full((B, K, M), -1, np.int8))
@@ -166,8 +175,8 @@ def test_auto_falls_back_to_xla_with_a_warning_if_the_kernel_fails(monkeypatch):
     import learning.em as em
     params, batch = _case(8)
     real_choose = em.choose_engine
-    monkeypatch.setattr(em, "choose_engine", lambda b, l, d, engine="auto": (
-        ("pallas_interpret", "stand-in GPU") if engine == "auto" else real_choose(b, l, d, engine)))
+    monkeypatch.setattr(em, "choose_engine", lambda b, l, d, engine="auto", interpret=False: (
+        ("pallas", "stand-in GPU") if engine == "auto" else real_choose(b, l, d, engine, interpret)))
 
     def broken(*a, **k):
         raise RuntimeError("stand-in Triton compile failure")
@@ -175,8 +184,8 @@ def test_auto_falls_back_to_xla_with_a_warning_if_the_kernel_fails(monkeypatch):
     monkeypatch.setattr(em, "e_step_pallas", broken)
     kw = dict(tol=0.0, max_iter=2, reorder=False, dtype=jnp.float32)
     with pytest.warns(RuntimeWarning, match="stand-in Triton compile failure"):
-        got = fit_em(params, batch, SPEC, engine="auto", **kw)
+        got = fit_em(params, batch, SPEC, engine="auto", interpret=True, **kw)
     ref = fit_em(params, batch, SPEC, engine="xla", **kw)
     np.testing.assert_array_equal(np.asarray(got.log_likelihood), np.asarray(ref.log_likelihood))
     with pytest.raises(RuntimeError, match="stand-in"):          # asked for explicitly: no fallback
-        fit_em(params, batch, SPEC, engine="pallas_interpret", **kw)
+        fit_em(params, batch, SPEC, engine="pallas", interpret=True, **kw)

@@ -7,7 +7,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hhmm_jax.batch import build_batch
-from hhmm_jax.fast import ALL_OUTPUTS, choose_method, filter_fast
+from hhmm_jax.fast import ALL_OUTPUTS, choose_engine, filter_fast
 from hhmm_jax.inference import filter_exact
 from hhmm_jax.spec import paper_spec
 from tests.helpers import INTERPRET, many_actions_case, random_params, random_plan, stand_in_h100
@@ -39,13 +39,13 @@ def _assert_close(got, ref, fields=FIELDS, atol=2e-6):
 def test_scan_matches_exact(seed, zeros, n):
     params, batch = _case(seed, n, zeros)
     ref = filter_exact(params, batch)
-    _assert_close(filter_fast(params, batch, method="scan"), ref)
+    _assert_close(filter_fast(params, batch, engine="xla"), ref)
 
 
 @pytest.mark.parametrize("kw", [dict(unroll=4), dict(masks="given")])
 def test_scan_options(kw):
     params, batch = _case(1, zeros=True)
-    _assert_close(filter_fast(params, batch, method="scan", **kw), filter_exact(params, batch))
+    _assert_close(filter_fast(params, batch, engine="xla", **kw), filter_exact(params, batch))
 
 
 @pytest.mark.parametrize("block_plans", [4, 16])
@@ -53,18 +53,18 @@ def test_pallas_kernel_interpret(block_plans):
     # the Pallas kernel's body in interpret mode on the CPU (block 16 > B exercises masking of the last block)
     for seed in (2, 3):
         params, batch = _case(seed, n=7, zeros=seed == 3)
-        got = filter_fast(params, batch, method="pallas", interpret=INTERPRET, block_plans=block_plans)
+        got = filter_fast(params, batch, engine="pallas", interpret=INTERPRET, block_plans=block_plans)
         _assert_close(got, filter_exact(params, batch))
 
 
 def test_reduced_outputs_and_bf16():
     params, batch = _case(4)
     ref = filter_exact(params, batch)
-    for kw in (dict(method="scan"), dict(method="pallas", interpret=INTERPRET, block_plans=4)):
+    for kw in (dict(engine="xla"), dict(engine="pallas", interpret=INTERPRET, block_plans=4)):
         got = filter_fast(params, batch, outputs=("p_up_action_end",), **kw)
         assert got.p_up is None and got.p_low is None and got.log_likelihood is None
         _assert_close(got, ref, ("p_up_action_end",))
-    for kw in (dict(method="scan"), dict(method="pallas", interpret=INTERPRET)):
+    for kw in (dict(engine="xla"), dict(engine="pallas", interpret=INTERPRET)):
         got = filter_fast(params, batch, outputs=("p_up",), out_dtype=jnp.bfloat16, **kw)
         assert got.p_up.dtype == jnp.bfloat16
         np.testing.assert_allclose(np.asarray(got.p_up, np.float32), np.asarray(ref.p_up), atol=4e-3)
@@ -72,9 +72,9 @@ def test_reduced_outputs_and_bf16():
 
 def test_fallbacks():
     params, batch = _case(5)
-    assert choose_method(params, batch, "auto")[0] == "scan"          # no GPU here
-    assert choose_method(params, batch, "pallas")[0] == "scan"
-    assert choose_method(params, batch, "auto", dtype=jnp.float64)[0] == "exact"
+    assert choose_engine(params, batch, "auto")[0] == "xla"          # no GPU here
+    assert choose_engine(params, batch, "pallas")[0] == "xla"
+    assert choose_engine(params, batch, "auto", dtype=jnp.float64)[0] == "exact"
     got = filter_fast(params, batch, dtype=jnp.float64)
     ref = filter_exact(params, batch, dtype=jnp.float64)
     for k in FIELDS:
@@ -86,7 +86,7 @@ def test_fallbacks():
 
 def test_many_actions_fall_back_or_use_given_masks():
     params, _, batch = many_actions_case(SPEC)
-    assert choose_method(params, batch)[0] == "exact"
+    assert choose_engine(params, batch)[0] == "exact"
     ref = filter_exact(params, batch)
     _assert_close(filter_fast(params, batch), ref)
     _assert_close(filter_fast(params, batch, masks="given"), ref)
@@ -98,7 +98,7 @@ def test_scan_chunks_of_plans():
     big = take_plans(batch, np.arange(128) % 8)
     ref = filter_exact(params, big)
     for chunk in (64, 100):      # 100 -> the largest divisor of 128 below it, 64
-        _assert_close(filter_fast(params, big, method="scan", chunk_plans=chunk), ref)
+        _assert_close(filter_fast(params, big, engine="xla", chunk_plans=chunk), ref)
 
 
 def test_pallas_kernel_lowers_to_triton(monkeypatch):
@@ -126,7 +126,7 @@ def test_pallas_loop_shape_gives_the_same_results(block_plans, loop):
     # not the arithmetic
     for seed in (2, 3):
         params, batch = _case(seed, n=7, zeros=seed == 3)
-        kw = dict(method="pallas", interpret=INTERPRET, block_plans=block_plans)
+        kw = dict(engine="pallas", interpret=INTERPRET, block_plans=block_plans)
         ref = filter_fast(params, batch, **kw)
         for outputs in (ALL_OUTPUTS, ("p_up_action_end",)):
             got = filter_fast(params, batch, outputs=outputs, **loop, **kw)
@@ -146,7 +146,7 @@ def test_pallas_action_ending_on_the_last_step():
     assert (np.asarray(batch.step_action)[:, -1] >= 0).any()
     ref = filter_exact(params, batch)
     for unroll in (1, 2):
-        got = filter_fast(params, batch, method="pallas", interpret=INTERPRET, block_plans=4, unroll=unroll,
+        got = filter_fast(params, batch, engine="pallas", interpret=INTERPRET, block_plans=4, unroll=unroll,
                           outputs=("p_up_action_end",))
         _assert_close(got, ref, ("p_up_action_end",))
 
@@ -156,7 +156,7 @@ def test_pallas_pads_a_partial_last_block():
     from hhmm_jax.batch import take_plans
     params, batch = _case(9, n=8)
     part = take_plans(batch, np.arange(6))
-    got = filter_fast(params, part, method="pallas", interpret=INTERPRET, block_plans=4)
+    got = filter_fast(params, part, engine="pallas", interpret=INTERPRET, block_plans=4)
     _assert_close(got, filter_exact(params, part))
     assert got.p_up.shape[0] == 6
 
@@ -167,7 +167,7 @@ def test_default_unroll_depends_on_the_engine(monkeypatch):
     seen = []
     monkeypatch.setattr(fast, "_fast", lambda *a: seen.append((a[2], a[5])))
     params, batch = _case(1, n=2)
-    for kw in (dict(method="pallas", interpret=INTERPRET), dict(method="scan"), dict(method="pallas", interpret=INTERPRET,
+    for kw in (dict(engine="pallas", interpret=INTERPRET), dict(engine="xla"), dict(engine="pallas", interpret=INTERPRET,
                                                                                  unroll=2)):
         fast.filter_fast(params, batch, **kw)
     assert seen == [("pallas", fast.PALLAS_UNROLL), ("scan", 1), ("pallas", 2)]
@@ -176,18 +176,18 @@ def test_default_unroll_depends_on_the_engine(monkeypatch):
 def test_unroll_must_be_positive():
     params, batch = _case(1, n=2)
     with pytest.raises(ValueError, match="unroll"):
-        filter_fast(params, batch, method="scan", unroll=0)
+        filter_fast(params, batch, engine="xla", unroll=0)
 
 
 def test_benchmark_variant_names():
     # benchmarks/bench_inference.py reads Pallas filter options from the variant's name
     from benchmarks.bench_inference import pallas_variant, variant
     assert pallas_variant("pallas_end_bb32_pf_u2") == ("fast", dict(
-        method="pallas", outputs=("p_up_action_end",), block_plans=32, prefetch=True, unroll=2))
-    assert pallas_variant("pallas_end_u2_rcp")[1] == dict(method="pallas", outputs=("p_up_action_end",), unroll=2,
+        engine="pallas", outputs=("p_up_action_end",), block_plans=32, prefetch=True, unroll=2))
+    assert pallas_variant("pallas_end_u2_rcp")[1] == dict(engine="pallas", outputs=("p_up_action_end",), unroll=2,
                                                          fast_reciprocal=True)
-    assert pallas_variant("pallas_bb16_w2")[1] == dict(method="pallas", block_plans=16, num_warps=2)
-    assert pallas_variant("pallas_u1_div")[1] == dict(method="pallas", unroll=1, fast_reciprocal=False)
+    assert pallas_variant("pallas_bb16_w2")[1] == dict(engine="pallas", block_plans=16, num_warps=2)
+    assert pallas_variant("pallas_u1_div")[1] == dict(engine="pallas", unroll=1, fast_reciprocal=False)
     assert pallas_variant("pallas_bf16")[1]["out_dtype"] == jnp.bfloat16
     for bad in ("pallas_u", "pallas_fast", "pallas_bbx", "scan_pf", "pallas__end"):
         assert pallas_variant(bad) is None, bad

@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hhmm_jax.batch import Action, Plan, build_batch, take_plans
-from hhmm_jax.fast_viterbi import choose_method, viterbi_fast
+from hhmm_jax.fast_viterbi import choose_engine, viterbi_fast
 from hhmm_jax.inference import viterbi_exact
 from hhmm_jax.params import default_params
 from hhmm_jax.spec import paper_spec
@@ -72,7 +72,7 @@ def _assert_viterbi(got, ref, params, plans, batch, rtol=2e-5):
 def test_scan_matches_exact(seed, zeros, n):
     params, plans, batch = _case(seed, n, zeros)
     ref = viterbi_exact(params, batch)
-    _assert_viterbi(viterbi_fast(params, batch, method="scan"), ref, params, plans, batch)
+    _assert_viterbi(viterbi_fast(params, batch, engine="xla"), ref, params, plans, batch)
 
 
 @pytest.mark.parametrize("block_plans,fused", [(4, True), (16, True), (4, False)])
@@ -82,7 +82,7 @@ def test_pallas_kernel_interpret(block_plans, fused):
     for seed, zeros in ((2, False), (3, True)):
         params, plans, batch = _case(seed, n=6, zeros=zeros)
         for b in (batch, take_plans(batch, np.arange(6))):
-            got = viterbi_fast(params, b, method="pallas", interpret=INTERPRET, block_plans=block_plans, fused=fused)
+            got = viterbi_fast(params, b, engine="pallas", interpret=INTERPRET, block_plans=block_plans, fused=fused)
             _assert_viterbi(got, viterbi_exact(params, b), params, plans, b)
 
 
@@ -93,23 +93,23 @@ def test_unroll_gives_the_same_paths(unroll):
     # within float32 rounding (XLA fuses an unrolled scan body differently)
     for seed, zeros in ((4, False), (5, True)):
         params, plans, batch = _case(seed, n=6, zeros=zeros)
-        for kw in (dict(method="scan"), dict(method="pallas", interpret=INTERPRET, block_plans=4),
-                   dict(method="pallas", interpret=INTERPRET, block_plans=4, fused=False)):
+        for kw in (dict(engine="xla"), dict(engine="pallas", interpret=INTERPRET, block_plans=4),
+                   dict(engine="pallas", interpret=INTERPRET, block_plans=4, fused=False)):
             ref, got = viterbi_fast(params, batch, **kw), viterbi_fast(params, batch, unroll=unroll, **kw)
             for k in LABELS:
                 np.testing.assert_array_equal(np.asarray(getattr(got, k)), np.asarray(getattr(ref, k)), err_msg=k)
-            same = np.testing.assert_array_equal if kw["method"] == "pallas" else functools.partial(
+            same = np.testing.assert_array_equal if kw["engine"] == "pallas" else functools.partial(
                 np.testing.assert_allclose, rtol=1e-6)
             same(np.asarray(got.log_prob), np.asarray(ref.log_prob))
     with pytest.raises(ValueError, match="unroll"):
-        viterbi_fast(params, batch, method="scan", unroll=0)
+        viterbi_fast(params, batch, engine="xla", unroll=0)
 
 
 def test_structural_zeros_both_engines():
     for seed in (10, 11, 12):
         params, plans, batch = _case(seed, n=8, zeros=True, missing=0.0)
         ref = viterbi_exact(params, batch)
-        for kw in (dict(method="scan"), dict(method="pallas", interpret=INTERPRET)):
+        for kw in (dict(engine="xla"), dict(engine="pallas", interpret=INTERPRET)):
             _assert_viterbi(viterbi_fast(params, batch, **kw), ref, params, plans, batch)
 
 
@@ -125,7 +125,7 @@ def test_impossible_evidence_gives_minus_inf_not_nan():
     batch = build_batch(plans, SPEC, shape=SHAPE)
     ref = viterbi_exact(params, batch)
     assert np.isneginf(float(ref.log_prob[0])) and np.isfinite(float(ref.log_prob[1]))
-    for kw in (dict(method="scan"), dict(method="pallas", interpret=INTERPRET)):
+    for kw in (dict(engine="xla"), dict(engine="pallas", interpret=INTERPRET)):
         got = viterbi_fast(params, batch, **kw)
         assert np.isneginf(float(got.log_prob[0]))
         _assert_viterbi(got, ref, params, plans, batch)
@@ -138,17 +138,18 @@ def test_long_plans_stay_normalised():
     params, plans, batch = _case(13, n=3, shape=(4, 256, 16, 8), max_actions=12, max_len=20)
     ref = viterbi_exact(params, batch)
     assert float(np.min(np.asarray(ref.log_prob))) < -100
-    _assert_viterbi(viterbi_fast(params, batch, method="scan"), ref, params, plans, batch)
+    _assert_viterbi(viterbi_fast(params, batch, engine="xla"), ref, params, plans, batch)
 
 
 def test_choice_and_fallbacks():
     params, plans, batch = _case(5)
-    assert choose_method(params, batch, "auto")[0] == "scan"          # no GPU here
-    assert choose_method(params, batch, "pallas")[0] == "scan"
-    assert choose_method(params, batch, "auto", dtype=jnp.float64)[0] == "exact"
-    assert choose_method(params, batch, "exact")[0] == "exact"
-    with pytest.raises(ValueError, match="method"):
-        choose_method(params, batch, "nope")
+    assert choose_engine(params, batch, "auto")[0] == "xla"          # no GPU here
+    assert choose_engine(params, batch, "pallas")[0] == "xla"
+    assert choose_engine(params, batch, "auto", dtype=jnp.float64)[0] == "exact"
+    with pytest.raises(ValueError, match="engine='exact' is now filter_exact / viterbi_exact"):
+        choose_engine(params, batch, "exact")
+    with pytest.raises(ValueError, match="engine: 'nope'"):
+        choose_engine(params, batch, "nope")
     got = viterbi_fast(params, batch, dtype=jnp.float64)
     ref = viterbi_exact(params, batch, dtype=jnp.float64)
     assert got.log_prob.dtype == jnp.float64
@@ -160,7 +161,7 @@ def test_choice_and_fallbacks():
 
 def test_many_actions_fall_back_to_exact():
     params, _, batch = many_actions_case(SPEC)
-    assert choose_method(params, batch)[0] == "exact"
+    assert choose_engine(params, batch)[0] == "exact"
     ref = viterbi_exact(params, batch)
     for k in FIELDS:
         np.testing.assert_array_equal(np.asarray(getattr(viterbi_fast(params, batch), k)),
@@ -169,9 +170,9 @@ def test_many_actions_fall_back_to_exact():
 
 def test_jit():
     params, plans, batch = _case(7)
-    eager = viterbi_fast(params, batch, method="scan")
-    for fn in (lambda p, b: viterbi_fast(p, b, method="scan"),
-               lambda p, b: viterbi_fast(p, b, method="pallas", interpret=INTERPRET)):
+    eager = viterbi_fast(params, batch, engine="xla")
+    for fn in (lambda p, b: viterbi_fast(p, b, engine="xla"),
+               lambda p, b: viterbi_fast(p, b, engine="pallas", interpret=INTERPRET)):
         got = jax.jit(fn)(params, batch)
         for k in FIELDS:
             np.testing.assert_array_equal(np.asarray(getattr(got, k)), np.asarray(getattr(eager, k)), err_msg=k)
@@ -192,8 +193,8 @@ def test_pallas_kernel_lowers_to_triton(monkeypatch):
 def test_scan_in_chunks_of_plans_equals_one_pass():
     params, plans, batch = _case(11, n=8)
     big = take_plans(batch, np.arange(128) % 8)
-    one = viterbi_fast(params, big, method="scan", chunk_plans=0)
+    one = viterbi_fast(params, big, engine="xla", chunk_plans=0)
     for chunk in (64, 100):
-        got = viterbi_fast(params, big, method="scan", chunk_plans=chunk)
+        got = viterbi_fast(params, big, engine="xla", chunk_plans=chunk)
         for k in FIELDS:
             np.testing.assert_array_equal(np.asarray(getattr(got, k)), np.asarray(getattr(one, k)), err_msg=k)

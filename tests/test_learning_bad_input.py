@@ -12,7 +12,8 @@ from hhmm_jax.spec import paper_spec
 from hhmm_jax.traces import Labels, Traces
 from learning.counting import fit_from_counts, fit_supervised
 from learning.em import fit_em
-from learning.stats import CPT_FIELDS, Counts, structure_mask
+from hhmm_jax.counts import CPT_FIELDS, Counts
+from learning.stats import structure_mask
 from tests.helpers import random_params, random_plan
 
 SPEC = reference_spec()

@@ -7,7 +7,7 @@ from hhmm_jax.params import default_params, load_params
 from hhmm_jax.sampling import reference_spec, sample
 from learning.counting import estimate_noisy_or, fit_supervised
 from learning.io import save_learned
-from learning.stats import CPT_FIELDS
+from hhmm_jax.counts import CPT_FIELDS
 
 SPEC = reference_spec()
 TRUE = default_params(SPEC)

@@ -172,7 +172,7 @@ def test_chunked_e_step_equals_one_pass(monkeypatch):
     import jax.numpy as jnp
     import numpy as np
 
-    import learning.estep as estep
+    import hhmm_jax.estep as estep
     from hhmm_jax.batch import build_batch
     from hhmm_jax.spec import paper_spec
     from tests.helpers import random_params, random_plan

@@ -15,7 +15,8 @@ from learning.counting import estimate_noisy_or, estimate_noisy_or_soft, fit_sup
 from learning.em import (DEFAULT_EM_SETTING, EM_SETTINGS, DirichletPrior, em_settings, fit_em, label_fraction,
                          restart_inits)
 from learning.flat import flat_batch, flat_params, flat_spec, flat_view
-from learning.stats import CPT_FIELDS, Counts, pseudo_counts, structure_mask
+from hhmm_jax.counts import CPT_FIELDS, Counts
+from learning.stats import pseudo_counts, structure_mask
 
 FLAT = flat_spec(3)
 REF = reference_spec()

@@ -24,9 +24,9 @@ def no_pallas(monkeypatch):
     def broken(*a, **kw):
         raise NotImplementedError("Triton lowering removed from this JAX")
     for module in (fast, fast_viterbi):
-        real = module.choose_method
-        monkeypatch.setattr(module, "choose_method", lambda params, batch, method="auto", *a, _real=real, **kw:
-                            ("pallas", "GPU") if method == "auto" else _real(params, batch, method, *a, **kw))
+        real = module.choose_engine
+        monkeypatch.setattr(module, "choose_engine", lambda params, batch, engine="auto", *a, _real=real, **kw:
+                            ("pallas", "GPU") if engine == "auto" else _real(params, batch, engine, *a, **kw))
     monkeypatch.setattr(fast, "_pallas_impl", broken)
     monkeypatch.setattr(fast_viterbi, "_pallas_impl", broken)
     fast._fast.clear_cache()
@@ -40,7 +40,7 @@ def test_filter_fast_falls_back_to_the_scan_with_one_warning(no_pallas):
     with pytest.warns(RuntimeWarning, match="filter_fast: the Pallas kernel is unavailable here") as got:
         res = fast.filter_fast(PARAMS, BATCH)
     assert len(got) == 1 and "\n" not in str(got[0].message)
-    ref = fast.filter_fast(PARAMS, BATCH, method="scan")
+    ref = fast.filter_fast(PARAMS, BATCH, engine="xla")
     np.testing.assert_array_equal(np.asarray(res.p_up), np.asarray(ref.p_up))
     np.testing.assert_array_equal(np.asarray(res.p_up_action_end), np.asarray(ref.p_up_action_end))
 
@@ -48,7 +48,7 @@ def test_filter_fast_falls_back_to_the_scan_with_one_warning(no_pallas):
 def test_viterbi_fast_falls_back_to_the_scan_with_one_warning(no_pallas):
     with pytest.warns(RuntimeWarning, match="viterbi_fast: the Pallas kernel is unavailable here"):
         res = fast_viterbi.viterbi_fast(PARAMS, BATCH)
-    ref = fast_viterbi.viterbi_fast(PARAMS, BATCH, method="scan")
+    ref = fast_viterbi.viterbi_fast(PARAMS, BATCH, engine="xla")
     np.testing.assert_array_equal(np.asarray(res.u), np.asarray(ref.u))
     np.testing.assert_array_equal(np.asarray(res.log_prob), np.asarray(ref.log_prob))
 

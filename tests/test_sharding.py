@@ -40,11 +40,11 @@ def test_sharded_equals_single_device():
     sb = shard_batch(padded, mesh)
     assert sb.symbols.sharding.spec[0] == AXIS and len(sb.symbols.addressable_shards) == 8
     B = 13
-    cases = [(filter_sharded(params, sb, mesh, method="scan"), filter_fast(params, batch, method="scan")),
+    cases = [(filter_sharded(params, sb, mesh, engine="xla"), filter_fast(params, batch, engine="xla")),
              (filter_exact_sharded(params, sb, mesh), filter_exact(params, batch)),
              (smooth_sharded(params, sb, mesh), smooth_exact(params, batch)),
              (viterbi_exact_sharded(params, sb, mesh), viterbi_exact(params, batch)),
-             (viterbi_sharded(params, sb, mesh, method="scan"), viterbi_fast(params, batch, method="scan"))]
+             (viterbi_sharded(params, sb, mesh, engine="xla"), viterbi_fast(params, batch, engine="xla"))]
     for i, (got, ref) in enumerate(cases):
         for leaf in jax.tree_util.tree_leaves(got):
             assert leaf.sharding.spec[0] == AXIS          # results stay sharded over the plans
@@ -66,5 +66,5 @@ def test_shard_batch_names_the_padding_it_needs():
 def test_padding_plans_are_inert():
     params, batch = _case(5)
     padded = pad_batch(batch, 8)
-    got = filter_fast(params, padded, method="scan")
+    got = filter_fast(params, padded, engine="xla")
     assert np.all(np.asarray(got.p_up)[5:] == 0) and np.all(np.asarray(got.log_likelihood)[5:] == 0)

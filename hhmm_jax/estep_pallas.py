@@ -1,13 +1,13 @@
-"""The EM E-step as one Pallas (Triton) GPU kernel (issues 4 and 6).
+"""The EM E-step as one Pallas (Triton) GPU kernel.
 
-:func:`e_step_pallas` returns what :func:`learning.estep.e_step` returns
-(expected :class:`~learning.stats.Counts` pooled by group and the total
+:func:`e_step_pallas` returns what :func:`hhmm_jax.estep.e_step` returns
+(expected :class:`~hhmm_jax.counts.Counts` pooled by group and the total
 log-likelihood), without clamped evidence, in float32, with the same
-recursions (see :mod:`learning.estep`), organised as the fast filter
-(:mod:`hhmm_jax.fast`): every model of every plan is a lane, one program
-runs a block of plans, and
+recursions (see :mod:`hhmm_jax.estep`), in the lanes layout of
+:mod:`hhmm_jax.lanes` (as the fast filter): every model of every plan is a
+lane, one program runs a block of plans, and
 
-1. a forward loop over ``t`` (the filter step of :mod:`hhmm_jax.fast`, masks
+1. a forward loop over ``t`` (:func:`~hhmm_jax.lanes.lane_filter_step`, masks
    derived from ``step_action`` and the related-action bits) writes each
    step's filtered u-blocks and log-odds of ``u`` (:class:`~hhmm_jax.chain.Belief`
    ``b`` and ``d``) of its lanes to a scratch output ``[5, B, T, M]``;
@@ -16,19 +16,17 @@ runs a block of plans, and
    prediction, emission evidence and normaliser from it, runs the per-u-block
    backward recursion (:func:`~hhmm_jax.chain.smooth_step`) and accumulates
    every expected count of its lanes in registers
-   (:func:`learning.estep.transition_counts` and the emission counts);
+   (:func:`hhmm_jax.estep.transition_counts` and the emission counts);
 3. the per-lane counts ``[S, B, M]`` are pooled into groups by a segment sum
    in XLA.
 
 So the ``[T, ...]`` likelihood, normaliser and posterior arrays of the XLA
 E-step never exist; the only per-step traffic is the scratch (20 bytes per
 lane and step, written once and read once). The batch runs in chunks of
-``chunk_plans`` plans (``lax.map``) so that the scratch stays small (5 GiB
-at 2^17 plans of T = 256, M = 8). (The per-u-block recursions of issue 15
-replaced the joint normalisation here too; the kernel's GPU speed has to be
-measured again.)
+``chunk_plans`` plans (``lax.map``) so that the scratch stays small.
 
-Per-lane statistics, in order (``S = 18 + 2 C V``): ``pi_up[u]`` (2),
+Per-lane statistics: the rows of the parameter table
+(:func:`hhmm_jax.lanes.row_layout`, ``S = 18 + 2 C V``): ``pi_up[u]`` (2),
 ``A_up[u, u']`` (4), ``pi_low[u, z]`` (4), ``A_low[u, z, z']`` (8),
 ``emission[c, z, v]`` (``2 C V``).
 """
@@ -43,12 +41,12 @@ import jax.numpy as jnp
 from hhmm_jax.batch import PlanBatch
 from hhmm_jax.chain import (belief_from, block_normalisers, emission_evidence, emission_pairs, end_future, evidence_ok,
                             predict, smooth_step)
-from hhmm_jax.fast import (_step_math, _triton_params, block_size, check_unroll, exact_reciprocal, fori_unrolled,
-                           kernel_in_specs, kernel_inputs, kernel_lanes, kernel_reciprocal, lane_masks, pad_to_blocks,
-                           symbols_at)
+from hhmm_jax.counts import Counts, pool_by_group
+from hhmm_jax.estep import transition_counts
+from hhmm_jax.lanes import (block_size, check_unroll, exact_reciprocal, fori_unrolled, kernel_in_specs, kernel_inputs,
+                            kernel_lanes, kernel_reciprocal, lane_filter_step, lane_masks, pad_to_blocks, row_layout,
+                            symbols_at, triton_compiler_params)
 from hhmm_jax.params import HHMMParams
-from learning.estep import transition_counts
-from learning.stats import Counts, pool_by_group
 
 DEFAULT_CHUNK_PLANS = 1 << 17
 """Plans per kernel launch (the scratch of a launch is ``20 T M`` bytes per plan)."""
@@ -58,8 +56,8 @@ N_SCRATCH = 5
 
 
 def n_stats(C: int, V: int) -> int:
-    """Per-lane statistics of the kernel (module docstring)."""
-    return 18 + 2 * C * V
+    """Per-lane statistics of the kernel (module docstring): the rows of the parameter table."""
+    return row_layout(C, V).n_params
 
 
 def backward_step(fut, acc, prev, started, sa_t, sa_prev, ys, rel, rows, V, good, reciprocal=exact_reciprocal):
@@ -69,7 +67,7 @@ def backward_step(fut, acc, prev, started, sa_t, sa_prev, ys, rel, rows, V, good
     statistics (module docstring); ``prev``: the filtered :class:`~hhmm_jax.chain.Belief` at ``t - 1``
     (the start belief at ``t = 0``); ``started``: the lane had its first boundary before ``t``;
     ``good``: the lane's evidence is possible (its counts are kept); ``reciprocal``: as the forward
-    pass's (:func:`hhmm_jax.fast.kernel_reciprocal`). Returns ``(Future at t - 1, acc)``.
+    pass's (:func:`hhmm_jax.lanes.kernel_reciprocal`). Returns ``(Future at t - 1, acc)``.
     """
     act, bnd, start, _ = lane_masks(started, sa_t, sa_prev, rel)
     pred, p_hat = predict(prev, rows, act, bnd, start)
@@ -98,7 +96,7 @@ def _kernel(sym_ref, sa_ref, rel_ref, prm_ref, belief_ref, cnt_ref, ll_ref, *, T
         bel, ll, comp, started, sa_prev, first = carry
         sa_t = sa_ref[:, t][:, None]
         ys = symbols_at(sym_ref, t, C)
-        bel, ll, comp, now, _ = _step_math(bel, ll, comp, started, sa_t, sa_prev, rel, None, None, ys, rows, V,
+        bel, ll, comp, now, _ = lane_filter_step(bel, ll, comp, started, sa_t, sa_prev, rel, None, None, ys, rows, V,
                                            reciprocal=reciprocal)
         for j in range(4):
             belief_ref[j, :, t, :] = bel.b[j // 2][j % 2]
@@ -147,7 +145,7 @@ def _launch(sym, sa, rel, lane, *, T, M, C, V, block_plans, num_warps, interpret
     out_specs = [pl.BlockSpec((N_SCRATCH, BB, T, M), lambda i: (0, i, 0, 0)),
                  pl.BlockSpec((S, BB, M), lambda i: (0, i, 0)),
                  pl.BlockSpec((BB, M), lambda i: (i, 0))]
-    kw = {} if interpret else {"compiler_params": _triton_params(num_warps)}
+    kw = {} if interpret else {"compiler_params": triton_compiler_params(num_warps)}
     kernel = functools.partial(_kernel, T=T, C=C, V=V, P=P, unroll=unroll, fast_reciprocal=fast_reciprocal,
                                interpret=interpret)
     _, counts, ll = pl.pallas_call(kernel, out_shape=out_shape, grid=(pl.cdiv(B, BB),), in_specs=in_specs,
@@ -158,9 +156,7 @@ def _launch(sym, sa, rel, lane, *, T, M, C, V, block_plans, num_warps, interpret
 def _per_model(counts, C: int, V: int) -> Counts:
     """The kernel's per-lane statistics ``[S, B, M]`` as :class:`Counts` of ``[B, M, ...]`` arrays."""
     x = jnp.moveaxis(counts, 0, -1)
-    o = [0, 2, 6, 10, 18, n_stats(C, V)]
-    shapes = [(2,), (2, 2), (2, 2), (2, 2, 2), (C, 2, V)]
-    return Counts(*(x[..., o[i]:o[i + 1]].reshape(x.shape[:-1] + shapes[i]) for i in range(5)))
+    return Counts(*(b.take(x) for b in row_layout(C, V).params))
 
 
 def e_step_pallas(params: HHMMParams, batch: PlanBatch, n_groups: int, *, block_plans: int = 16,
@@ -168,14 +164,13 @@ def e_step_pallas(params: HHMMParams, batch: PlanBatch, n_groups: int, *, block_
                   unroll: int = 1, fast_reciprocal: bool = False) -> tuple[Counts, jax.Array]:
     """Expected :class:`Counts` ``[G, ...]`` (float32) and the log-likelihood ``[]`` (jit-able).
 
-    Same results as :func:`learning.estep.e_step` with ``ev=None`` within
-    float32 rounding. Needs the batch invariants of :mod:`hhmm_jax.fast`
-    (``masks="derive"``) and ``K <= 31``; ``interpret=True`` runs the kernel
-    in Pallas' interpreter (tests on a CPU). ``unroll``: time steps a loop
-    iteration (both loops); ``fast_reciprocal``: the normalisers' reciprocals by
-    the GPU's 1-ulp instruction instead of divisions (as
-    :func:`hhmm_jax.fast.filter_fast`). Neither changed the speed by more than 1%
-    on an H200 (BENCHMARKS.md, measured before the per-u-block recursions), hence off.
+    Same results as :func:`hhmm_jax.estep.e_step` with ``ev=None`` within
+    float32 rounding. Needs the batch invariants of :mod:`hhmm_jax.lanes`
+    and ``K <= 31``; ``interpret=True`` runs the kernel in Pallas' interpreter
+    (any backend). ``unroll``: time steps a loop iteration (both loops);
+    ``fast_reciprocal``: the normalisers' reciprocals by the GPU's 1-ulp
+    instruction instead of divisions (as :func:`hhmm_jax.fast.filter_fast`); both off
+    by default.
     """
     check_unroll(unroll)
     B, T, K, M, C = batch.shape

@@ -23,6 +23,9 @@ the filtered blocks and ``P(u)`` at ``t - 1``):
 Each is a product of normalised quantities, so no count underflows while ``u``
 stays fixed over a long action. ``ev [T, B, M, 2, 2]`` is an optional extra
 evidence factor (clamped labels).
+
+:func:`choose_engine` picks this E-step (``engine="xla"``) or the Pallas kernel
+of :mod:`hhmm_jax.estep_pallas` (``engine="pallas"``).
 """
 
 from __future__ import annotations
@@ -33,8 +36,11 @@ import jax.numpy as jnp
 from hhmm_jax.batch import PlanBatch
 from hhmm_jax.chain import (Belief, belief_from, chain_rows, end_future, filter_step, gather_model_params, kahan_add,
                             predict, safe_log, smooth_step, start_belief)
+from hhmm_jax.counts import Counts, pool_by_group
+from hhmm_jax.fast import check_engine
+from hhmm_jax.lanes import MAX_K_BITS, pallas_applicable, row_layout
 from hhmm_jax.params import HHMMParams
-from learning.stats import Counts, pool_by_group
+from hhmm_jax.traces import Labels
 
 
 def _sm(x, N):
@@ -122,16 +128,18 @@ On a GPU small chunks would serialise the work; see :data:`GPU_CHUNK_CHAINS`."""
 
 GPU_CHUNK_CHAINS = 1 << 17
 """Chains per chunk on an accelerator: large enough to fill the device, small enough that a chunk's
-forward messages (blocks and log-odds, ``[T, 5, chunk]``, 640 MiB at T = 256 in float32) fit. Without chunks the
-E-step over 1e6 plans x 8 models at T = 256 asked for a 61 GiB buffer and ran out of memory on an
-H200. (Chosen, not yet measured on a GPU.)"""
+forward messages (blocks and log-odds, ``[T, 5, chunk]`` floats) fit in its memory."""
+
+
+TRANSITION_BLOCKS = row_layout(0, 0).params[:4]
+"""The rows of the 18 transition statistics (the transition rows of :func:`hhmm_jax.lanes.row_layout`)."""
+N_TRANSITION = TRANSITION_BLOCKS[-1].stop
 
 
 def transition_fields(x) -> tuple:
     """``(pi_up [..., 2], A_up, pi_low [..., 2, 2], A_low [..., 2, 2, 2])`` from the 18 statistics of
     :func:`transition_counts` on the last axis of ``x``."""
-    cut = [(0, 2, (2,)), (2, 6, (2, 2)), (6, 10, (2, 2)), (10, 18, (2, 2, 2))]
-    return tuple(x[..., a:b].reshape(x.shape[:-1] + shape) for a, b, shape in cut)
+    return tuple(b.take(x) for b in TRANSITION_BLOCKS)
 
 
 def _chain_pass(rows, lik, shift, act, bnd, st, ev_t, mask, dtype):
@@ -157,7 +165,7 @@ def _chain_pass(rows, lik, shift, act, bnd, st, ev_t, mask, dtype):
 
     zeros = jnp.zeros_like(ll)
     xs = (prev_b, prev_d, lik, shift, act, bnd, st, ok) + (() if ev_t is None else (ev_t,))
-    (_, acc), gz = jax.lax.scan(step, (end_future(zeros), (zeros,) * 18), xs, reverse=True)
+    (_, acc), gz = jax.lax.scan(step, (end_future(zeros), (zeros,) * N_TRANSITION), xs, reverse=True)
     return acc, gz, ll
 
 
@@ -208,7 +216,7 @@ def e_step(params: HHMMParams, batch: PlanBatch, ev, n_groups: int, dtype):
     mask = batch.model_mask.reshape(N)
     chunk = CHUNK_CHAINS if jax.default_backend() == "cpu" else GPU_CHUNK_CHAINS
     acc, gz, ll = _chunked(_chain_pass, chunk, N, (rows, lik, shift, act, bnd, st, ev_t, mask), dtype)
-    per_model = Counts(*transition_fields(jnp.stack(acc, -1).reshape(B, M, 18)), jnp.zeros((B, M, C, 2, 1), dtype))
+    per_model = Counts(*transition_fields(jnp.stack(acc, -1).reshape(B, M, N_TRANSITION)), jnp.zeros((B, M, C, 2, 1), dtype))
     counts = pool_by_group(per_model, batch.model_group, batch.model_mask, n_groups)
     # emission counts pooled straight into groups by one matrix product over (t, n)
     V = params.emission.shape[-1]
@@ -231,4 +239,32 @@ def log_likelihood(params: HHMMParams, batch: PlanBatch, ev, dtype) -> jax.Array
     return jnp.where(batch.model_mask.reshape(N), ll, 0.0).sum()
 
 
-__all__ = ["e_step", "forward", "log_likelihood", "transition_counts", "transition_fields"]
+def choose_engine(batch: PlanBatch, labels: Labels | None, dtype, engine: str = "auto",
+                  interpret: bool = False) -> tuple[str, str]:
+    """The E-step that will run: ``("xla" | "pallas", reason)``; ``engine`` as :data:`hhmm_jax.fast.ENGINES`.
+
+    ``"pallas"`` needs float32, no labels (the kernel has no evidence input) and ``K <= 31``, and a
+    GPU unless ``interpret``; ``"auto"`` falls back to ``"xla"`` where it does not apply, an
+    explicit ``"pallas"`` raises a ``ValueError`` saying why.
+    """
+    check_engine(engine, interpret)
+    if engine == "xla":
+        return "xla", "asked for"
+    if labels is not None:
+        why = "labels clamp the evidence (the kernel has no evidence input)"
+    elif jnp.dtype(dtype) != jnp.float32:
+        why = f"dtype {jnp.dtype(dtype)}: the kernel is float32"
+    elif batch.shape[2] > MAX_K_BITS:
+        why = f"K={batch.shape[2]} > {MAX_K_BITS} (related-action bit mask)"
+    elif interpret and engine == "pallas":
+        return "pallas", "asked for (interpret mode)"
+    else:
+        ok, why = pallas_applicable(batch)
+        if ok:
+            return "pallas", "GPU" if engine == "auto" else "asked for"
+    if engine == "auto":
+        return "xla", why
+    raise ValueError(f"engine={engine!r} does not apply: {why}; use engine='auto' or 'xla'")
+
+
+__all__ = ["e_step", "forward", "log_likelihood", "transition_counts", "transition_fields", "choose_engine"]
