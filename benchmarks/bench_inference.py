@@ -11,7 +11,7 @@ Variants (``--variants``):
 
 - ``exact``: :func:`hhmm_jax.inference.filter_exact` (the reference path; it
   also returns p_low, per-action values and log-likelihoods).
-- ``scan``, ``scan_u4``, ...: :func:`hhmm_jax.fast.filter_fast` with the lax.scan
+- ``scan``, ``scan_u4``, ...: :func:`hhmm_jax.fast.filter_fast` with the lax.scan (``engine="xla"``)
   engine (``_uN``: ``unroll=N``), p_up only.
 - ``pallas``, ``pallas_bf16``, ``pallas_end``: the Pallas GPU kernel, p_up
   per step in float32 / bfloat16, or only p_up at each action's end; further
@@ -427,7 +427,7 @@ def main(argv=None):
               f"{f(r['peak_bytes'] and r['peak_bytes'] / 1e6, '%8.1f'):>8} {io / 1e6:>9.1f} "
               f"{f(r['max_abs_err'], '%9.2g'):>9}{ratio}"
               + (f"  [{r['note'][:60]}]" if r["note"].startswith(("failed", "not")) else "")
-              + ("  [ran the scan engine]" if r["variant"].startswith("pallas") and "engine=scan" in r["note"] else ""))
+              + ("  [ran the scan engine]" if r["variant"].startswith("pallas") and "engine=xla" in r["note"] else ""))
     if args.out:
         from hhmm_jax.fileio import atomic_write_text
         atomic_write_text(args.out, json.dumps(dict(info=info, rows=rows), indent=1))

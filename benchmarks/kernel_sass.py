@@ -48,7 +48,7 @@ def kernel_ttir(kw: dict) -> str:
     from jax._src.pallas.triton import pallas_call_registration as reg
 
     from benchmarks.bench_inference import make_workload
-    from hhmm_jax.fast import _fast
+    from hhmm_jax import fast
     from hhmm_jax.params import default_params
     from hhmm_jax.sampling import reference_spec
 
@@ -68,9 +68,10 @@ def kernel_ttir(kw: dict) -> str:
         args = [params, batch, "pallas", tuple(kw.get("outputs", ("p_up",))),
                 jnp.dtype(kw.get("out_dtype", jnp.float32)), kernel_unroll(kw), "derive",
                 int(kw.get("block_plans", 16)), int(kw.get("num_warps", 4)), False, 0, bool(kw.get("prefetch", False))]
-        if "fast_reciprocal" in inspect.signature(_fast).parameters:   # absent from older trees (PYTHONPATH=old)
+        core = getattr(fast, "filter_jitted", None) or getattr(fast, "_fast")     # older trees: _fast
+        if "fast_reciprocal" in inspect.signature(core).parameters:   # absent from older trees (PYTHONPATH=old)
             args.append(bool(kw.get("fast_reciprocal", _filter_default("fast_reciprocal", False))))
-        _fast.trace(*args).lower(lowering_platforms=("cuda",))
+        core.trace(*args).lower(lowering_platforms=("cuda",))
     finally:
         reg.lowering.lower_jaxpr_to_triton_module, reg.gpu_info_lib.get_gpu_info = lower, gpu_info
     if not texts:

@@ -290,8 +290,10 @@ def with_scan_fallback(name: str, engine: str, chosen: str, run: Callable[[str],
 @functools.partial(jax.jit, static_argnames=("engine", "outputs", "out_dtype", "unroll", "masks",
                                              "block_plans", "num_warps", "interpret", "chunk_plans", "prefetch",
                                              "fast_reciprocal"))
-def _fast(params, batch, engine, outputs, out_dtype, unroll, masks, block_plans, num_warps, interpret,
-          chunk_plans, prefetch, fast_reciprocal=False):
+def filter_jitted(params, batch, engine, outputs, out_dtype, unroll, masks, block_plans, num_warps, interpret,
+                  chunk_plans, prefetch, fast_reciprocal=False):
+    """The jitted core of :func:`filter_fast` on checked arguments, the engine already chosen
+    (``"xla"`` or ``"pallas"``); lowering it shows the compiled program of one configuration."""
     if engine == "pallas":
         res = _pallas_impl(params, batch, outputs, out_dtype, block_plans, num_warps, interpret, prefetch, unroll,
                            fast_reciprocal)
@@ -393,10 +395,11 @@ def filter_fast(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str] 
         return FilterResult(*(v if keep[k] else None for k, v in full._asdict().items()))
     def run(which: str) -> FilterResult:
         steps = (PALLAS_UNROLL if which == "pallas" else 1) if unroll is None else int(unroll)
-        return _fast(params, batch, which, outputs, out_dt, steps, masks, int(block_plans), int(num_warps),
-                     bool(interpret), default_chunk_plans(chunk_plans), bool(prefetch), bool(fast_reciprocal))
+        return filter_jitted(params, batch, which, outputs, out_dt, steps, masks, int(block_plans),
+                             int(num_warps), bool(interpret), default_chunk_plans(chunk_plans), bool(prefetch),
+                             bool(fast_reciprocal))
     return with_scan_fallback("filter_fast", engine, chosen, run)
 
 
-__all__ = ["filter_fast", "choose_engine", "check_engine", "rejects_method", "with_scan_fallback", "ALL_OUTPUTS",
-           "ENGINES", "RENAMED", "OUT_DTYPES", "PALLAS_UNROLL"]
+__all__ = ["filter_fast", "filter_jitted", "choose_engine", "check_engine", "rejects_method", "with_scan_fallback",
+           "ALL_OUTPUTS", "ENGINES", "RENAMED", "OUT_DTYPES", "PALLAS_UNROLL"]

@@ -101,7 +101,7 @@ def _back(bp_int8, s):
     return jnp.bitwise_and(jnp.right_shift(bp_int8.astype(jnp.int32), 2 * s), 3)
 
 
-def _log_rows(lane, C, V):
+def lane_log_rows(lane, C, V):
     """``(lprm, LE)``: the log transition rows (:func:`~hhmm_jax.lanes.transition_rows`) and log-emission rows
     ``[c][z][v]`` of a parameter stack (``log 0 = -inf``)."""
     n = row_layout(C, V).n_transition
@@ -129,7 +129,7 @@ def _scan_impl(params, batch: PlanBatch, unroll=1):
     """``(states [B, T, M] int8, best [B, M] float32)``."""
     B, T, K, M, C = batch.shape
     _, _, rel, lane, V = kernel_inputs(params, batch)
-    lprm, LE = _log_rows(lane, C, V)
+    lprm, LE = lane_log_rows(lane, C, V)
     xs = (jnp.moveaxis(batch.symbols, 1, 0), jnp.moveaxis(batch.step_action.astype(jnp.int32), 1, 0))
 
     def fwd(carry, x):
@@ -156,7 +156,7 @@ def _scan_impl(params, batch: PlanBatch, unroll=1):
 
 def _forward_part(sym_ref, sa_ref, rel_ref, prm_ref, bp_ref, T, C, V, P, unroll):
     """The forward max-product loop of one block: writes ``bp_ref[:, t, :]``; returns ``(last, best)``."""
-    lprm, LE = _log_rows([prm_ref[j] for j in range(P)], C, V)    # each [BB, M]
+    lprm, LE = lane_log_rows([prm_ref[j] for j in range(P)], C, V)    # each [BB, M]
     rel = rel_ref[...]
     BB, M = rel.shape
 
@@ -305,4 +305,4 @@ def viterbi_fast(params: HHMMParams, batch: PlanBatch, *, engine: str = "auto", 
         default_chunk_plans(chunk_plans), int(unroll)))
 
 
-__all__ = ["viterbi_fast", "choose_engine", "lane_max_step"]
+__all__ = ["viterbi_fast", "choose_engine", "lane_max_step", "lane_log_rows"]

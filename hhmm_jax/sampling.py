@@ -56,7 +56,7 @@ TASK_ACTIONS: tuple[str, ...] = ("move_to_obj", "pick_up", "move_to_loc", "put_d
 
 # ---- host-side structure ---------------------------------------------------------------------------
 
-def _host_rng(key) -> np.random.Generator:
+def host_rng(key) -> np.random.Generator:
     """A NumPy generator seeded from a JAX key (typed or raw ``uint32[2]``)."""
     key = jnp.asarray(key) if not hasattr(key, "dtype") else key
     data = jax.random.key_data(key) if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) else key
@@ -202,7 +202,7 @@ def sample_plan_structure(key, spec: Spec, n_plans: int, *, max_objects: int = 2
     missing = [a for a in TASK_ACTIONS if a not in spec.action_types]
     if missing:
         raise ValueError(f"spec.action_types: lacks {missing}, which sampled plans use")
-    rng = _host_rng(key)
+    rng = host_rng(key)
     B0, O = int(n_plans), int(max_objects)
     n_obj = rng.integers(min_objects, max_objects + 1, size=B0)
     object_class = rng.integers(0, len(spec.object_classes), size=(B0, O))
@@ -391,7 +391,7 @@ def reference_workload(key, B: int, T: int = 256, K: int = 16, M: int = 8,
     spec = reference_spec()
     n_obj = M - 3
     key_structure, key_traces = jax.random.split(key)
-    rng = _host_rng(key_structure)
+    rng = host_rng(key_structure)
     object_class = rng.integers(0, len(spec.object_classes), size=(B, n_obj))
     visit = np.argsort(rng.random((B, n_obj)), axis=1)
     k = np.arange(K)
@@ -408,4 +408,4 @@ def reference_workload(key, B: int, T: int = 256, K: int = 16, M: int = 8,
 
 
 __all__ = ["TASK_ACTIONS", "sample_plan_structure", "structure_from_arrays", "sample_traces", "sample",
-           "reference_spec", "reference_workload"]
+           "reference_spec", "reference_workload", "host_rng"]

@@ -289,8 +289,8 @@ def restart_inits(key: jax.Array, init: HHMMParams, structure: Counts, n: int,
     Entries the structure rules out stay 0; ``cause_strength`` / ``leak`` are
     ``init``'s. The same key gives the same starts (host NumPy float64).
     """
-    from hhmm_jax.sampling import _host_rng      # NumPy draws: no compilation of a gamma sampler
-    rng = _host_rng(key)
+    from hhmm_jax.sampling import host_rng      # NumPy draws: no compilation of a gamma sampler
+    rng = host_rng(key)
     out = []
     for _ in range(n):
         fields = {}

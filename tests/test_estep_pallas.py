@@ -189,3 +189,18 @@ def test_auto_falls_back_to_xla_with_a_warning_if_the_kernel_fails(monkeypatch):
     np.testing.assert_array_equal(np.asarray(got.log_likelihood), np.asarray(ref.log_likelihood))
     with pytest.raises(RuntimeError, match="stand-in"):          # asked for explicitly: no fallback
         fit_em(params, batch, SPEC, engine="pallas", interpret=True, **kw)
+
+
+def test_the_engine_imports_nothing_from_the_estimators():
+    # issue 15: the E-steps live in hhmm_jax, which imports nothing from learning, experiments or mjx_env
+    import os
+    import pkgutil
+    import subprocess
+    import sys
+
+    import hhmm_jax
+    mods = [f"hhmm_jax.{m.name}" for m in pkgutil.iter_modules(hhmm_jax.__path__)]
+    code = (f"import sys\nfor m in {mods!r}: __import__(m)\n"
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('learning', 'experiments', 'mjx_env'))\n"
+            "assert not bad, bad\n")
+    subprocess.run([sys.executable, "-c", code], check=True, env={"JAX_PLATFORMS": "cpu", **os.environ})

@@ -105,14 +105,14 @@ def test_pallas_kernel_lowers_to_triton(monkeypatch):
     # No GPU here: lower the kernel for CUDA with a stand-in H100 (compute capability 9.0), which
     # runs the Pallas -> Triton IR lowering (unsupported ops, non-power-of-two shapes fail here).
     # PTX compilation and running need the GPU (benchmarks/bench_inference.py).
-    from hhmm_jax.fast import _fast
+    from hhmm_jax.fast import filter_jitted
     stand_in_h100(monkeypatch)
     params, batch = _case(8)
     params = type(params)(*(np.asarray(x, np.float32) for x in params))
     for outputs, od, prefetch, unroll, rcp in ((("p_up",), jnp.bfloat16, False, 1, False),
                                                (ALL_OUTPUTS, jnp.float32, False, 3, True),
                                                (("p_up_action_end",), jnp.float32, True, 2, True)):
-        low = _fast.trace(params, batch, "pallas", outputs, jnp.dtype(od), unroll, "derive", 16, 4, False, 0,
+        low = filter_jitted.trace(params, batch, "pallas", outputs, jnp.dtype(od), unroll, "derive", 16, 4, False, 0,
                           prefetch, rcp)
         text = low.lower(lowering_platforms=("cuda",)).as_text()
         assert "triton" in text.lower()
@@ -165,12 +165,12 @@ def test_default_unroll_depends_on_the_engine(monkeypatch):
     # unroll=None: the kernel's PALLAS_UNROLL steps an iteration, the scan's 1; an explicit value is kept
     from hhmm_jax import fast
     seen = []
-    monkeypatch.setattr(fast, "_fast", lambda *a: seen.append((a[2], a[5])))
+    monkeypatch.setattr(fast, "filter_jitted", lambda *a: seen.append((a[2], a[5])))
     params, batch = _case(1, n=2)
-    for kw in (dict(engine="pallas", interpret=INTERPRET), dict(engine="xla"), dict(engine="pallas", interpret=INTERPRET,
-                                                                                 unroll=2)):
+    for kw in (dict(engine="pallas", interpret=INTERPRET), dict(engine="xla"),
+               dict(engine="pallas", interpret=INTERPRET, unroll=2)):
         fast.filter_fast(params, batch, **kw)
-    assert seen == [("pallas", fast.PALLAS_UNROLL), ("scan", 1), ("pallas", 2)]
+    assert seen == [("pallas", fast.PALLAS_UNROLL), ("xla", 1), ("pallas", 2)]
 
 
 def test_unroll_must_be_positive():
@@ -204,3 +204,21 @@ def test_kernel_sass_counts_the_longest_loop():
     assert loop_instructions(sass) == 4
     with pytest.raises(RuntimeError, match="no loop"):
         loop_instructions("        /*0000*/                   EXIT ;")
+
+
+def test_old_engine_spellings_name_the_new_ones():
+    # issue 15: one vocabulary, engine="auto" | "xla" | "pallas" and interpret=bool
+    from hhmm_jax.fast_viterbi import viterbi_fast
+    params, batch = _case(1, n=2)
+    cases = [(filter_fast, dict(method="scan"), TypeError, "filter_fast: method='scan' is now engine='xla'"),
+             (viterbi_fast, dict(method="exact"), TypeError,
+              "viterbi_fast: method='exact' is now filter_exact / viterbi_exact"),
+             (filter_fast, dict(method="pallas"), TypeError, "method='pallas' is now engine='pallas'"),
+             (filter_fast, dict(engine="scan"), ValueError, "engine='scan' is now engine='xla'"),
+             (viterbi_fast, dict(engine="pallas_interpret"), ValueError,
+              "engine='pallas_interpret' is now engine='pallas', interpret=True"),
+             (filter_fast, dict(engine="exact"), ValueError, "engine='exact' is now filter_exact / viterbi_exact"),
+             (filter_fast, dict(interpret=1), ValueError, "interpret: expected True or False, got 1")]
+    for fn, kw, exc, msg in cases:
+        with pytest.raises(exc, match=msg):
+            fn(params, batch, **kw)

@@ -29,10 +29,10 @@ def no_pallas(monkeypatch):
                             ("pallas", "GPU") if engine == "auto" else _real(params, batch, engine, *a, **kw))
     monkeypatch.setattr(fast, "_pallas_impl", broken)
     monkeypatch.setattr(fast_viterbi, "_pallas_impl", broken)
-    fast._fast.clear_cache()
+    fast.filter_jitted.clear_cache()
     fast_viterbi._fast_viterbi.clear_cache()
     yield
-    fast._fast.clear_cache()
+    fast.filter_jitted.clear_cache()
     fast_viterbi._fast_viterbi.clear_cache()
 
 

@@ -45,6 +45,10 @@ def test_sharded_equals_single_device():
              (smooth_sharded(params, sb, mesh), smooth_exact(params, batch)),
              (viterbi_exact_sharded(params, sb, mesh), viterbi_exact(params, batch)),
              (viterbi_sharded(params, sb, mesh, engine="xla"), viterbi_fast(params, batch, engine="xla"))]
+    with pytest.raises(TypeError, match="filter_sharded: method='scan' is now engine='xla'"):
+        filter_sharded(params, sb, mesh, method="scan")
+    with pytest.raises(ValueError, match="engine='scan' is now engine='xla'"):
+        viterbi_sharded(params, sb, mesh, engine="scan")
     for i, (got, ref) in enumerate(cases):
         for leaf in jax.tree_util.tree_leaves(got):
             assert leaf.sharding.spec[0] == AXIS          # results stay sharded over the plans
