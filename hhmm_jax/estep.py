@@ -49,7 +49,9 @@ def _sm(x, N):
 
 
 def _inputs(params: HHMMParams, batch: PlanBatch, dtype):
-    """``(rows, lik [T, 2, N], shift [T, N], act, bnd, st [T, N], y [T, N, C])`` of a batch, state-major."""
+    """``(rows, lik [T, 2, N], shift [T, N], act, bnd, st [T, N], y [T, N, C])`` of a batch, state-major:
+    ``lik``/``shift`` are :func:`hhmm_jax.chain.emission_evidence` of every step at once, ``st`` the
+    first boundaries (``start`` of :func:`hhmm_jax.lanes.lane_masks`)."""
     B, T, K, M, C = batch.shape
     N = B * M
     mp = gather_model_params(params, batch.model_group, dtype)
@@ -172,7 +174,10 @@ def _chain_pass(rows, lik, shift, act, bnd, st, ev_t, mask, dtype):
 def _chunked(fn, chunk: int, N: int, args, dtype):
     """Run ``fn`` over chunks of the chain axis (the last axis of every array in ``args``) and reassemble.
 
-    Chains are padded to a multiple of ``chunk`` with masked copies of the last chain.
+    Chains are padded to a multiple of ``chunk`` with masked copies of the last chain. (The scans of
+    :mod:`hhmm_jax.lanes` chunk *plans* by a divisor of ``B``, :func:`~hhmm_jax.lanes.over_plan_chunks`;
+    here the ``N = B M`` chains of the state-major layout are chunked, so a chunk may split a plan's
+    models and needs padding.)
     """
     if chunk <= 0 or N <= chunk:
         return fn(*args, dtype)
