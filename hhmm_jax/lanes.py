@@ -33,13 +33,11 @@ import numpy as np
 from hhmm_jax.batch import PlanBatch
 from hhmm_jax.chain import (ChainRows, chain_rows, emission_evidence, emission_pairs, filter_step, kahan_add,
                             start_belief)
+from hhmm_jax.counts import CPT_FIELDS
 from hhmm_jax.params import HHMMParams
 
 MAX_K_BITS = 31
 """The most actions a plan may have for the related-action bit mask (one ``int32`` per lane)."""
-
-PARAM_FIELDS = ("pi_up", "A_up", "pi_low", "A_low", "emission")
-"""The :class:`~hhmm_jax.params.HHMMParams` fields of the packed table, in row order."""
 
 
 # ---- the packed parameter table ---------------------------------------------------------------------
@@ -91,7 +89,7 @@ class RowLayout(NamedTuple):
 
     @property
     def params(self) -> tuple[Block, ...]:
-        """The blocks of :data:`PARAM_FIELDS`, in order."""
+        """The blocks of the CPTs (:data:`hhmm_jax.counts.CPT_FIELDS`), in order."""
         return tuple(self)[:5]
 
     @property
@@ -120,14 +118,14 @@ def row_layout(C: int, V: int) -> RowLayout:
 def param_table(params: HHMMParams, dtype) -> tuple[jax.Array, int, int]:
     """``(table [G, R], C, V)``: each group's CPTs as one row vector in :func:`row_layout` order."""
     G, C, _, V = np.shape(params.emission)
-    parts = [jnp.reshape(jnp.asarray(getattr(params, k), dtype), (G, -1)) for k in PARAM_FIELDS]
+    parts = [jnp.reshape(jnp.asarray(getattr(params, k), dtype), (G, -1)) for k in CPT_FIELDS]
     return jnp.concatenate(parts, axis=1), C, V
 
 
 def unpack_table(table, C: int, V: int) -> dict:
     """The inverse of :func:`param_table`: ``{field: [G, *shape]}`` of a ``[G, R]`` table."""
     layout = row_layout(C, V)
-    return {k: b.take(table) for k, b in zip(PARAM_FIELDS, layout.params)}
+    return {k: b.take(table) for k, b in zip(CPT_FIELDS, layout.params)}
 
 
 def transition_rows(p):
@@ -385,7 +383,7 @@ def triton_compiler_params(num_warps: int):
     raise RuntimeError("no Triton compiler parameters in this JAX")    # pragma: no cover
 
 
-__all__ = ["MAX_K_BITS", "PARAM_FIELDS", "Block", "RowLayout", "row_layout", "param_table", "unpack_table",
+__all__ = ["MAX_K_BITS", "Block", "RowLayout", "row_layout", "param_table", "unpack_table",
            "transition_rows", "emission_rows", "lane_rows", "related_bits", "step_masks", "lane_masks",
            "exact_reciprocal", "mufu_reciprocal", "kernel_reciprocal", "lane_filter_step", "check_unroll",
            "over_plan_chunks", "default_chunk_plans", "pallas_applicable", "kernel_inputs", "kernel_lanes",
