@@ -11,7 +11,7 @@ Variants (``--variants``):
 
 - ``exact``: :func:`hhmm_jax.inference.filter_exact` (the reference path; it
   also returns p_low, per-action values and log-likelihoods).
-- ``scan``, ``scan_u4``, ...: :func:`hhmm_jax.fast.filter_fast` with the lax.scan
+- ``scan``, ``scan_u4``, ...: :func:`hhmm_jax.fast.filter_fast` with the lax.scan (``engine="xla"``)
   engine (``_uN``: ``unroll=N``), p_up only.
 - ``pallas``, ``pallas_bf16``, ``pallas_end``: the Pallas GPU kernel, p_up
   per step in float32 / bfloat16, or only p_up at each action's end; further
@@ -51,7 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hhmm_jax.batch import PlanBatch
-from hhmm_jax.fast import choose_method, filter_fast
+from hhmm_jax.fast import choose_engine, filter_fast
 from hhmm_jax.fast_mosaic import filter_mosaic
 from hhmm_jax.inference import filter_exact
 from hhmm_jax.params import default_params
@@ -194,20 +194,20 @@ def time_jitted(fn, args, repeat: int):
 
 VARIANTS = {
     # name: (kind, kwargs)
-    "scan": ("fast", dict(method="scan")),
-    "scan_u2": ("fast", dict(method="scan", unroll=2)),
-    "scan_c256": ("fast", dict(method="scan", chunk_plans=256)),
-    "scan_c4096": ("fast", dict(method="scan", chunk_plans=4096)),
-    "scan_nochunk": ("fast", dict(method="scan", chunk_plans=None)),
-    "scan_u4": ("fast", dict(method="scan", unroll=4)),
-    "scan_u8": ("fast", dict(method="scan", unroll=8)),
-    "scan_end": ("fast", dict(method="scan", outputs=("p_up_action_end",))),
+    "scan": ("fast", dict(engine="xla")),
+    "scan_u2": ("fast", dict(engine="xla", unroll=2)),
+    "scan_c256": ("fast", dict(engine="xla", chunk_plans=256)),
+    "scan_c4096": ("fast", dict(engine="xla", chunk_plans=4096)),
+    "scan_nochunk": ("fast", dict(engine="xla", chunk_plans=None)),
+    "scan_u4": ("fast", dict(engine="xla", unroll=4)),
+    "scan_u8": ("fast", dict(engine="xla", unroll=8)),
+    "scan_end": ("fast", dict(engine="xla", outputs=("p_up_action_end",))),
     # Viterbi (hhmm_jax.fast_viterbi): all ViterbiResult fields; checked against viterbi_exact's log_prob
-    "viterbi_exact": ("viterbi", dict(method="exact")),
-    "viterbi_scan": ("viterbi", dict(method="scan")),
-    "viterbi_pallas": ("viterbi", dict(method="pallas")),
-    "viterbi_pallas_u2": ("viterbi", dict(method="pallas", unroll=2)),
-    "viterbi_pallas_u4": ("viterbi", dict(method="pallas", unroll=4)),
+    "viterbi_exact": ("viterbi", dict(reference=True)),      # hhmm_jax.inference.viterbi_exact
+    "viterbi_scan": ("viterbi", dict(engine="xla")),
+    "viterbi_pallas": ("viterbi", dict(engine="pallas")),
+    "viterbi_pallas_u2": ("viterbi", dict(engine="pallas", unroll=2)),
+    "viterbi_pallas_u4": ("viterbi", dict(engine="pallas", unroll=4)),
 }
 
 
@@ -225,7 +225,7 @@ def pallas_variant(name: str):
     parts = name.split("_")
     if parts[0] != "pallas":
         return None
-    kw, mosaic = dict(method="pallas"), False
+    kw, mosaic = dict(engine="pallas"), False
     for opt in parts[1:]:
         num = opt[2:] if opt.startswith("bb") else opt[1:]
         if not opt:
@@ -247,7 +247,7 @@ def pallas_variant(name: str):
         else:
             return None
     if mosaic:
-        del kw["method"]
+        del kw["engine"]
         return None if {"num_warps", "prefetch"} & set(kw) else ("mosaic", kw)
     return "fast", kw
 
@@ -259,7 +259,8 @@ def variant(name: str):
 
 def run_viterbi(B, batch_np, variants, repeat, params, max_exact, record):
     """The Viterbi rows (full batch: the result's -1 conventions read the batch's masks)."""
-    from hhmm_jax.fast_viterbi import choose_method as choose_viterbi, viterbi_fast
+    from hhmm_jax.fast_viterbi import choose_engine as choose_viterbi, viterbi_fast
+    from hhmm_jax.inference import viterbi_exact
     dev = jax.devices()[0]
     ref = None
     for name in variants:
@@ -267,7 +268,7 @@ def run_viterbi(B, batch_np, variants, repeat, params, max_exact, record):
         if name == "viterbi_exact" and B > max_exact:
             continue
         full = jax.device_put(batch_np, dev)
-        fn = lambda p, b, kw=kw: viterbi_fast(p, b, **kw)
+        fn = viterbi_exact if kw.get("reference") else (lambda p, b, kw=kw: viterbi_fast(p, b, **kw))
         try:
             c, med, ts, out, pb = time_jitted(fn, (params, full), repeat)
         except Exception as e:
@@ -276,7 +277,7 @@ def run_viterbi(B, batch_np, variants, repeat, params, max_exact, record):
         err = None if ref is None else float(jnp.max(jnp.abs(out.log_prob - ref) / jnp.maximum(1.0, jnp.abs(ref))))
         if ref is None:
             ref = out.log_prob
-        engine = choose_viterbi(params, full, kw["method"])
+        engine = ("exact", "reference") if kw.get("reference") else choose_viterbi(params, full, kw["engine"])
         record(name, c, med, ts, pb, nbytes(full), nbytes(out), err,
                f"engine={engine[0]} ({engine[1]}); max_abs_err = max relative log_prob difference from the first row")
         del out, full
@@ -322,7 +323,7 @@ def run_size(B, variants, repeat, params, max_exact, max_dynamax, max_numpy, log
         kind, kw = variant(name)
         kw = dict(kw)
         outputs = kw.pop("outputs", ("p_up",))
-        if interpret and (kind == "mosaic" or kw.get("method") == "pallas"):
+        if interpret and (kind == "mosaic" or kw.get("engine") == "pallas"):
             kw["interpret"] = True
         b_dev = jax.device_put(sb, dev)
         filt = filter_mosaic if kind == "mosaic" else filter_fast
@@ -346,7 +347,7 @@ def run_size(B, variants, repeat, params, max_exact, max_dynamax, max_numpy, log
         elif kw.get("interpret"):
             engine = ("pallas", "interpret mode")
         else:
-            engine = choose_method(params, sb, kw.get("method", "auto"))
+            engine = choose_engine(params, sb, kw.get("engine", "auto"))
         record(name, c, med, ts, pb, nbytes(b_dev), nbytes(out), err,
                f"engine={engine[0]} ({engine[1]}) outputs={outputs} {kw} vs {ref_up and ref_up[0]}")
         if ref_up is None and out.p_up is not None and out.p_up.dtype == jnp.float32:
@@ -437,7 +438,7 @@ def main(argv=None):
               f"{f(r['peak_bytes'] and r['peak_bytes'] / 1e6, '%8.1f'):>8} {io / 1e6:>9.1f} "
               f"{f(r['max_abs_err'], '%9.2g'):>9}{ratio}"
               + (f"  [{r['note'][:60]}]" if r["note"].startswith(("failed", "not")) else "")
-              + ("  [ran the scan engine]" if r["variant"].startswith("pallas") and "engine=scan" in r["note"] else ""))
+              + ("  [ran the scan engine]" if r["variant"].startswith("pallas") and "engine=xla" in r["note"] else ""))
     if args.out:
         from hhmm_jax.fileio import atomic_write_text
         atomic_write_text(args.out, json.dumps(dict(info=info, rows=rows), indent=1))

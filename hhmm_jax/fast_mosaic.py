@@ -1,8 +1,8 @@
 """The fast filter's GPU kernel on the Pallas **Mosaic GPU** backend (issue 18 item 2).
 
 :func:`filter_mosaic` computes what :func:`hhmm_jax.fast.filter_fast` computes with
-``method="pallas"`` (the same :class:`~hhmm_jax.inference.FilterResult` fields, the same
-per-step numerics: :func:`hhmm_jax.fast._step_math`, i.e. per-u-block normalisation with
+``engine="pallas"`` (the same :class:`~hhmm_jax.inference.FilterResult` fields, the same
+per-step numerics: :func:`hhmm_jax.lanes.lane_filter_step`, i.e. per-u-block normalisation with
 the log-odds of ``u`` carried beside it, log-domain emissions and the Kahan-compensated
 log-likelihood of :mod:`hhmm_jax.chain`), but its kernel is written for Pallas' Mosaic GPU
 backend (``jax.experimental.pallas.mosaic_gpu``) instead of the deprecated Triton one. It is
@@ -21,7 +21,7 @@ Design (what differs from the Triton kernel):
   from registers to global memory at each step (``plgpu.load`` / ``plgpu.store`` on the
   ``[B, T, M]`` arrays, no shared memory, no TMA), in the batch's own layout, so no
   transpose is needed before or after the kernel. The time loop runs inside the kernel
-  (:func:`~hhmm_jax.fast.fori_unrolled`).
+  (:func:`~hhmm_jax.lanes.fori_unrolled`).
 - **Per-lane step actions.** A strided lane array cannot be broadcast from a per-plan
   ``[BB]`` vector, so the step action is read per lane: ``int8 [B, T, M]`` (one more byte a
   lane step than the Triton kernel's ``int32 [B, T]``).
@@ -59,8 +59,9 @@ import jax.numpy as jnp
 
 from hhmm_jax.batch import PlanBatch
 from hhmm_jax.chain import marginals
-from hhmm_jax.fast import (ALL_OUTPUTS, MAX_K_BITS, PALLAS_UNROLL, _step_math, check_outputs, check_unroll,
-                           exact_reciprocal, fori_unrolled, kernel_inputs, kernel_lanes, pad_to_blocks)
+from hhmm_jax.fast import ALL_OUTPUTS, PALLAS_UNROLL, check_outputs
+from hhmm_jax.lanes import (MAX_K_BITS, check_unroll, exact_reciprocal, fori_unrolled, kernel_inputs, kernel_lanes,
+                            lane_filter_step, pad_to_blocks)
 from hhmm_jax.inference import FilterResult, check_compatible, check_param_values
 from hhmm_jax.params import HHMMParams
 
@@ -96,7 +97,7 @@ def mosaic_applicable(device=None) -> tuple[bool, str]:
 class _LaneBlock:
     """A program's view of a ``[..., B, M]`` input: ``view[j]`` loads the ``[BB, M]`` lane array of
     leading index ``j`` (``view[...]``: of a ``[B, M]`` input), in the block's register layout, as
-    :func:`~hhmm_jax.fast.kernel_lanes` indexes its refs."""
+    :func:`~hhmm_jax.lanes.kernel_lanes` indexes its refs."""
 
     def __init__(self, ref, plans, layout):
         self.ref, self.plans, self.layout = ref, plans, layout
@@ -139,7 +140,7 @@ def _mosaic_kernel(sym_ref, sa_ref, rel_ref, prm_ref, *out_refs, BB, K, M, C, V,
 
     Refs (global memory): ``sym [B, T, M(, C)]`` int8, ``sa [B, T, M]`` int8 step action per lane,
     ``rel [B, M]`` int32 related-action bits, ``prm [P, B, M]`` float32 lane parameters
-    (:func:`~hhmm_jax.fast.kernel_inputs`), then the outputs asked for in ``flags`` order:
+    (:func:`~hhmm_jax.lanes.kernel_inputs`), then the outputs asked for in ``flags`` order:
     ``p_up``/``p_low [B, T, M]``, ``p_up_action_end [B, K, M]`` (``out_dtype``), ``ll [B, M]``.
     ``fast_reciprocal``: normalise with :func:`mgpu_reciprocal`, else divide.
     """
@@ -166,7 +167,7 @@ def _mosaic_kernel(sym_ref, sa_ref, rel_ref, prm_ref, *out_refs, BB, K, M, C, V,
     def body(t, carry):
         bel, ll, comp, started, sa_prev, ends = carry
         sa_t = load(sa_ref.at[plans, t, :]).astype(jnp.int32)
-        bel, ll, comp, started, step_ok = _step_math(bel, ll, comp, started, sa_t, sa_prev, rel, None, None,
+        bel, ll, comp, started, step_ok = lane_filter_step(bel, ll, comp, started, sa_t, sa_prev, rel, None, None,
                                                      symbols(t), rows, V, want_ll, reciprocal)
         valid = step_ok & mm
         p_up, p_low = marginals(bel)
@@ -230,7 +231,7 @@ def filter_mosaic(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str
                   out_dtype=jnp.float32, unroll: int | None = None, block_plans: int = 16,
                   interpret: bool = False, fast_reciprocal: bool = True) -> FilterResult:
     """Filtered beliefs by the Mosaic GPU kernel: :func:`~hhmm_jax.fast.filter_fast` with
-    ``method="pallas"`` on the Mosaic GPU backend (this module's docstring says how it differs).
+    ``engine="pallas"`` on the Mosaic GPU backend (this module's docstring says how it differs).
 
     Args:
       params, batch: as for :func:`~hhmm_jax.inference.filter_exact` (float32 computation;
@@ -270,7 +271,7 @@ def filter_mosaic(params: HHMMParams, batch: PlanBatch, *, outputs: Sequence[str
             raise
         raise RuntimeError(f"filter_mosaic: the Mosaic GPU kernel could not be built or run here "
                            f"({type(e).__name__}: {str(e)[:300]}); use hhmm_jax.fast.filter_fast "
-                           "(method='pallas': Triton, or method='scan')") from e
+                           "(engine='pallas': Triton, or engine='xla')") from e
 
 
 __all__ = ["filter_mosaic", "mosaic_applicable", "mosaic_block", "mgpu_reciprocal", "WARPGROUP"]

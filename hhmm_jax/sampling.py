@@ -63,7 +63,6 @@ def host_rng(key) -> np.random.Generator:
     return np.random.default_rng(np.asarray(data, np.uint32).ravel().tolist())
 
 
-_host_rng = host_rng    # the name learning/em.py imports until it imports host_rng
 
 
 def _model_table(spec: Spec, object_class: np.ndarray, n_objects: np.ndarray):

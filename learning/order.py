@@ -21,8 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hhmm_jax.counts import Counts
 from hhmm_jax.params import CPT_FIELDS, HHMMParams
-from learning.stats import Counts
 
 
 def _swap_low(d):

@@ -37,7 +37,7 @@ def test_matches_exact_and_scan(seed, zeros):
     params, batch = _case(seed, zeros=zeros)
     got = filter_mosaic(params, batch, interpret=INTERPRET)
     _assert_close(got, filter_exact(params, batch))
-    _assert_close(got, filter_fast(params, batch, method="scan"), atol=1e-6)
+    _assert_close(got, filter_fast(params, batch, engine="xla"), atol=1e-6)
 
 
 def test_long_plan_odd_unroll_and_four_models():
@@ -122,4 +122,4 @@ def test_benchmark_mosaic_variant_names():
     assert pallas_variant("pallas_mosaic_div")[1] == dict(fast_reciprocal=False)
     for bad in ("pallas_mosaic_w8", "pallas_mosaic_pf", "pallas_mosaic_x"):
         assert pallas_variant(bad) is None, bad
-    assert pallas_variant("pallas_end") == ("fast", dict(method="pallas", outputs=("p_up_action_end",)))
+    assert pallas_variant("pallas_end") == ("fast", dict(engine="pallas", outputs=("p_up_action_end",)))

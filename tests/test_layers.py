@@ -74,7 +74,6 @@ def test_the_private_import_check_finds_a_private_import():
                                                                       ("hhmm_jax", ["__version__"])]
 
 
-@pytest.mark.xfail(strict=True, reason="engine helper's lanes.py removes these")
 def test_no_module_imports_private_names_of_another():
     found = _private_imports()
     assert found == [], "private imports across modules: " + "; ".join(found)

@@ -30,7 +30,7 @@ def test_the_cpt_fields_are_the_first_five_fields_of_the_params_and_of_the_per_m
     assert chain.ModelParams._fields == CPT_FIELDS
     assert inference.CPT_FIELDS is CPT_FIELDS
     from learning.gradient import Logits
-    from learning.stats import Counts
+    from hhmm_jax.counts import Counts
     assert Logits._fields == Counts._fields == CPT_FIELDS          # logits and counts of the same tables
 
 
