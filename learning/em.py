@@ -429,9 +429,22 @@ def prepare_em(init: HHMMParams, batch: PlanBatch, spec: Spec, *, labels: Labels
                       interpret)
 
 
+def host_callbacks_available() -> bool:
+    """Whether JAX has a CPU device for host callbacks (``JAX_PLATFORMS=cuda`` alone has none)."""
+    try:
+        return bool(jax.devices("cpu"))
+    except RuntimeError:
+        return False
+
+
 def run_prepared(p: PreparedEM, progress: bool = False) -> EMResult:
     """Run the compiled EM loop on a :class:`PreparedEM` (no reordering; see :func:`fit_em`);
-    ``progress``: a tqdm bar of the iterations."""
+    ``progress``: a tqdm bar of the iterations (skipped with one warning where JAX has no CPU
+    device to run its host callback on)."""
+    if progress and not host_callbacks_available():
+        warnings.warn("fit_em: no progress bar (JAX has no CPU device for its host callback; add cpu to "
+                      "JAX_PLATFORMS, e.g. JAX_PLATFORMS=cuda,cpu)", stacklevel=3)
+        progress = False
     if not progress:
         return _fit_em_jit(p.init, p.batch, p.clamp, p.structure, p.prior, p.tol, p.n_groups, p.max_iter,
                            p.dtype, p.engine, p.tie, interpret=p.interpret)

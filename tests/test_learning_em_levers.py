@@ -353,3 +353,24 @@ def test_progress_bar_counts_the_iterations_and_changes_nothing(monkeypatch):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="progress: expected True or False"):
         fit_em(init, batch, spec, max_iter=2, progress="yes")
+
+
+def test_progress_without_a_cpu_device_warns_and_fits(monkeypatch):
+    # under JAX_PLATFORMS=cuda alone there is no CPU device for the bar's host callback: fit_em raised
+    import learning.em as em
+    spec = paper_spec()
+    init = default_params(spec)
+    batch = sample(jax.random.PRNGKey(3), spec, init, 8).batch
+    real_devices = jax.devices
+
+    def no_cpu(backend=None):
+        if backend == "cpu":
+            raise RuntimeError("Unknown backend cpu")
+        return real_devices(backend)
+    monkeypatch.setattr(jax, "devices", no_cpu)
+    assert not em.host_callbacks_available()
+    with pytest.warns(UserWarning, match="no progress bar .* JAX_PLATFORMS=cuda,cpu"):
+        shown = em.fit_em(init, batch, spec, max_iter=3, tol=0.0, prior=1.0, progress=True)
+    monkeypatch.undo()
+    quiet = em.fit_em(init, batch, spec, max_iter=3, tol=0.0, prior=1.0)
+    np.testing.assert_array_equal(np.asarray(shown.log_likelihood), np.asarray(quiet.log_likelihood))
