@@ -8,7 +8,7 @@ plans took. With the pinned model a healthy robot should rarely fail; a lever
 that makes grasps fail here changes the physics. To run the simulator's tests
 on a variant too::
 
-    HHMM_MJX_VARIANT=iter3 .venv/bin/python -m pytest tests/test_mjx_env.py -p benchmarks.variant_plugin
+    HHMM_MJX_VARIANT=iter3 .venv/bin/python -m pytest tests/mjx_env/test_mjx_env.py -p benchmarks.variant_plugin
 
 Example::
 

@@ -1,7 +1,7 @@
 """pytest plugin: run the simulator's tests on the physics variant named by ``$HHMM_MJX_VARIANT``
 (:data:`mjx_env.world.MODEL_VARIANTS`, see :mod:`benchmarks.healthy_fleet`)::
 
-    HHMM_MJX_VARIANT=iter3 .venv/bin/python -m pytest tests/test_mjx_env.py -p benchmarks.variant_plugin
+    HHMM_MJX_VARIANT=iter3 .venv/bin/python -m pytest tests/mjx_env/test_mjx_env.py -p benchmarks.variant_plugin
 
 It makes ``variant`` default to that variant in every ``SimConfig`` built
 after it loads (a subclass replaces ``mjx_env.env.SimConfig``); code that

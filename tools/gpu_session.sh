@@ -163,7 +163,7 @@ case "${1:-jax}" in
   mosaic)   # issue 18 item 2: the Mosaic GPU port of the filter kernel (hhmm_jax/fast_mosaic.py), Hopper only. Its
             # tests run the compiled kernel against filter_exact and the scan engine; then bench_inference times it
             # beside the Triton kernel in one process (same workload, same card), B = 1e5 and 1e6, within 6 minutes
-    PYTHONPATH=. timeout 150 python3 -m pytest -q -x -p no:cacheprovider tests/test_fast_mosaic.py 2>&1 \
+    PYTHONPATH=. timeout 150 python3 -m pytest -q -x -p no:cacheprovider tests/hhmm_jax/test_fast_mosaic.py 2>&1 \
       | tee "$OUT/mosaic_tests.log" | tail -15
     PYTHONPATH=. timeout 190 python3 benchmarks/bench_inference.py --sizes 1e5,1e6 --repeat 3 --max-exact 1e5 \
       --variants exact,pallas,pallas_end,pallas_mosaic,pallas_mosaic_end --out "$OUT/inference_mosaic.json" 2>&1 \

@@ -1,7 +1,7 @@
 """The fast Viterbi decoder (hhmm_jax.fast_viterbi) against the exact reference path, on random inputs.
 
 Labels may differ from the reference only between equally probable paths, so every check scores the
-returned labels with the independent NumPy scorer of tests/reference_exact.py and compares that to the
+returned labels with the independent NumPy scorer of tests/reference/exact.py and compares that to the
 reference's best log-probability.
 """
 
@@ -20,7 +20,7 @@ from hhmm_jax.inference import viterbi_exact
 from hhmm_jax.params import default_params
 from hhmm_jax.spec import paper_spec
 from tests.helpers import INTERPRET, many_actions_case, random_params, random_plan, stand_in_h100, without_low_similarity
-from tests.reference_exact import path_log_prob
+from tests.reference.exact import path_log_prob
 
 SPEC = paper_spec()
 SHAPE = (8, 32, 8, 8)

@@ -18,7 +18,7 @@ from hhmm_jax.params import default_params, save_params
 from hhmm_jax.sampling import reference_spec
 from hhmm_jax.traces import Labels, Traces, load_traces, save_traces
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SEED_MAX = 2**32 - 1
 
 

@@ -12,7 +12,7 @@ import itertools
 
 import numpy as np
 
-from tests.reference_exact import _relations
+from tests.reference.exact import _relations
 
 
 def model_paths(spec, plan, params, m, upto=None):

@@ -16,7 +16,7 @@ from hhmm_jax.spec import ChannelSpec, Spec, paper_spec
 from hhmm_jax.spec_file import load_spec_file, spec_from_document
 from hhmm_jax.traces import load_traces, save_traces
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DATA = ROOT / "tests" / "data"
 SPEC = DATA / "example_spec.toml"
 LOG = DATA / "example_log.csv"

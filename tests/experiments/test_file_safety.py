@@ -17,7 +17,7 @@ from experiments.runfolder import RunFolder, RunFolderError
 from hhmm_jax import fileio
 from hhmm_jax.fileio import atomic_write, atomic_write_json
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PYPROJECT_VERSION = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
 CFG = {"seed": 0}
 

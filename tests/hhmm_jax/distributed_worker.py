@@ -1,4 +1,4 @@
-"""One process of tests/test_distributed.py: ``python -m tests.distributed_worker ID N PORT OUT``.
+"""One process of tests/hhmm_jax/test_distributed.py: ``python -m tests.hhmm_jax.distributed_worker ID N PORT OUT``.
 
 Joins an ``N``-process JAX cluster on the CPU (2 devices a process, gloo collectives), passes its own
 slice of the shared test batch to :func:`hhmm_jax.sharding.shard_batch` ``(..., local=True)``, runs the
@@ -20,7 +20,7 @@ def main(pid: int, n: int, port: int, out: str) -> None:
 
     from hhmm_jax.batch import take_plans
     from hhmm_jax.sharding import batch_mesh, filter_sharded, process_rows, shard_batch, viterbi_sharded
-    from tests.test_distributed import case
+    from tests.hhmm_jax.test_distributed import case
 
     assert jax.process_count() == n and jax.device_count() == 2 * n, (jax.process_count(), jax.device_count())
     params, batch = case()

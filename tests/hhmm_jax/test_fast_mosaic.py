@@ -1,7 +1,7 @@
 """The Mosaic GPU filter kernel (hhmm_jax.fast_mosaic) against filter_exact (float64) and the scan engine.
 
 Off the GPU the kernel runs in Mosaic GPU interpret mode (tests.helpers.INTERPRET); on a GPU
-(``JAX_PLATFORMS=cuda pytest tests/test_fast_mosaic.py``) the same tests run the compiled kernel.
+(``JAX_PLATFORMS=cuda pytest tests/hhmm_jax/test_fast_mosaic.py``) the same tests run the compiled kernel.
 """
 
 import jax.numpy as jnp
@@ -14,7 +14,7 @@ from hhmm_jax.fast_mosaic import _mosaic, filter_mosaic, mosaic_applicable, mosa
 from hhmm_jax.inference import filter_exact
 from hhmm_jax.spec import paper_spec
 from tests.helpers import INTERPRET, many_actions_case, random_params, random_plan, without_low_similarity
-from tests.test_fast import _assert_close
+from tests.hhmm_jax.test_fast import _assert_close
 
 SPEC = paper_spec()
 

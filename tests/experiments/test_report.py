@@ -237,7 +237,7 @@ print(len(names), before, matplotlib.get_backend())
 def test_importing_any_module_keeps_the_matplotlib_backend():
     """A library must not pick the backend: importing every module of the four packages leaves a
     notebook's (here ``svg``, set by ``MPLBACKEND``) in place."""
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     env = {**os.environ, "MPLBACKEND": "svg", "JAX_PLATFORMS": "cpu",
            "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.run([sys.executable, "-c", IMPORT_ALL], env=env, cwd=root, capture_output=True,

@@ -1,7 +1,7 @@
 """A log-domain NumPy reference of the exact mode, for plans too long for brute force.
 
 It shares no code with ``hhmm_jax``: the flattened chain's explicit 4 x 4
-transition matrices (state index ``2 u + z``, from :mod:`tests.reference_exact`)
+transition matrices (state index ``2 u + z``, from :mod:`tests.reference.exact`)
 run textbook forward, backward and Viterbi passes on log-probabilities in
 float64 (``logaddexp`` over states), so nothing underflows at any plan length
 or evidence strength; emissions are summed over channels as logs.
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tests.reference_exact import _matrices, _step_kinds
+from tests.reference.exact import _matrices, _step_kinds
 
 
 def _log(x):

@@ -131,7 +131,7 @@ def test_engine_choice():
 
 
 def test_kernel_lowers_to_triton(monkeypatch):
-    # as tests/test_fast.py: lower for CUDA with a stand-in H100, which runs the Pallas -> Triton lowering
+    # as tests/hhmm_jax/test_fast.py: lower for CUDA with a stand-in H100, which runs the Pallas -> Triton lowering
     stand_in_h100(monkeypatch)
     from hhmm_jax.params import default_params
     from hhmm_jax.sampling import reference_spec, reference_workload

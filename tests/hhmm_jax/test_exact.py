@@ -10,9 +10,9 @@ from hhmm_jax.batch import Action, Plan, build_batch
 from hhmm_jax.inference import filter_exact, smooth_exact, viterbi_exact
 from hhmm_jax.params import HHMMParams, default_params
 from hhmm_jax.spec import ChannelSpec, FailureTypeSpec, Spec, paper_spec
-from tests.brute_force import brute_force
+from tests.reference.brute_force import brute_force
 from tests.helpers import cycling_plan, random_params, random_plan, without_low_similarity
-from tests.reference_exact import exact_reference, path_log_prob
+from tests.reference.exact import exact_reference, path_log_prob
 
 SPEC = paper_spec()
 SHAPE = (8, 32, 8, 8)   # one padded shape for the property tests: compiles once

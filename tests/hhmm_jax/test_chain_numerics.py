@@ -1,7 +1,7 @@
 """Numerics of the chain (issues 14-16): long actions, long plans, tiny emissions, probabilities <= 1,
 saturated beliefs in isolation, and bad parameters at the engine's entry points.
 
-Oracles: the log-domain NumPy reference (tests/reference_logdomain.py), brute force, and the engine's
+Oracles: the log-domain NumPy reference (tests/reference/logdomain.py), brute force, and the engine's
 float64 path where the reference would take too long (T = 1e5; that path agrees with the references
 on the other cases here).
 """
@@ -27,7 +27,7 @@ from hhmm_jax.sampling import sample
 from hhmm_jax.sharding import batch_mesh, filter_exact_sharded
 from hhmm_jax.spec import paper_spec
 from tests.helpers import INTERPRET, cycling_plan
-from tests.reference_logdomain import log_domain_reference
+from tests.reference.logdomain import log_domain_reference
 
 SPEC = paper_spec()
 PARAMS = default_params(SPEC)

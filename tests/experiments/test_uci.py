@@ -15,10 +15,10 @@ import pytest
 
 from experiments import uci, uci_study
 from learning.flat import flat_spec
-from tests.reference_flat_em import flat_map_em
+from tests.reference.flat_em import flat_map_em
 
 DATA = Path(os.environ.get(uci.DATA_ENV) or
-            Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "uci-robot-execution-failures")
+            Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "uci-robot-execution-failures")
 needs_data = pytest.mark.skipif(not (DATA / "lp1.data").is_file(),
                                 reason=f"UCI data not found at {DATA} (set ${uci.DATA_ENV} to its directory)")
 

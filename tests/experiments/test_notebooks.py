@@ -23,7 +23,7 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 NOTEBOOKS = REPO / "notebooks"
 # Paths the tooling itself writes (caches, bytecode); anything else new in the repo is a notebook's doing.
 IGNORED_DIRS = {".git", ".venv", "__pycache__", ".cache", ".pytest_cache", ".hypothesis", ".ipynb_checkpoints"}

@@ -10,7 +10,7 @@ from hhmm_jax.params import HHMMParams, default_params, validate_params
 from hhmm_jax.paper import paper_posterior
 from hhmm_jax.spec import paper_spec
 
-from tests.reference_paper import path_log_prob, reference_paper
+from tests.reference.paper import path_log_prob, reference_paper
 
 SPEC = paper_spec()
 SHAPE = (3, 32, 8, 8)          # one padded shape for the property tests: one compile per dtype

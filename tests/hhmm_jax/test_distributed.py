@@ -17,7 +17,7 @@ from hhmm_jax.fast_viterbi import viterbi_fast
 from hhmm_jax.spec import paper_spec
 from tests.helpers import random_params, random_plan
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 N_PROCESSES = 2
 
 
@@ -42,7 +42,7 @@ def test_two_processes_each_with_its_own_plans(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS")}
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     outs = [tmp_path / f"rows_{i}.npz" for i in range(N_PROCESSES)]
-    procs = [subprocess.Popen([sys.executable, "-m", "tests.distributed_worker", str(i), str(N_PROCESSES), str(port),
+    procs = [subprocess.Popen([sys.executable, "-m", "tests.hhmm_jax.distributed_worker", str(i), str(N_PROCESSES), str(port),
                                str(outs[i])], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                               text=True) for i in range(N_PROCESSES)]
     try:
