@@ -14,18 +14,24 @@ from hhmm_jax.spec import Spec
 from hhmm_jax.traces import Labels
 
 
+def validated_as(validate, value, spec: Spec, field: str, name: str, what: str) -> None:
+    """``validate(value, spec)``, its ``ValueError`` reworded for the caller: a message that starts with
+    ``field`` starts with ``name`` instead, and it adds that ``what`` must come from ``spec``."""
+    try:
+        validate(value, spec)
+    except ValueError as e:
+        msg = str(e)
+        if msg.startswith(field):
+            msg = name + msg[len(field):]
+        raise ValueError(f"{msg} ({what} must come from the same specification, "
+                         f"fingerprint {spec.fingerprint()})") from None
+
+
 def check_batch(batch: PlanBatch, spec: Spec, name: str = "traces.batch") -> None:
     """The batch must have been made for ``spec`` (channels, groups, relation table)."""
     if not isinstance(batch, PlanBatch):
         raise ValueError(f"{name}: expected a PlanBatch, got {type(batch).__name__}")
-    try:
-        validate_batch(batch, spec)
-    except ValueError as e:
-        msg = str(e)
-        if msg.startswith("batch."):
-            msg = name + msg[len("batch"):]
-        raise ValueError(f"{msg} (traces and parameters must come from the same specification, "
-                         f"fingerprint {spec.fingerprint()})") from None
+    validated_as(validate_batch, batch, spec, "batch.", name + ".", "traces and parameters")
 
 
 def check_labels(batch: PlanBatch, labels: Labels, name: str = "traces.labels") -> None:

@@ -33,8 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hhmm_jax.counts import Counts
-from hhmm_jax.params import CPT_FIELDS
-from hhmm_jax.params import HHMMParams, validate_params
+from hhmm_jax.params import CPT_FIELDS, HHMMParams, validate_params
 from hhmm_jax.spec import Spec
 
 def structure_mask(params: HHMMParams, spec: Spec | None = None) -> Counts:
@@ -307,14 +306,8 @@ def check_has_plans(batch, name: str = "batch") -> None:
 
 def check_params_for(params: HHMMParams, spec: Spec, name: str = "params") -> None:
     """Validate ``params`` against ``spec`` with a message that names ``name``."""
-    try:
-        validate_params(params, spec)
-    except ValueError as e:
-        msg = str(e)
-        if msg.startswith("params"):
-            msg = name + msg[len("params"):]
-        raise ValueError(f"{msg} (parameters and data must come from the same specification, "
-                         f"fingerprint {spec.fingerprint()})") from None
+    from learning.inputs import validated_as
+    validated_as(validate_params, params, spec, "params", name, "parameters and data")
 
 
 def check_group_coverage(spec: Spec, n_observations: np.ndarray, on_empty: str) -> None:
