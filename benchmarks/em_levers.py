@@ -24,7 +24,7 @@ Usage::
 ``--model-seeds`` simulates cpu-preset fleets from the model's own sampler
 instead (for development). ``--cache DIR`` keeps each fleet's results (per-case
 hits and CPT rows included) so that adding fleets refits only the new ones.
-Writes ``OUT.json`` (schema ``em_levers``, version 1: the summary and each
+Writes ``OUT.json`` (schema ``em_levers``, version 2: the summary, ECE included, and each
 fleet's figures) and ``OUT.md``.
 """
 
@@ -42,7 +42,7 @@ import numpy as np
 
 from experiments import metrics as M
 from experiments.methods import METHODS, evaluation_cases
-from experiments.pipeline import RunConfig, learn_counts, simulate_traces
+from experiments.pipeline import RunConfig, learn, simulate_traces
 from hhmm_jax.fileio import atomic_write_json, atomic_write_text
 from hhmm_jax.inference import filter_exact
 from hhmm_jax.params import HHMMParams, default_params
@@ -52,7 +52,7 @@ from hhmm_jax.traces import Traces, load_traces
 from learning.em import DirichletPrior, fit_em, label_fraction
 from hhmm_jax.params import CPT_FIELDS
 
-SCHEMA, VERSION = "em_levers", 1
+SCHEMA, VERSION = "em_levers", 2
 MAX_ITER, TOL = 40, 1e-5          # the cpu preset's EM iterations and the main job's tolerance
 FLAT = 1.0                         # the main job's flat pseudo-count (prior=1.0)
 LOWER = ("pi_low", "A_low")
@@ -94,12 +94,31 @@ SETTINGS: tuple[Setting, ...] = (
               "labelled (clamped)") for f in (0.01, 0.1, 1.0)),
     *(Setting(f"semi_{int(f * 100)}pct_tie_lower_centred_100", {"prior": _centred(100.0), "tie": LOWER}, fraction=f)
       for f in (0.01, 0.1, 1.0)),
+    # appended (not beside its relatives) so that the earlier settings keep their index, hence their PRNG keys
+    Setting("tie_lower_centred_100_noisy_or", {"prior": _centred(100.0), "tie": LOWER, "noisy_or": True},
+            note="tie_lower_centred_100 with cause strengths and leak learned from the statuses"),
 )
 """The lever settings measured (every EM starts from the hand-set CPTs)."""
+
+BASES = ("hand", "counted", "em_from_counted")
+"""Always measured: the hand-set and counted CPTs, and EM started from the counted CPTs."""
 
 METRIC_METHODS = ("exact", "exact_detection")
 UNLABELLED = tuple(s.name for s in SETTINGS if s.fraction == 0)
 """Settings that learn from unlabelled plans only: the candidates for the default."""
+
+
+def select_settings(names: str | None) -> tuple[Setting, ...]:
+    """The settings named in a comma-separated ``names`` (``None``: all), in :data:`SETTINGS` order."""
+    if names is None:
+        return SETTINGS
+    wanted = [n.strip() for n in names.split(",") if n.strip()]
+    valid = [s.name for s in SETTINGS]
+    unknown = [n for n in wanted if n not in valid]
+    if unknown or not wanted:
+        raise SystemExit(f"--settings: unknown setting(s) {', '.join(unknown) or '(none given)'}; "
+                         f"valid: {', '.join(valid)}")
+    return tuple(s for s in SETTINGS if s.name in wanted)
 
 
 # ---- data ------------------------------------------------------------------------------------
@@ -165,12 +184,16 @@ def _filter_clipped(params, batch, *args, **kw):
 
 
 def case_hits(traces: Traces, spec, params: HHMMParams, method: str) -> dict[str, np.ndarray]:
-    """Per evaluable case: top-1 hit (ties: expected), plan index, Brier score over the candidates."""
+    """Per evaluable case: top-1 hit (ties: expected), plan index, Brier score over the candidates.
+
+    Also ``bins [3, 10]``: the reliability bin sums (count, sum p, sum y) over every case's
+    candidate pairs (:func:`experiments.metrics.reliability_bin_sums`, as the main job's ECE).
+    """
     import experiments.methods as methods
-    cases = evaluation_cases(traces, at="first")
+    cases = evaluation_cases(traces, spec, at="first")
     saved, methods.filter_exact = methods.filter_exact, _filter_clipped
     try:
-        res = METHODS[method](traces, cases, spec, params)
+        res = METHODS[method].apply(traces, cases, spec, params)
     finally:
         methods.filter_exact = saved
     truth = cases.truth & res.candidates
@@ -178,7 +201,8 @@ def case_hits(traces: Traces, spec, params: HHMMParams, method: str) -> dict[str
     sq = np.where(res.candidates, (np.asarray(res.scores) - truth) ** 2, 0.0)
     brier = sq.sum(1) / np.maximum(res.candidates.sum(1), 1)
     ev = truth.any(1)
-    return {"hit": hits[ev], "plan": np.asarray(cases.plan)[ev], "brier": brier[ev]}
+    bins = np.stack(M.reliability_bin_sums(res.scores, truth, res.candidates)).astype(np.float64)
+    return {"hit": hits[ev], "plan": np.asarray(cases.plan)[ev], "brier": brier[ev], "bins": bins}
 
 
 def loglik(params: HHMMParams, traces: Traces) -> float:
@@ -215,11 +239,12 @@ def paired(a: list[np.ndarray], b: list[np.ndarray], seed: int, n: int = 4000) -
 
 # ---- one fleet ---------------------------------------------------------------------------------
 
-def study_fleet(fleet: dict[str, Traces], spec, seed: int, log=print) -> dict[str, Any]:
-    """Every setting on one fleet: per-case hits on held-out and labelled failures, validation LL."""
+def study_fleet(fleet: dict[str, Traces], spec, seed: int, log=print,
+                settings: tuple[Setting, ...] = SETTINGS) -> dict[str, Any]:
+    """``settings`` (and :data:`BASES`) on one fleet: per-case hits on held-out and labelled failures, validation LL."""
     hand = default_params(spec)
     train, held, lab = fleet["train"], fleet["heldout"], fleet["labelled"]
-    counted, _ = learn_counts(lab, spec, hand)
+    counted, _ = learn("count", lab, spec, hand, prior=FLAT)   # the main job's counted CPTs
     B = train.batch.symbols.shape[0]
     perm = np.asarray(jax.random.permutation(jax.random.key(1000 + seed), B))
     fit_part, val_part = subset(train, np.sort(perm[B // 4:])), subset(train, np.sort(perm[:B // 4]))
@@ -230,7 +255,8 @@ def study_fleet(fleet: dict[str, Traces], spec, seed: int, log=print) -> dict[st
     out = {"seed": seed, "train_plans": int(B), "settings": {}}
     key = jax.random.key(seed)
     learned = dict(base)
-    for i, s in enumerate(SETTINGS):
+    for s in settings:
+        i = SETTINGS.index(s)                 # the key of a setting does not depend on the subset run
         t0 = time.perf_counter()
         learned[s.name] = fit(s, train, spec, hand, jax.random.fold_in(key, i))
         val = None
@@ -264,7 +290,13 @@ def pooled(fleets: list[dict], name: str, key: str, what: str = "hit") -> np.nda
     return np.concatenate(per_fleet(fleets, name, key, what))
 
 
+def pooled_ece(fleets: list[dict], name: str, key: str) -> float:
+    """ECE of one setting over every fleet's candidate pairs: the fleets' reliability bin sums added."""
+    return M.ece_from_bin_sums(*np.sum([np.asarray(f["settings"][name][key]["bins"]) for f in fleets], axis=0))
+
+
 def summarise(fleets: list[dict]) -> dict[str, Any]:
+    """Pooled figures per setting run, and the choice among the unlabelled settings run."""
     names = list(fleets[0]["settings"])
     rows = {}
     for n in names:
@@ -276,9 +308,9 @@ def summarise(fleets: list[dict]) -> dict[str, Any]:
             r[meth] = {"top1": float(h.mean()), "ci": [lo, hi], "n": int(len(h)),
                        "labelled_top1": float(pooled(fleets, n, f"labelled_{meth}").mean()),
                        "labelled_brier": float(pooled(fleets, n, f"labelled_{meth}", "brier").mean()),
-                       "brier": float(pooled(fleets, n, k, "brier").mean()),
+                       "brier": float(pooled(fleets, n, k, "brier").mean()), "ece": pooled_ece(fleets, n, k),
                        **{f"vs_{ref}": paired(per_fleet(fleets, n, k), per_fleet(fleets, ref, k), seed=i)
-                          for i, ref in enumerate(("counted", "hand", "em_flat1"))}}
+                          for i, ref in enumerate(("counted", "hand", "em_flat1")) if ref in names}}
         vals = [f["settings"][n]["info"].get("val_loglik") for f in fleets]
         # a cached -inf comes back as None (JSON has no inf); settings with labels have no validation
         r["val_loglik"] = (None if n not in UNLABELLED else
@@ -287,10 +319,12 @@ def summarise(fleets: list[dict]) -> dict[str, Any]:
         r["p_fault_first"] = {g: [f["settings"][n]["p_fault_first"][g] for f in fleets]
                               for g in fleets[0]["settings"][n]["p_fault_first"]}
         rows[n] = r
-    eligible = list(UNLABELLED)
-    by_lab = max(eligible, key=lambda n: (rows[n]["exact"]["labelled_top1"], -rows[n]["exact"]["labelled_brier"]))
-    by_val = max(eligible, key=lambda n: rows[n]["val_loglik"])
-    worst = {n: worst_rows(fleets, n) for n in ("em_flat1", "em_from_counted", "hand", by_lab)}
+    eligible = [n for n in UNLABELLED if n in names]
+    by_lab = max(eligible, key=lambda n: (rows[n]["exact"]["labelled_top1"], -rows[n]["exact"]["labelled_brier"]),
+                 default=None)
+    by_val = max(eligible, key=lambda n: rows[n]["val_loglik"], default=None)
+    worst = {n: worst_rows(fleets, n) for n in dict.fromkeys(("em_flat1", "em_from_counted", "hand", by_lab))
+             if n in names}
     return {"rows": rows, "chosen_by_labelled_fleet": by_lab, "chosen_by_validation_loglik": by_val,
             "worst_rows_vs_counted": worst}
 
@@ -312,13 +346,15 @@ def _fmt_pair(p, fleet: bool = False):
 
 
 CAVEATS = (
-    "Caveats: the fleets come from the MJX simulator as it is in this tree (another branch changes its "
-    "faults); each cpu-preset fleet has only 30-47 held-out failures, so one fleet's interval is about "
-    "+-10 points and only pooling narrows it. The case bootstrap holds each fleet's fits fixed; the fleet "
-    "bootstrap (in parentheses) resamples whole fleets. The grid was widened (centred 30/300, tied 10/30/300, "
-    "tied transitions) after a first look at fleets 0-4, whose held-out results were seen; "
-    "tie_lower_centred_100 was in the first grid and chosen there by the same training-data rules, "
-    "and fleets 5-9 were simulated and studied after that choice.")
+    "Caveats: the fleets come from the current MJX simulator (its new fault table), four fleets of 400 "
+    "training, 1000 held-out and 300 labelled robots, about 420 held-out failures each, so one fleet's "
+    "interval is about +-2 points near a top-1 of 0.98 and pooling narrows it. The case bootstrap holds "
+    "each fleet's fits fixed; the fleet bootstrap (in parentheses) resamples whole fleets (coarse with four). "
+    "The settings run here were chosen before these fleets' held-out results were seen: from the earlier "
+    "study on the old simulator (tie_lower_centred_100 was chosen there by training-data rules) plus "
+    "tie_lower_centred_100_noisy_or, added to test whether learned cause strengths fix the calibration of "
+    "exact + detection. ECE: 10 equal bins over every (case, candidate) pair of the held-out failures, the "
+    "fleets' bin sums added (the main job's definition).")
 
 
 def markdown(summary: dict, fleets: list[dict], sources: list[str], commit: str = "") -> str:
@@ -333,30 +369,34 @@ def markdown(summary: dict, fleets: list[dict], sources: list[str], commit: str 
              "'val LL' the log-likelihood of a held-back "
              "quarter of the training plans (fit on the rest).", "",
              CAVEATS + (f" Tree: {commit}." if commit else ""), "",
-             "| setting | top-1 | 95% CI | vs counted | vs hand-set | vs EM today | Brier | lab. top-1 | lab. Brier "
-             "| val LL | train LL | gripper pi_up faulty |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    notes = {s.name: s.note for s in SETTINGS}
+             "| setting | top-1 | 95% CI | vs counted | vs hand-set | vs EM today | Brier | ECE (exact+detection) "
+             "| lab. top-1 | lab. Brier | val LL | train LL | gripper pi_up faulty |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    notes = {s.name: s.note for s in SETTINGS if s.name in rows}
     for name, r in rows.items():
         e = r["exact"]
         grip = r["p_fault_first"].get("gripper", [])
         val = "" if r["val_loglik"] is None else f"{r['val_loglik']:.0f}"
+        vs_em = _fmt_pair(e["vs_em_flat1"]) if "vs_em_flat1" in e else ""
         lines.append(f"| {name} | {e['top1']:.3f} | [{e['ci'][0]:.3f}, {e['ci'][1]:.3f}] | {_fmt_pair(e['vs_counted'], True)} "
-                     f"| {_fmt_pair(e['vs_hand'])} | {_fmt_pair(e['vs_em_flat1'])} | {e['brier']:.4f} "
+                     f"| {_fmt_pair(e['vs_hand'])} | {vs_em} | {e['brier']:.4f} | {r['exact_detection']['ece']:.4f} "
                      f"| {e['labelled_top1']:.3f} | {e['labelled_brier']:.4f} | {val} | {r['train_loglik']:.0f} | "
                      f"{min(grip):.3f}-{max(grip):.3f} |")
     lines += ["", "Exact + detection (noisy-OR; EM settings keep the hand-set strengths unless `noisy_or`):", "",
-              "| setting | top-1 | vs counted | vs hand-set |", "|---|---|---|---|"]
+              "| setting | top-1 | vs counted | vs hand-set | ECE (exact+detection) | ECE (exact) |",
+              "|---|---|---|---|---|---|"]
     for name, r in rows.items():
-        if name in ("hand", "counted", "em_flat1", "noisy_or", "semi_100pct"):
-            e = r["exact_detection"]
-            lines.append(f"| {name} | {e['top1']:.3f} | {_fmt_pair(e['vs_counted'])} | {_fmt_pair(e['vs_hand'])} |")
+        e = r["exact_detection"]
+        lines.append(f"| {name} | {e['top1']:.3f} | {_fmt_pair(e['vs_counted'])} | {_fmt_pair(e['vs_hand'])} "
+                     f"| {e['ece']:.4f} | {r['exact']['ece']:.4f} |")
     lines += ["", "Top-1 against the labelled fraction of the training plans (semi-supervised EM):", "",
               "| labelled | top-1 | vs counted | vs hand-set |", "|---|---|---|---|"]
     for prefix, base in (("semi_{}pct", "em_flat1"), ("semi_{}pct_tie_lower_centred_100", "tie_lower_centred_100")):
-        lines.append(f"| **{base}** | | | |")
-        for pct in (0, 1, 10, 100):
-            e = rows[base if pct == 0 else prefix.format(pct)]["exact"]
+        present = [(pct, n) for pct, n in ((0, base), *((p, prefix.format(p)) for p in (1, 10, 100))) if n in rows]
+        if present:
+            lines.append(f"| **{base}** | | | |")
+        for pct, n in present:
+            e = rows[n]["exact"]
             lines.append(f"| {pct} % | {e['top1']:.3f} | {_fmt_pair(e['vs_counted'])} | {_fmt_pair(e['vs_hand'])} |")
     lines += ["", f"Chosen on training data: by the labelled fleet's top-1: **{summary['chosen_by_labelled_fleet']}**; "
               f"by the validation log-likelihood: **{summary['chosen_by_validation_loglik']}** "
@@ -383,7 +423,8 @@ def compact(fleet: dict) -> dict:
     for n, rec in fleet["settings"].items():
         r = {k: v for k, v in rec.items() if not k.startswith(("heldout_", "labelled_"))}
         for k in (k for k in rec if k.startswith(("heldout_", "labelled_"))):
-            r[k] = {"top1": float(np.mean(rec[k]["hit"])), "n": int(len(rec[k]["hit"]))}
+            r[k] = {"top1": float(np.mean(rec[k]["hit"])), "n": int(len(rec[k]["hit"])),
+                    "ece": M.ece_from_bin_sums(*np.asarray(rec[k]["bins"]))}
         out["settings"][n] = r
     return out
 
@@ -398,9 +439,9 @@ def _commit() -> str:
         return ""
 
 
-def _settings_key() -> str:
-    """What a cached fleet result depends on besides its traces: the settings and the loop."""
-    return repr((SETTINGS, MAX_ITER, TOL, FLAT, VERSION))
+def _settings_key(settings: tuple[Setting, ...] = SETTINGS) -> str:
+    """What a cached fleet result depends on besides its traces: the settings run (with their index) and the loop."""
+    return repr((tuple((SETTINGS.index(s), s) for s in settings), MAX_ITER, TOL, FLAT, VERSION))
 
 
 def _arrays(fleet: dict) -> dict:
@@ -419,26 +460,30 @@ def main(argv=None) -> int:
     src.add_argument("--model-seeds", nargs="+", type=int, help="simulate model-sampler fleets with these seeds")
     ap.add_argument("--out", required=True, help="output path without suffix (.json and .md are written)")
     ap.add_argument("--cache", help="folder of per-fleet results: a fleet found there is not refitted")
+    ap.add_argument("--settings", help="comma-separated names of SETTINGS to run (default: all; "
+                    + ", ".join(BASES) + " always)")
     a = ap.parse_args(argv)
+    chosen = select_settings(a.settings)
+    key = _settings_key(chosen)
     spec = paper_spec()
     fleets, sources = [], []
     for i, src_ in enumerate(a.runs or a.model_seeds):
         name = str(src_) if a.runs else f"model seed {src_}"
         cached = Path(a.cache) / (name.replace("/", "_").replace(" ", "_") + ".json") if a.cache else None
-        if cached is not None and cached.exists() and _settings_key() == json.loads(cached.read_text())["key"]:
+        if cached is not None and cached.exists() and key == json.loads(cached.read_text())["key"]:
             fleets.append(_arrays(json.loads(cached.read_text())["fleet"]))
             print(f"fleet {name}: from {cached}", flush=True)
         else:
             fleet = load_run(src_, spec) if a.runs else model_fleet(src_, spec)
             print(f"fleet {name}: {fleet['train'].batch.symbols.shape[0]} training plans", flush=True)
-            fleets.append(study_fleet(fleet, spec, seed=i, log=lambda m: print(m, flush=True)))
+            fleets.append(study_fleet(fleet, spec, seed=i, log=lambda m: print(m, flush=True), settings=chosen))
             if cached is not None:
                 cached.parent.mkdir(parents=True, exist_ok=True)
-                atomic_write_json(cached, M.to_jsonable({"key": _settings_key(), "fleet": fleets[-1]}))
+                atomic_write_json(cached, M.to_jsonable({"key": key, "fleet": fleets[-1]}))
         sources.append(name)
     summary = summarise(fleets)
     doc = {"schema": SCHEMA, "schema_version": VERSION, "sources": sources,
-           "settings": {s.name: {"kwargs": repr(s.kwargs), "fraction": s.fraction, "note": s.note} for s in SETTINGS},
+           "settings": {s.name: {"kwargs": repr(s.kwargs), "fraction": s.fraction, "note": s.note} for s in chosen},
            "summary": summary, "fleets": [compact(f) for f in fleets], "written_by": environment_info()}
     commit = _commit()
     doc["commit"] = commit

@@ -593,10 +593,7 @@ def reliability_bins(scores, truth, candidates=None, n_bins: int = 10) -> dict[s
       ``n_pairs``.
     """
     p, y, _ = _probability_pairs(scores, truth, candidates)
-    idx = _bin_index(p, n_bins)
-    count = np.bincount(idx, minlength=n_bins).astype(np.int64)
-    sum_p = np.bincount(idx, weights=p, minlength=n_bins)
-    sum_y = np.bincount(idx, weights=y, minlength=n_bins)
+    count, sum_p, sum_y = reliability_bin_sums(scores, truth, candidates, n_bins)
     with np.errstate(invalid="ignore", divide="ignore"):
         conf = np.where(count > 0, sum_p / count, np.nan)
         freq = np.where(count > 0, sum_y / count, np.nan)
@@ -612,6 +609,24 @@ def reliability_bins(scores, truth, candidates=None, n_bins: int = 10) -> dict[s
         "brier": float(np.mean((p - y) ** 2)) if n else math.nan,
         "n_pairs": n,
     }
+
+
+def reliability_bin_sums(scores, truth, candidates=None, n_bins: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-bin ``count [B]`` (int), ``sum_p [B]`` and ``sum_y [B]`` over the (case, candidate) pairs.
+
+    The bins of :func:`reliability_bins`; sums of disjoint sets of cases add, so
+    :func:`ece_from_bin_sums` of added sums is the ECE of the pooled pairs.
+    """
+    p, y, _ = _probability_pairs(scores, truth, candidates)
+    idx = _bin_index(p, n_bins)
+    return (np.bincount(idx, minlength=n_bins).astype(np.int64), np.bincount(idx, weights=p, minlength=n_bins),
+            np.bincount(idx, weights=y, minlength=n_bins))
+
+
+def ece_from_bin_sums(count, sum_p, sum_y) -> float:
+    """ECE ``sum_b |sum_p_b - sum_y_b| / N`` (= ``sum_b (n_b/N)|conf_b - freq_b|``); NaN with no pairs."""
+    total = np.sum(count)
+    return float(np.abs(np.asarray(sum_p) - np.asarray(sum_y)).sum() / total) if total else math.nan
 
 
 def expected_calibration_error(scores, truth, candidates=None, n_bins: int = 10) -> float:
@@ -635,9 +650,7 @@ def bootstrap_ece_interval(scores, truth, candidates=None, n_bins: int = 10, *,
     count, sum_p, sum_y = _per_case_bin_sums(scores, truth, candidates, n_bins)
 
     def ece(idx):
-        c, sp, sy = count[idx].sum(0), sum_p[idx].sum(0), sum_y[idx].sum(0)
-        total = c.sum()
-        return np.abs(sp - sy).sum() / total if total else math.nan  # n_b|conf-freq| = |sum_p - sum_y|
+        return ece_from_bin_sums(count[idx].sum(0), sum_p[idx].sum(0), sum_y[idx].sum(0))
 
     return bootstrap_interval(ece, count.shape[0], n_resamples=n_resamples,
                               confidence=confidence, seed=seed)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
+from experiments import metrics as M
 from hhmm_jax.params import default_params
 from hhmm_jax.sampling import reference_spec, sample
 from hhmm_jax.spec import paper_spec
@@ -374,3 +375,90 @@ def test_progress_without_a_cpu_device_warns_and_fits(monkeypatch):
     monkeypatch.undo()
     quiet = em.fit_em(init, batch, spec, max_iter=3, tol=0.0, prior=1.0)
     np.testing.assert_array_equal(np.asarray(shown.log_likelihood), np.asarray(quiet.log_likelihood))
+
+
+# ---- benchmarks/em_levers.py: --settings subsets and the pooled ECE ---------------------------------
+
+def _synthetic_scores(rng, n, M_=4):
+    """``scores [n, M]`` in [0, 1], ``candidates [n, M]``, ``truth [n, M]`` (one true candidate per case)."""
+    cand = rng.random((n, M_)) < 0.7
+    cand[:, 0] = True
+    truth = np.zeros((n, M_), bool)
+    truth[np.arange(n), rng.integers(0, M_, n)] = True
+    scores = np.where(cand, rng.random((n, M_)) ** 3, 0.0)
+    return scores, cand, truth
+
+
+def _synthetic_fleet(rng, names, n):
+    """A fleet result as ``study_fleet`` returns it, with random per-case figures, for ``names``."""
+    def block():
+        s, c, t = _synthetic_scores(rng, n)
+        return {"hit": (rng.random(n) < 0.9).astype(float), "plan": np.arange(n), "brier": rng.random(n) * 0.2,
+                "bins": np.stack(M.reliability_bin_sums(s, t, c))}
+    rows = [{"field": "A_up", "group": "gripper", "row": [0], "l1": float(rng.random())}]
+    settings = {nm: {"info": {"val_loglik": -float(rng.random() * 100)}, "train_loglik": -1000.0,
+                     "p_fault_first": {"gripper": 0.05}, "cause_strength": {}, "leak": 0.01,
+                     **{f"{w}_{m}": block() for w in ("heldout", "labelled") for m in ("exact", "exact_detection")}}
+                for nm in names}
+    return {"seed": 0, "train_plans": n, "settings": settings, "l1_vs_counted": {nm: rows for nm in names}}
+
+
+def test_pooled_ece_equals_the_ece_of_the_concatenated_pairs():
+    from benchmarks import em_levers as L
+    from experiments import metrics as M_
+    rng = np.random.default_rng(5)
+    parts = [_synthetic_scores(rng, n) for n in (7, 40, 3)]          # unequal fleets: a mean of ECEs differs
+    fleets = [{"settings": {"s": {"heldout_exact": {"bins": np.stack(M_.reliability_bin_sums(s, t, c))}}}}
+              for s, c, t in parts]
+    want = M_.expected_calibration_error(np.concatenate([p[0] for p in parts]),
+                                         np.concatenate([p[2] for p in parts]), np.concatenate([p[1] for p in parts]))
+    assert L.pooled_ece(fleets, "s", "heldout_exact") == pytest.approx(want, abs=1e-12)
+    per_fleet_mean = np.mean([M_.expected_calibration_error(s, t, c) for s, c, t in parts])
+    assert abs(per_fleet_mean - want) > 1e-3                        # the test tells pooling from averaging
+
+
+def test_reliability_bin_sums_match_the_bins():
+    rng = np.random.default_rng(6)
+    s, c, t = _synthetic_scores(rng, 30)
+    count, sum_p, sum_y = M.reliability_bin_sums(s, t, c)
+    rb = M.reliability_bins(s, t, c)
+    np.testing.assert_array_equal(count, rb["count"])
+    ne = count > 0
+    np.testing.assert_allclose(sum_p[ne] / count[ne], rb["mean_confidence"][ne])
+    np.testing.assert_allclose(sum_y[ne] / count[ne], rb["fraction_positive"][ne])
+    assert M.ece_from_bin_sums(count, sum_p, sum_y) == pytest.approx(rb["ece"])
+    assert np.isnan(M.ece_from_bin_sums(np.zeros(10), np.zeros(10), np.zeros(10)))
+
+
+def test_select_settings_runs_a_subset_and_names_the_valid_ones():
+    from benchmarks import em_levers as L
+    sub = L.select_settings("tie_lower_centred_100_noisy_or, em_flat1")
+    assert [s.name for s in sub] == ["em_flat1", "tie_lower_centred_100_noisy_or"]        # SETTINGS order
+    assert sub[1].kwargs["noisy_or"] is True and sub[1].kwargs["tie"] == L.LOWER
+    assert L.select_settings(None) == L.SETTINGS
+    assert L._settings_key(sub) != L._settings_key() and L._settings_key(sub) != L._settings_key(sub[:1])
+    assert len({s.name for s in L.SETTINGS}) == len(L.SETTINGS)                           # no duplicated names
+    with pytest.raises(SystemExit, match="unknown setting.*bogus; valid: em_flat1, em_ml"):
+        L.select_settings("em_flat1,bogus")
+    with pytest.raises(SystemExit, match="--settings"):
+        L.main(["--model-seeds", "0", "--out", "/nonexistent/x", "--settings", "nope"])
+
+
+def test_summarise_and_markdown_work_on_a_subset():
+    from benchmarks import em_levers as L
+    rng = np.random.default_rng(7)
+    names = ["hand", "counted", "em_from_counted", "tie_lower_centred_100", "semi_10pct_tie_lower_centred_100"]
+    fleets = [_synthetic_fleet(rng, names, n) for n in (20, 30)]
+    summary = L.summarise(fleets)
+    assert list(summary["rows"]) == names
+    assert summary["chosen_by_labelled_fleet"] == "tie_lower_centred_100"                 # the only unlabelled one
+    row = summary["rows"]["tie_lower_centred_100"]["exact_detection"]
+    assert "vs_em_flat1" not in row and row["ece"] == pytest.approx(L.pooled_ece(fleets, "tie_lower_centred_100",
+                                                                                 "heldout_exact_detection"))
+    md = L.markdown(summary, fleets, ["a", "b"])
+    assert "ECE (exact+detection)" in md and f"{row['ece']:.4f}" in md
+    assert "**em_flat1**" not in md and "**tie_lower_centred_100**" in md
+    assert "| 10 % |" in md and "| 1 % |" not in md and "| 100 % |" not in md
+    assert "semi_1pct" not in md
+    assert L.compact(fleets[0])["settings"]["hand"]["heldout_exact"]["ece"] == pytest.approx(
+        L.pooled_ece(fleets[:1], "hand", "heldout_exact"))
