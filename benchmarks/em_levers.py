@@ -348,7 +348,7 @@ def _fmt_pair(p, fleet: bool = False):
 CAVEATS = (
     "Caveats: the fleets come from the current MJX simulator (its new fault table), four fleets of 400 "
     "training, 1000 held-out and 300 labelled robots, about 420 held-out failures each, so one fleet's "
-    "interval is about +-2 points near a top-1 of 0.98 and pooling narrows it. The case bootstrap holds "
+    "interval is about +-1 point near a top-1 of 0.99 and pooling narrows it. The case bootstrap holds "
     "each fleet's fits fixed; the fleet bootstrap (in parentheses) resamples whole fleets (coarse with four). "
     "The settings run here were chosen before these fleets' held-out results were seen: from the earlier "
     "study on the old simulator (tie_lower_centred_100 was chosen there by training-data rules) plus "
