@@ -72,7 +72,7 @@ def _centred(s, **strength):
 
 
 SETTINGS: tuple[Setting, ...] = (
-    Setting("em_flat1", {"prior": FLAT}, note="the main job today: flat pseudo-count 1"),
+    Setting("em_flat1", {"prior": FLAT}, note="the main job before issue 16: flat pseudo-count 1 (now: centred_tied = tie_lower_centred_100)"),
     Setting("em_ml", {"prior": None}, note="maximum likelihood"),
     *(Setting(f"centred_{s:g}", {"prior": _centred(float(s))}, note=f"Dirichlet centred on the hand-set "
               f"CPTs, {s:g} pseudo-counts per row (+1 flat)") for s in (10, 100, 1000, 10000)),
@@ -369,7 +369,7 @@ def markdown(summary: dict, fleets: list[dict], sources: list[str], commit: str 
              "'val LL' the log-likelihood of a held-back "
              "quarter of the training plans (fit on the rest).", "",
              CAVEATS + (f" Tree: {commit}." if commit else ""), "",
-             "| setting | top-1 | 95% CI | vs counted | vs hand-set | vs EM today | Brier | ECE (exact+detection) "
+             "| setting | top-1 | 95% CI | vs counted | vs hand-set | vs em_flat1 | Brier | ECE (exact+detection) "
              "| lab. top-1 | lab. Brier | val LL | train LL | gripper pi_up faulty |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     notes = {s.name: s.note for s in SETTINGS if s.name in rows}
@@ -440,8 +440,10 @@ def _commit() -> str:
 
 
 def _settings_key(settings: tuple[Setting, ...] = SETTINGS) -> str:
-    """What a cached fleet result depends on besides its traces: the settings run (with their index) and the loop."""
-    return repr((tuple((SETTINGS.index(s), s) for s in settings), MAX_ITER, TOL, FLAT, VERSION))
+    """What a cached fleet result depends on besides its traces: the settings run (with their index, not
+    their notes) and the loop."""
+    index = {s.name: i for i, s in enumerate(SETTINGS)}
+    return repr((tuple((index[s.name], s._replace(note="")) for s in settings), MAX_ITER, TOL, FLAT, VERSION))
 
 
 def _arrays(fleet: dict) -> dict:

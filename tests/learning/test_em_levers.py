@@ -437,6 +437,8 @@ def test_select_settings_runs_a_subset_and_names_the_valid_ones():
     assert sub[1].kwargs["noisy_or"] is True and sub[1].kwargs["tie"] == L.LOWER
     assert L.select_settings(None) == L.SETTINGS
     assert L._settings_key(sub) != L._settings_key() and L._settings_key(sub) != L._settings_key(sub[:1])
+    reworded = L.SETTINGS[:1] + (L.SETTINGS[1]._replace(note="reworded"),) + L.SETTINGS[2:]
+    assert L._settings_key(reworded) == L._settings_key()                     # a note does not invalidate the cache
     assert len({s.name for s in L.SETTINGS}) == len(L.SETTINGS)                           # no duplicated names
     with pytest.raises(SystemExit, match="unknown setting.*bogus; valid: em_flat1, em_ml"):
         L.select_settings("em_flat1,bogus")
