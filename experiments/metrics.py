@@ -579,6 +579,13 @@ def _bin_index(p: np.ndarray, n_bins: int) -> np.ndarray:
     return np.minimum((p * n_bins).astype(np.int64), n_bins - 1)
 
 
+def _pair_bin_sums(p: np.ndarray, y: np.ndarray, n_bins: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``count, sum_p, sum_y [B]`` of forecast pairs ``p, y [N]``."""
+    idx = _bin_index(p, n_bins)
+    return (np.bincount(idx, minlength=n_bins).astype(np.int64), np.bincount(idx, weights=p, minlength=n_bins),
+            np.bincount(idx, weights=y, minlength=n_bins))
+
+
 def reliability_bins(scores, truth, candidates=None, n_bins: int = 10) -> dict[str, Any]:
     """Reliability-diagram bins and calibration errors.
 
@@ -593,7 +600,7 @@ def reliability_bins(scores, truth, candidates=None, n_bins: int = 10) -> dict[s
       ``n_pairs``.
     """
     p, y, _ = _probability_pairs(scores, truth, candidates)
-    count, sum_p, sum_y = reliability_bin_sums(scores, truth, candidates, n_bins)
+    count, sum_p, sum_y = _pair_bin_sums(p, y, n_bins)
     with np.errstate(invalid="ignore", divide="ignore"):
         conf = np.where(count > 0, sum_p / count, np.nan)
         freq = np.where(count > 0, sum_y / count, np.nan)
@@ -618,9 +625,7 @@ def reliability_bin_sums(scores, truth, candidates=None, n_bins: int = 10) -> tu
     :func:`ece_from_bin_sums` of added sums is the ECE of the pooled pairs.
     """
     p, y, _ = _probability_pairs(scores, truth, candidates)
-    idx = _bin_index(p, n_bins)
-    return (np.bincount(idx, minlength=n_bins).astype(np.int64), np.bincount(idx, weights=p, minlength=n_bins),
-            np.bincount(idx, weights=y, minlength=n_bins))
+    return _pair_bin_sums(p, y, n_bins)
 
 
 def ece_from_bin_sums(count, sum_p, sum_y) -> float:
