@@ -170,32 +170,14 @@ def fit(setting: Setting, train: Traces, spec, hand: HHMMParams, key) -> tuple[H
     return params, info
 
 
-def _filter_clipped(params, batch, *args, **kw):
-    """:func:`filter_exact` with its beliefs clipped to [0, 1].
-
-    Workaround: in float32 the filter can return ``p_up_action_end = 1.0000001``
-    (seen with centred priors on the MJX fleet), which
-    :func:`hhmm_jax.isolation.condition_on_action` refuses, so the exact +
-    detection method raised on valid parameters. The clip moves a belief by at most a few ulps.
-    """
-    import jax.numpy as jnp
-    f = filter_exact(params, batch, *args, **kw)
-    return f._replace(p_up=jnp.clip(f.p_up, 0, 1), p_up_action_end=jnp.clip(f.p_up_action_end, 0, 1))
-
-
 def case_hits(traces: Traces, spec, params: HHMMParams, method: str) -> dict[str, np.ndarray]:
     """Per evaluable case: top-1 hit (ties: expected), plan index, Brier score over the candidates.
 
     Also ``bins [3, 10]``: the reliability bin sums (count, sum p, sum y) over every case's
     candidate pairs (:func:`experiments.metrics.reliability_bin_sums`, as the main job's ECE).
     """
-    import experiments.methods as methods
     cases = evaluation_cases(traces, spec, at="first")
-    saved, methods.filter_exact = methods.filter_exact, _filter_clipped
-    try:
-        res = METHODS[method].apply(traces, cases, spec, params)
-    finally:
-        methods.filter_exact = saved
+    res = METHODS[method].apply(traces, cases, spec, params)
     truth = cases.truth & res.candidates
     hits = M.topk_hits(res.scores, res.candidates, truth, 1, "expected")
     sq = np.where(res.candidates, (np.asarray(res.scores) - truth) ** 2, 0.0)
