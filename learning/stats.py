@@ -35,6 +35,7 @@ import numpy as np
 from hhmm_jax.counts import Counts
 from hhmm_jax.params import CPT_FIELDS, HHMMParams, validate_params
 from hhmm_jax.spec import Spec
+from learning.inputs import validated_as
 
 def structure_mask(params: HHMMParams, spec: Spec | None = None) -> Counts:
     """The structure of ``params``: True where an entry may be non-zero.
@@ -306,7 +307,6 @@ def check_has_plans(batch, name: str = "batch") -> None:
 
 def check_params_for(params: HHMMParams, spec: Spec, name: str = "params") -> None:
     """Validate ``params`` against ``spec`` with a message that names ``name``."""
-    from learning.inputs import validated_as
     validated_as(validate_params, params, spec, "params", name, "parameters and data")
 
 
