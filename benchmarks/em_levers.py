@@ -53,7 +53,7 @@ from learning.em import DirichletPrior, fit_em, label_fraction
 from hhmm_jax.params import CPT_FIELDS
 
 SCHEMA, VERSION = "em_levers", 2
-MAX_ITER, TOL = 40, 1e-5          # the cpu preset's EM iterations and the main job's tolerance
+MAX_ITER, TOL = 40, 1e-5          # the cpu preset's EM iterations; the tolerance of em_levers_fleet.md (--tol)
 FLAT = 1.0                         # the main job's flat pseudo-count (prior=1.0)
 LOWER = ("pi_low", "A_low")
 
@@ -97,6 +97,9 @@ SETTINGS: tuple[Setting, ...] = (
     # appended (not beside its relatives) so that the earlier settings keep their index, hence their PRNG keys
     Setting("tie_lower_centred_100_noisy_or", {"prior": _centred(100.0), "tie": LOWER, "noisy_or": True},
             note="tie_lower_centred_100 with cause strengths and leak learned from the statuses"),
+    *(Setting(f"tie_lower_centred_{s:g}_noisy_or", {"prior": _centred(float(s)), "tie": LOWER, "noisy_or": True},
+              note=f"tie_lower_centred_{s:g} with cause strengths and leak learned from the statuses")
+      for s in (10, 30, 300)),
 )
 """The lever settings measured (every EM starts from the hand-set CPTs)."""
 
@@ -151,8 +154,8 @@ def subset(tr: Traces, plans: np.ndarray) -> Traces:
 
 # ---- learning and scoring --------------------------------------------------------------------
 
-def fit(setting: Setting, train: Traces, spec, hand: HHMMParams, key) -> tuple[HHMMParams, dict]:
-    """EM of one setting on ``train`` (labels kept on ``setting.fraction`` of the plans)."""
+def fit(setting: Setting, train: Traces, spec, hand: HHMMParams, key, tol: float = TOL) -> tuple[HHMMParams, dict]:
+    """EM of one setting on ``train`` (labels kept on ``setting.fraction`` of the plans), stopping at ``tol``."""
     k_lab, k_rs = jax.random.split(key)
     kw = dict(setting.kwargs)
     if kw.get("restarts"):
@@ -161,7 +164,7 @@ def fit(setting: Setting, train: Traces, spec, hand: HHMMParams, key) -> tuple[H
     if setting.fraction > 0:
         labels, chosen = label_fraction(train.labels, setting.fraction, k_lab)
         n_lab = int(chosen.sum())
-    res = fit_em(hand, train.batch, spec, labels=labels, max_iter=MAX_ITER, tol=TOL, **kw)
+    res = fit_em(hand, train.batch, spec, labels=labels, max_iter=MAX_ITER, tol=tol, **kw)
     params = HHMMParams(*(np.asarray(x, np.float64) for x in res.params))
     info = {"iterations": int(res.n_iter), "final_log_likelihood": float(res.final_log_likelihood),
             "labelled_plans": n_lab}
@@ -222,8 +225,8 @@ def paired(a: list[np.ndarray], b: list[np.ndarray], seed: int, n: int = 4000) -
 # ---- one fleet ---------------------------------------------------------------------------------
 
 def study_fleet(fleet: dict[str, Traces], spec, seed: int, log=print,
-                settings: tuple[Setting, ...] = SETTINGS) -> dict[str, Any]:
-    """``settings`` (and :data:`BASES`) on one fleet: per-case hits on held-out and labelled failures, validation LL."""
+                settings: tuple[Setting, ...] = SETTINGS, tol: float = TOL) -> dict[str, Any]:
+    """``settings`` (and :data:`BASES`, EM stopping at ``tol``) on one fleet: per-case hits on held-out and labelled failures, validation LL."""
     hand = default_params(spec)
     train, held, lab = fleet["train"], fleet["heldout"], fleet["labelled"]
     counted, _ = learn("count", lab, spec, hand, prior=FLAT)   # the main job's counted CPTs
@@ -232,7 +235,7 @@ def study_fleet(fleet: dict[str, Traces], spec, seed: int, log=print,
     fit_part, val_part = subset(train, np.sort(perm[B // 4:])), subset(train, np.sort(perm[:B // 4]))
     base = {"hand": (hand, {}), "counted": (counted, {})}
     # diagnostic only (uses the labels): EM started from the counted CPTs
-    em_c = fit_em(counted, train.batch, spec, max_iter=MAX_ITER, tol=TOL, prior=FLAT)
+    em_c = fit_em(counted, train.batch, spec, max_iter=MAX_ITER, tol=tol, prior=FLAT)
     base["em_from_counted"] = (HHMMParams(*(np.asarray(x, np.float64) for x in em_c.params)), {})
     out = {"seed": seed, "train_plans": int(B), "settings": {}}
     key = jax.random.key(seed)
@@ -240,10 +243,10 @@ def study_fleet(fleet: dict[str, Traces], spec, seed: int, log=print,
     for s in settings:
         i = SETTINGS.index(s)                 # the key of a setting does not depend on the subset run
         t0 = time.perf_counter()
-        learned[s.name] = fit(s, train, spec, hand, jax.random.fold_in(key, i))
+        learned[s.name] = fit(s, train, spec, hand, jax.random.fold_in(key, i), tol)
         val = None
         if s.fraction == 0:
-            p_fit, _ = fit(s, fit_part, spec, hand, jax.random.fold_in(key, i))
+            p_fit, _ = fit(s, fit_part, spec, hand, jax.random.fold_in(key, i), tol)
             val = loglik(p_fit, val_part)
         learned[s.name][1]["val_loglik"] = val
         log(f"  seed {seed} {s.name}: {time.perf_counter() - t0:.1f} s")
@@ -332,14 +335,19 @@ CAVEATS = (
     "training, 1000 held-out and 300 labelled robots, about 420 held-out failures each, so one fleet's "
     "interval is about +-1 point near a top-1 of 0.99 and pooling narrows it. The case bootstrap holds "
     "each fleet's fits fixed; the fleet bootstrap (in parentheses) resamples whole fleets (coarse with four). "
+    "{provenance} ECE: 10 equal bins over every (case, candidate) pair of the held-out failures, the "
+    "fleets' bin sums added (the main job's definition).")
+
+PROVENANCE = (
     "The settings run here were chosen before these fleets' held-out results were seen: from the earlier "
     "study on the old simulator (tie_lower_centred_100 was chosen there by training-data rules) plus "
     "tie_lower_centred_100_noisy_or, added to test whether learned cause strengths fix the calibration of "
-    "exact + detection. ECE: 10 equal bins over every (case, candidate) pair of the held-out failures, the "
-    "fleets' bin sums added (the main job's definition).")
+    "exact + detection.")
+"""How the settings of ``benchmarks/results/em_levers_fleet.md`` were chosen (``--provenance`` for another run)."""
 
 
-def markdown(summary: dict, fleets: list[dict], sources: list[str], commit: str = "") -> str:
+def markdown(summary: dict, fleets: list[dict], sources: list[str], commit: str = "",
+             provenance: str = PROVENANCE) -> str:
     """The report: one table row per setting, detection, labelled fractions, the choice, CPT rows."""
     rows = summary["rows"]
     n = rows["counted"]["exact"]["n"]
@@ -350,7 +358,7 @@ def markdown(summary: dict, fleets: list[dict], sources: list[str], commit: str 
              "fleet's failures (training data, used for choosing; ties broken by its Brier score over the candidates); "
              "'val LL' the log-likelihood of a held-back "
              "quarter of the training plans (fit on the rest).", "",
-             CAVEATS + (f" Tree: {commit}." if commit else ""), "",
+             CAVEATS.format(provenance=provenance) + (f" Tree: {commit}." if commit else ""), "",
              "| setting | top-1 | 95% CI | vs counted | vs hand-set | vs em_flat1 | Brier | ECE (exact+detection) "
              "| lab. top-1 | lab. Brier | val LL | train LL | gripper pi_up faulty |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -421,11 +429,11 @@ def _commit() -> str:
         return ""
 
 
-def _settings_key(settings: tuple[Setting, ...] = SETTINGS) -> str:
+def _settings_key(settings: tuple[Setting, ...] = SETTINGS, tol: float = TOL) -> str:
     """What a cached fleet result depends on besides its traces: the settings run (with their index, not
     their notes) and the loop."""
     index = {s.name: i for i, s in enumerate(SETTINGS)}
-    return repr((tuple((index[s.name], s._replace(note="")) for s in settings), MAX_ITER, TOL, FLAT, VERSION))
+    return repr((tuple((index[s.name], s._replace(note="")) for s in settings), MAX_ITER, tol, FLAT, VERSION))
 
 
 def _arrays(fleet: dict) -> dict:
@@ -446,9 +454,14 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", help="folder of per-fleet results: a fleet found there is not refitted")
     ap.add_argument("--settings", help="comma-separated names of SETTINGS to run (default: all; "
                     + ", ".join(BASES) + " always)")
+    ap.add_argument("--tol", type=float, default=TOL, help=f"EM's relative log-likelihood tolerance (default {TOL:g})")
+    ap.add_argument("--provenance", default=PROVENANCE, help="how the settings run were chosen, for the "
+                    "report's caveats (say whether the held-out results were seen first)")
     a = ap.parse_args(argv)
+    if not 0.0 <= a.tol < 1.0:
+        ap.error(f"--tol {a.tol}: outside [0, 1)")
     chosen = select_settings(a.settings)
-    key = _settings_key(chosen)
+    key = _settings_key(chosen, a.tol)
     spec = paper_spec()
     fleets, sources = [], []
     for i, src_ in enumerate(a.runs or a.model_seeds):
@@ -460,7 +473,8 @@ def main(argv=None) -> int:
         else:
             fleet = load_run(src_, spec) if a.runs else model_fleet(src_, spec)
             print(f"fleet {name}: {fleet['train'].batch.symbols.shape[0]} training plans", flush=True)
-            fleets.append(study_fleet(fleet, spec, seed=i, log=lambda m: print(m, flush=True), settings=chosen))
+            fleets.append(study_fleet(fleet, spec, seed=i, log=lambda m: print(m, flush=True), settings=chosen,
+                                      tol=a.tol))
             if cached is not None:
                 cached.parent.mkdir(parents=True, exist_ok=True)
                 atomic_write_json(cached, M.to_jsonable({"key": key, "fleet": fleets[-1]}))
@@ -471,10 +485,12 @@ def main(argv=None) -> int:
            "summary": summary, "fleets": [compact(f) for f in fleets], "written_by": environment_info()}
     commit = _commit()
     doc["commit"] = commit
+    doc["provenance"] = a.provenance
     out = Path(a.out)
     atomic_write_json(out.with_suffix(".json"), M.to_jsonable(doc))
-    atomic_write_text(out.with_suffix(".md"), markdown(summary, fleets, sources, commit))
-    print(markdown(summary, fleets, sources, commit))
+    text = markdown(summary, fleets, sources, commit, a.provenance)
+    atomic_write_text(out.with_suffix(".md"), text)
+    print(text)
     return 0
 
 

@@ -185,12 +185,15 @@ def _add_learning_settings(p, max_iter_default, max_iter_help):
     p.add_argument("--prior", type=_prior, default=1.0,
                    help="Dirichlet pseudo-count added to every allowed CPT entry by EM and counting "
                         "(default 1; 0 = maximum likelihood)")
-    p.add_argument("--em-setting", choices=["centred_tied", "centred", "flat"], default="centred_tied",
+    p.add_argument("--em-setting", choices=["centred_tied", "centred", "flat", "centred10_tied_noisy_or"],
+                   default="centred_tied",
                    help="EM's prior and tying (learning.em.EM_SETTINGS): centred_tied (default: a Dirichlet prior "
                         "centred on the initial CPTs, 100 pseudo-counts a row, lower-level CPTs shared by the "
-                        "groups), centred (no sharing) or flat (--prior alone, the main job before issue 16)")
-    p.add_argument("--tol", type=_tolerance, default=1e-5,
-                   help="EM relative log-likelihood tolerance, in [0, 1) (default 1e-5)")
+                        "groups), centred (no sharing), flat (--prior alone, the main job before issue 16) or "
+                        "centred10_tied_noisy_or (10 pseudo-counts a row, shared, and the noisy-OR learned from "
+                        "the action outcomes: better calibrated, slightly less accurate on the fleet)")
+    p.add_argument("--tol", type=_tolerance, default=1e-6,
+                   help="EM relative log-likelihood tolerance, in [0, 1) (default 1e-6)")
     p.add_argument("--max-iter", type=_positive_int, default=max_iter_default, help=max_iter_help)
 
 

@@ -123,7 +123,7 @@ class RunConfig:
     heldout_traces: str | None = None
     prior: float = 1.0
     em_setting: str = "centred_tied"
-    tol: float = 1e-5
+    tol: float = 1e-6
     max_iter: int | None = None
     train: int | None = None
     heldout: int | None = None
@@ -271,7 +271,7 @@ LEARN_METHODS = ("em", "count", "gradient")
 """What :func:`learn` fits: EM (unlabelled), supervised counting (labelled), gradient fitting."""
 
 
-def learn(method: str, traces: Traces, spec: Spec, init: HHMMParams, *, prior: float = 1.0, tol: float = 1e-5,
+def learn(method: str, traces: Traces, spec: Spec, init: HHMMParams, *, prior: float = 1.0, tol: float = 1e-6,
           max_iter: int = 50, seed: int = 0, out: str | Path | None = None, data: str = "",
           em_setting: str = "centred_tied", progress: bool = True) -> tuple[HHMMParams, dict]:
     """Fit CPTs by ``method`` (:data:`LEARN_METHODS`) from ``init``; the main job and ``hhmm-fi learn``.

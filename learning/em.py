@@ -356,12 +356,18 @@ EM_SETTINGS: dict[str, dict] = {
     "flat": {"prior": 1.0},
     "centred": {"prior": DirichletPrior(strength=100.0, flat=1.0)},
     "centred_tied": {"prior": DirichletPrior(strength=100.0, flat=1.0), "tie": ("pi_low", "A_low")},
+    "centred10_tied_noisy_or": {"prior": DirichletPrior(strength=10.0, flat=1.0), "tie": ("pi_low", "A_low"),
+                                "noisy_or": True},
 }
 """Named :func:`fit_em` settings (keyword arguments; a centre of ``None`` is the fit's ``init``):
 
 - ``"flat"``: one pseudo-count on every entry (the main job before issue 16);
 - ``"centred"``: a Dirichlet prior centred on ``init`` with 100 pseudo-counts per row (+1 flat);
-- ``"centred_tied"``: that prior, and ``pi_low`` / ``A_low`` shared by all groups.
+- ``"centred_tied"``: that prior, and ``pi_low`` / ``A_low`` shared by all groups;
+- ``"centred10_tied_noisy_or"``: a weaker centred prior (10 per row), the same sharing, and the
+  noisy-OR's cause strengths and leak learned from the action outcomes (``noisy_or=True``): on the
+  verdict fleets better calibrated and slightly less accurate than ``"centred_tied"``
+  (``benchmarks/results/em_levers_fleet_strengths.md``).
 
 ``benchmarks/em_levers.py`` chose :data:`DEFAULT_EM_SETTING` on training data
 only (the labelled fleet's top-1 and a held-back quarter of the training

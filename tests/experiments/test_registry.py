@@ -255,3 +255,33 @@ def test_em_setting_is_validated_and_reaches_fit_em(monkeypatch):
     seen.clear()
     _, info = pipeline.learn("em", tr, spec, default_params(spec), prior=2.0, max_iter=2, em_setting="flat")
     assert info["em_setting"] == "flat" and seen["prior"] == 2.0 and "tie" not in seen
+
+
+def test_the_cli_offers_exactly_the_named_em_settings():
+    from experiments.cli import build_parser
+    from learning.em import EM_SETTINGS
+    import argparse
+    subs = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)).choices
+    seen = 0
+    for name, parser in subs.items():
+        for a in parser._actions:
+            if a.dest == "em_setting":
+                assert sorted(a.choices) == sorted(EM_SETTINGS), name
+                seen += 1
+    assert seen >= 2                                                      # run and learn
+
+
+def test_the_noisy_or_setting_learns_cause_strengths_through_learn():
+    from hhmm_jax.params import default_params
+    from hhmm_jax.sampling import sample
+    from hhmm_jax.spec import paper_spec
+    spec = paper_spec()
+    hand = default_params(spec)
+    tr = sample(jax.random.PRNGKey(3), spec, hand, 40)
+    kept, _ = P.learn("em", tr, spec, hand, max_iter=2, progress=False)
+    learned, info = P.learn("em", tr, spec, hand, max_iter=2, progress=False,
+                                   em_setting="centred10_tied_noisy_or")
+    assert info["em_setting"] == "centred10_tied_noisy_or"
+    np.testing.assert_array_equal(kept.cause_strength, np.asarray(hand.cause_strength, np.float64))
+    assert not np.allclose(learned.cause_strength, kept.cause_strength)
+    assert np.all((learned.cause_strength >= 0) & (learned.cause_strength <= 1)) and 0 <= learned.leak <= 1
