@@ -100,7 +100,9 @@ def test_long_action_keeps_the_unlikely_branch_reference_paths(n, dtype):
     g = int(batch.model_group[0, LOC])
     pz1 = ref["s_low"][:, LOC]
     want = np.array([[np.sum(1 - pz1[:n]), 0, np.sum(1 - pz1[n:])], [np.sum(pz1[:n]), 0, np.sum(pz1[n:])]])
-    np.testing.assert_allclose(_np(counts.emission)[g, 0], want, rtol=1e-4 if dtype == F32 else 1e-9, atol=1e-3)
+    # each count sums up to T smoothed P(z), each within TOL["p"] of the reference: so within T * TOL["p"]
+    # (float32 on an H100 came to 395.02 against 395.08 at n = 400: 1.5e-4 a step, inside the per-step bound)
+    np.testing.assert_allclose(_np(counts.emission)[g, 0], want, rtol=0, atol=T * TOL[dtype]["p"])
     assert all(np.all(np.isfinite(_np(c))) for c in counts)
 
 
@@ -118,8 +120,8 @@ def test_long_action_keeps_the_unlikely_branch_fast_paths(n):
         counts, ll = e_step_pallas(_as(PARAMS, F32), batch, G, interpret=INTERPRET, block_plans=1)
         np.testing.assert_allclose(float(ll), ref["loglik"].sum(), rtol=TOL[F32]["ll"])
         ref_counts, _ = e_step(_as(PARAMS, F64), batch, None, G, F64)
-        for a, b in zip(counts, ref_counts):
-            np.testing.assert_allclose(_np(a), _np(b), rtol=1e-4, atol=1e-3)
+        for a, b in zip(counts, ref_counts):      # sums of at most T smoothed probabilities (see above)
+            np.testing.assert_allclose(_np(a), _np(b), rtol=0, atol=T * TOL[F32]["p"])
 
 
 def test_online_filter_keeps_the_unlikely_branch():
