@@ -17,6 +17,7 @@
 #   bash tools/gpu_session.sh ptx        # the PTX of both per-action kernels (carry .wpa)
 #   bash tools/gpu_session.sh emcheck    # EM's Pallas E-step against the XLA E-step on the GPU, 1e5 plans
 #   bash tools/gpu_session.sh mosaic     # the Mosaic GPU filter kernel: its tests compiled, then timed beside Triton (~6 min)
+#   bash tools/gpu_session.sh close      # mosaic, then the issue-15 gate at B = 1e6, then test_chain_numerics (carry .wpa)
 #   bash tools/gpu_session.sh mjxscale   # base and valid at 16384 and 65536 robots, carry .whl
 #   bash tools/gpu_session.sh warpstage  # then, on the same warm machine (within its 30 s idle time):
 #   bash tools/gpu_session.sh warp       # MJX's Warp backend (impl="warp"). warp-lang is 150 MB, over one
@@ -159,6 +160,26 @@ case "${1:-jax}" in
     PYTHONPATH=. timeout 200 python3 benchmarks/bench_inference.py --sizes 1e6 --repeat 5 \
       --variants pallas,pallas_pf,pallas_end,pallas_end_pf,pallas_end_bb32,pallas_end_bb32_pf \
       --out "$OUT/inference_prefetch.json" 2>&1 | tee "$OUT/inference_prefetch.log" | grep -E "^ +1000000 |device"
+    ;;
+  close)   # mosaic, then gate, in one call (< 10 minutes): the Mosaic tests and timing (B = 1e5, 1e6), then the
+           # issue-15 gate at B = 1e6 (carry .wpa), then the chain-numerics tests compiled on the GPU
+    PYTHONPATH=. timeout 120 python3 -m pytest -q -x -p no:cacheprovider tests/hhmm_jax/test_fast_mosaic.py 2>&1 \
+      | tee "$OUT/mosaic_tests.log" | tail -8
+    PYTHONPATH=. timeout 170 python3 benchmarks/bench_inference.py --sizes 1e5,1e6 --repeat 3 --max-exact 1e5 \
+      --variants exact,pallas,pallas_end,pallas_mosaic,pallas_mosaic_end --out "$OUT/inference_mosaic.json" 2>&1 \
+      | tee "$OUT/inference_mosaic.log" | grep -v Warning | tail -14
+    for tree in .wpa/old .; do
+      name=$([ $tree = . ] && echo new || echo old)
+      script=$(ls $tree/benchmarks/bench_inference.py $tree/experiments/bench_inference.py 2>/dev/null | head -1)
+      (cd $tree && PYTHONPATH=. timeout 90 python3 ${script#$tree/} --sizes 1e6 --repeat 3 \
+        --variants pallas,pallas_end,viterbi_pallas --out "$OUT/gate_inference_$name.json" \
+        2>&1 | tee "$OUT/gate_inference_$name.log" | grep -E "^ +1000000 " | sed "s/^/$name /")
+      lscript=$(ls $tree/benchmarks/bench_learning.py $tree/experiments/bench_learning.py 2>/dev/null | head -1)
+      (cd $tree && PYTHONPATH=. timeout 50 python3 ${lscript#$tree/} --no-flat --sizes 1e6 --ref-T 256 --ref-K 16 \
+        --engines auto --sweep-iters 3 --repeats 2 --out "$OUT/gate_em_$name.json" 2>&1 | tail -3 | sed "s/^/$name /")
+    done
+    PYTHONPATH=. timeout 60 python3 -m pytest -q -p no:cacheprovider tests/hhmm_jax/test_chain_numerics.py 2>&1 \
+      | tee "$OUT/chain_numerics.log" | tail -5
     ;;
   mosaic)   # issue 18 item 2: the Mosaic GPU port of the filter kernel (hhmm_jax/fast_mosaic.py), Hopper only. Its
             # tests run the compiled kernel against filter_exact and the scan engine; then bench_inference times it
