@@ -163,22 +163,22 @@ case "${1:-jax}" in
     ;;
   close)   # mosaic, then gate, in one call (< 10 minutes): the Mosaic tests and timing (B = 1e5, 1e6), then the
            # issue-15 gate at B = 1e6 (carry .wpa), then the chain-numerics tests compiled on the GPU
-    PYTHONPATH=. timeout 120 python3 -m pytest -q -x -p no:cacheprovider tests/hhmm_jax/test_fast_mosaic.py 2>&1 \
+    PYTHONPATH=. timeout 100 python3 -m pytest -q -x -p no:cacheprovider tests/hhmm_jax/test_fast_mosaic.py 2>&1 \
       | tee "$OUT/mosaic_tests.log" | tail -8
-    PYTHONPATH=. timeout 170 python3 benchmarks/bench_inference.py --sizes 1e5,1e6 --repeat 3 --max-exact 1e5 \
+    PYTHONPATH=. timeout 150 python3 benchmarks/bench_inference.py --sizes 1e5,1e6 --repeat 3 --max-exact 1e5 \
       --variants exact,pallas,pallas_end,pallas_mosaic,pallas_mosaic_end --out "$OUT/inference_mosaic.json" 2>&1 \
       | tee "$OUT/inference_mosaic.log" | grep -v Warning | tail -14
     for tree in .wpa/old .; do
       name=$([ $tree = . ] && echo new || echo old)
       script=$(ls $tree/benchmarks/bench_inference.py $tree/experiments/bench_inference.py 2>/dev/null | head -1)
-      (cd $tree && PYTHONPATH=. timeout 90 python3 ${script#$tree/} --sizes 1e6 --repeat 3 \
+      (cd $tree && PYTHONPATH=. timeout 75 python3 ${script#$tree/} --sizes 1e6 --repeat 3 \
         --variants pallas,pallas_end,viterbi_pallas --out "$OUT/gate_inference_$name.json" \
         2>&1 | tee "$OUT/gate_inference_$name.log" | grep -E "^ +1000000 " | sed "s/^/$name /")
       lscript=$(ls $tree/benchmarks/bench_learning.py $tree/experiments/bench_learning.py 2>/dev/null | head -1)
-      (cd $tree && PYTHONPATH=. timeout 50 python3 ${lscript#$tree/} --no-flat --sizes 1e6 --ref-T 256 --ref-K 16 \
+      (cd $tree && PYTHONPATH=. timeout 40 python3 ${lscript#$tree/} --no-flat --sizes 1e6 --ref-T 256 --ref-K 16 \
         --engines auto --sweep-iters 3 --repeats 2 --out "$OUT/gate_em_$name.json" 2>&1 | tail -3 | sed "s/^/$name /")
     done
-    PYTHONPATH=. timeout 60 python3 -m pytest -q -p no:cacheprovider tests/hhmm_jax/test_chain_numerics.py 2>&1 \
+    PYTHONPATH=. timeout 45 python3 -m pytest -q -p no:cacheprovider tests/hhmm_jax/test_chain_numerics.py 2>&1 \
       | tee "$OUT/chain_numerics.log" | tail -5
     ;;
   mosaic)   # issue 18 item 2: the Mosaic GPU port of the filter kernel (hhmm_jax/fast_mosaic.py), Hopper only. Its
