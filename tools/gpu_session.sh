@@ -65,6 +65,29 @@ before_after() {   # OLD_VARIANTS NEW_VARIANTS: bench_inference at B = 1e6 with 
   done
 }
 
+mosaic_run() {   # TESTS_LIMIT BENCH_LIMIT: the Mosaic kernel's tests compiled, then timed beside Triton (B = 1e5, 1e6)
+  PYTHONPATH=. timeout "$1" python3 -m pytest -q -x -p no:cacheprovider tests/hhmm_jax/test_fast_mosaic.py 2>&1 \
+    | tee "$OUT/mosaic_tests.log" | tail -15
+  PYTHONPATH=. timeout "$2" python3 benchmarks/bench_inference.py --sizes 1e5,1e6 --repeat 3 --max-exact 1e5 \
+    --variants exact,pallas,pallas_end,pallas_mosaic,pallas_mosaic_end --out "$OUT/inference_mosaic.json" 2>&1 \
+    | tee "$OUT/inference_mosaic.log" | grep -v Warning | tail -14
+}
+
+
+gate_run() {   # SIZES VARIANTS INFERENCE_LIMIT EM_LIMIT [EXTRA...]: .wpa/old's kernels, then this tree's, side by side
+  local sizes=$1 variants=$2 ilimit=$3 elimit=$4; shift 4
+  for tree in .wpa/old .; do
+    local name=$([ $tree = . ] && echo new || echo old)
+    local script=$(ls $tree/benchmarks/bench_inference.py $tree/experiments/bench_inference.py 2>/dev/null | head -1)
+    (cd $tree && PYTHONPATH=. timeout "$ilimit" python3 ${script#$tree/} --sizes "$sizes" --repeat 3 "$@" \
+      --variants "$variants" --out "$OUT/gate_inference_$name.json" \
+      2>&1 | tee "$OUT/gate_inference_$name.log" | grep -E "^ +(100000|1000000) " | sed "s/^/$name /")
+    local lscript=$(ls $tree/benchmarks/bench_learning.py $tree/experiments/bench_learning.py 2>/dev/null | head -1)
+    (cd $tree && PYTHONPATH=. timeout "$elimit" python3 ${lscript#$tree/} --no-flat --sizes 1e6 --ref-T 256 --ref-K 16 \
+      --engines auto --sweep-iters 3 --repeats 2 --out "$OUT/gate_em_$name.json" 2>&1 | tail -3 | sed "s/^/$name /")
+  done
+}
+
 ALL_FILTERS=exact,scan,pallas,pallas_bf16,pallas_end,pallas_end_bb32,pallas_end_bb64,pallas_end_w2,dynamax
 VITERBI=viterbi_exact,viterbi_scan,viterbi_pallas
 case "${1:-jax}" in
@@ -122,73 +145,19 @@ case "${1:-jax}" in
           # machine, side by side; the earlier tree travels in .wpa/old (`rm -rf .wpa/old && mkdir -p .wpa/old &&
           # git archive REV hhmm_jax learning experiments/bench_inference.py benchmarks/bench_inference.py
           # experiments/bench_learning.py benchmarks/bench_learning.py 2>/dev/null | tar x -C .wpa/old`; carry .wpa)
-    for tree in .wpa/old .; do
-      name=$([ $tree = . ] && echo new || echo old)
-      script=$(ls $tree/benchmarks/bench_inference.py $tree/experiments/bench_inference.py 2>/dev/null | head -1)
-      (cd $tree && PYTHONPATH=. timeout 130 python3 ${script#$tree/} --sizes 1e5,1e6 --repeat 3 --max-exact 1e5 \
-        --variants exact,pallas,pallas_end,viterbi_exact,viterbi_pallas --out "$OUT/gate_inference_$name.json" \
-        2>&1 | tee "$OUT/gate_inference_$name.log" | grep -E "^ +(100000|1000000) " | sed "s/^/$name /")
-      lscript=$(ls $tree/benchmarks/bench_learning.py $tree/experiments/bench_learning.py 2>/dev/null | head -1)
-      (cd $tree && PYTHONPATH=. timeout 60 python3 ${lscript#$tree/} --no-flat --sizes 1e6 --ref-T 256 --ref-K 16 \
-        --engines auto --sweep-iters 3 --repeats 2 --out "$OUT/gate_em_$name.json" 2>&1 | tail -3 | sed "s/^/$name /")
-    done
-    ;;
-  defaults)   # issue 6 after the fifth session's defaults (unroll=4, fast_reciprocal): filter and Viterbi at 1e5
-              # and 1e6 against the previous defaults (_u1_div), exact and dynamax at 1e5 (carry .bench_site)
-    inference 400 1e5,1e6 "exact,pallas,pallas_u1_div,pallas_u8,pallas_end,pallas_end_u1_div,pallas_end_u8,pallas_end_bb32,dynamax,viterbi_exact,viterbi_pallas,viterbi_pallas_u2,viterbi_pallas_u4"
-    ;;
-  estep)   # the Pallas E-step by loop option (steps a loop iteration, reciprocal instruction), B = 1e6
-    PYTHONPATH=. timeout 300 python3 benchmarks/bench_estep.py --plans 1e6 --repeat 3 \
-      --variants u1_div,u1_rcp,u2_div,u2_rcp,u4_rcp --out "$OUT/estep.json" 2>&1 | tee "$OUT/estep.log" | grep -v Warning
-    ;;
-  sharded)   # filter_sharded / viterbi_sharded over the local GPUs (the Pallas kernels inside shard_map) against
-             # filter_fast / viterbi_fast on one device, B = 1e6
-    PYTHONPATH=. timeout 240 python3 benchmarks/check_sharded.py --plans 1e6 --repeat 3 --out "$OUT/sharded.json" \
-      2>&1 | tee "$OUT/sharded.log" | grep -v Warning | tail -4
-    ;;
-  ptx)   # the PTX that XLA makes of the old (.wpa/old_fast.py) and this tree's per-action kernels (XLA's own
-         # Triton: a check on benchmarks/kernel_sass.py's counts, which use the triton wheel)
-    old_tree
-    for tree in /tmp/old .; do
-      dump=$OUT/ptx_$([ $tree = . ] && echo new || echo old)
-      (cd $tree && XLA_FLAGS="--xla_dump_to=$dump" PYTHONPATH=. timeout 60 python3 benchmarks/bench_inference.py \
-        --sizes 4096 --variants pallas_end --repeat 1 > /dev/null 2>&1)
-      find "$dump" -type f ! -name "*.ptx" -delete
-    done
-    ;;
-  prefetch)   # issue 6's per-action target: the hand-pipelined kernel against the current one, one machine
-    PYTHONPATH=. timeout 200 python3 benchmarks/bench_inference.py --sizes 1e6 --repeat 5 \
-      --variants pallas,pallas_pf,pallas_end,pallas_end_pf,pallas_end_bb32,pallas_end_bb32_pf \
-      --out "$OUT/inference_prefetch.json" 2>&1 | tee "$OUT/inference_prefetch.log" | grep -E "^ +1000000 |device"
+    gate_run 1e5,1e6 exact,pallas,pallas_end,viterbi_exact,viterbi_pallas 130 60 --max-exact 1e5
     ;;
   close)   # mosaic, then gate, in one call (< 10 minutes): the Mosaic tests and timing (B = 1e5, 1e6), then the
            # issue-15 gate at B = 1e6 (carry .wpa), then the chain-numerics tests compiled on the GPU
-    PYTHONPATH=. timeout 100 python3 -m pytest -q -x -p no:cacheprovider tests/hhmm_jax/test_fast_mosaic.py 2>&1 \
-      | tee "$OUT/mosaic_tests.log" | tail -8
-    PYTHONPATH=. timeout 150 python3 benchmarks/bench_inference.py --sizes 1e5,1e6 --repeat 3 --max-exact 1e5 \
-      --variants exact,pallas,pallas_end,pallas_mosaic,pallas_mosaic_end --out "$OUT/inference_mosaic.json" 2>&1 \
-      | tee "$OUT/inference_mosaic.log" | grep -v Warning | tail -14
-    for tree in .wpa/old .; do
-      name=$([ $tree = . ] && echo new || echo old)
-      script=$(ls $tree/benchmarks/bench_inference.py $tree/experiments/bench_inference.py 2>/dev/null | head -1)
-      (cd $tree && PYTHONPATH=. timeout 75 python3 ${script#$tree/} --sizes 1e6 --repeat 3 \
-        --variants pallas,pallas_end,viterbi_pallas --out "$OUT/gate_inference_$name.json" \
-        2>&1 | tee "$OUT/gate_inference_$name.log" | grep -E "^ +1000000 " | sed "s/^/$name /")
-      lscript=$(ls $tree/benchmarks/bench_learning.py $tree/experiments/bench_learning.py 2>/dev/null | head -1)
-      (cd $tree && PYTHONPATH=. timeout 40 python3 ${lscript#$tree/} --no-flat --sizes 1e6 --ref-T 256 --ref-K 16 \
-        --engines auto --sweep-iters 3 --repeats 2 --out "$OUT/gate_em_$name.json" 2>&1 | tail -3 | sed "s/^/$name /")
-    done
+    mosaic_run 100 150
+    gate_run 1e6 pallas,pallas_end,viterbi_pallas 75 40
     PYTHONPATH=. timeout 45 python3 -m pytest -q -p no:cacheprovider tests/hhmm_jax/test_chain_numerics.py 2>&1 \
       | tee "$OUT/chain_numerics.log" | tail -5
     ;;
   mosaic)   # issue 18 item 2: the Mosaic GPU port of the filter kernel (hhmm_jax/fast_mosaic.py), Hopper only. Its
             # tests run the compiled kernel against filter_exact and the scan engine; then bench_inference times it
             # beside the Triton kernel in one process (same workload, same card), B = 1e5 and 1e6, within 6 minutes
-    PYTHONPATH=. timeout 150 python3 -m pytest -q -x -p no:cacheprovider tests/hhmm_jax/test_fast_mosaic.py 2>&1 \
-      | tee "$OUT/mosaic_tests.log" | tail -15
-    PYTHONPATH=. timeout 190 python3 benchmarks/bench_inference.py --sizes 1e5,1e6 --repeat 3 --max-exact 1e5 \
-      --variants exact,pallas,pallas_end,pallas_mosaic,pallas_mosaic_end --out "$OUT/inference_mosaic.json" 2>&1 \
-      | tee "$OUT/inference_mosaic.log" | grep -v Warning | tail -14
+    mosaic_run 150 190
     ;;
   emcheck)   # the Pallas E-step against the XLA E-step on the GPU (same data, start, iterations)
     em 90 1e5 auto,xla 2 1 em_gpu_check
