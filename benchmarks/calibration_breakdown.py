@@ -71,13 +71,14 @@ def folder_pairs(folder: Path, method: str, params_name: str) -> dict[str, np.nd
     n = len(cases.plan)
     before, during, loc = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
     if all(k in ex for k in ("obj_xyz", "pose", "belief", "object_slot")):
+        obj_xyz, slot = np.asarray(ex["obj_xyz"]), np.asarray(ex["object_slot"])
+        belief, pose = np.asarray(ex["belief"]), np.asarray(ex["pose"])
         for i, (p, t0, t1, o) in enumerate(zip(cases.plan, start, end, obj)):
             if o >= 0:
-                xy = np.asarray(ex["obj_xyz"])[p, :, int(np.asarray(ex["object_slot"])[p, o]), :2]
+                xy = obj_xyz[p, :, slot[p, o], :2]
                 before[i] = np.linalg.norm(xy[t0] - xy[0])
                 during[i] = np.max(np.linalg.norm(xy[t0:t1] - xy[t0], axis=-1))
-            err = np.asarray(ex["belief"])[p, t0:t1, :2] - np.asarray(ex["pose"])[p, t0:t1, :2]
-            loc[i] = np.max(np.linalg.norm(err, axis=-1))
+            loc[i] = np.max(np.linalg.norm(belief[p, t0:t1, :2] - pose[p, t0:t1, :2], axis=-1))
     causes = np.array(["+".join(sorted(types[cases.model_type[i][truth[i]]])) or "none" for i in range(n)])
     ci, mi = np.nonzero(cand)
     return {"p": np.asarray(out.scores, np.float64)[ci, mi], "y": truth[ci, mi].astype(np.float64),
@@ -86,9 +87,13 @@ def folder_pairs(folder: Path, method: str, params_name: str) -> dict[str, np.nd
             "moved_before": before[ci], "moved_during": during[ci], "loc_error": loc[ci]}
 
 
-def bin_shares(p: np.ndarray, y: np.ndarray, total: int, n_bins: int = N_BINS) -> np.ndarray:
-    """``[B]`` each bin's ``|sum p - sum y| / total`` over the pairs ``p``, ``y`` (the main job's bins)."""
-    count, sum_p, sum_y = M.reliability_bin_sums(p[:, None], y[:, None].astype(bool), n_bins=n_bins)
+def bin_sums(p: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``count, sum_p, sum_y [B]`` of the pairs ``p``, ``y`` in the main job's bins."""
+    return M.reliability_bin_sums(p[:, None], y[:, None].astype(bool), n_bins=N_BINS)
+
+
+def share(sum_p: np.ndarray, sum_y: np.ndarray, total: int) -> np.ndarray:
+    """``[B]`` each bin's ``|sum p - sum y| / total`` (summed over the bins: the ECE when ``total`` is all pairs)."""
     return np.abs(np.asarray(sum_p) - np.asarray(sum_y)) / total
 
 
@@ -96,16 +101,16 @@ def breakdown(pairs: dict[str, np.ndarray]) -> dict[str, Any]:
     """The report's numbers from pooled pairs (see the module docstring)."""
     p, y = pairs["p"], pairs["y"]
     total = len(p)
-    rb = M.reliability_bins(p[:, None], y[:, None].astype(bool), n_bins=N_BINS)
-    shares = bin_shares(p, y, total)
-    bins = [{"bin": j, "count": int(rb["count"][j]), "mean_p": float(rb["mean_confidence"][j]),
-             "fraction_faulty": float(rb["fraction_positive"][j]), "share": float(shares[j])}
-            for j in range(N_BINS) if rb["count"][j]]
+    count, sum_p, sum_y = bin_sums(p, y)
+    shares = share(sum_p, sum_y, total)
+    bins = [{"bin": j, "count": int(count[j]), "mean_p": float(sum_p[j] / count[j]),
+             "fraction_faulty": float(sum_y[j] / count[j]), "share": float(shares[j])}
+            for j in range(N_BINS) if count[j]]
     groups = []
     for t, a in sorted(set(zip(pairs["type"].tolist(), pairs["action"].tolist()))):
         g = (pairs["type"] == t) & (pairs["action"] == a)
         groups.append({"type": t, "action": a, "pairs": int(g.sum()), "mean_p": float(p[g].mean()),
-                       "fraction_faulty": float(y[g].mean()), "share": float(bin_shares(p[g], y[g], total).sum())})
+                       "fraction_faulty": float(y[g].mean()), "share": float(share(*bin_sums(p[g], y[g])[1:], total).sum())})
     worst = max(groups, key=lambda r: r["share"])
     sel = (pairs["type"] == worst["type"]) & (pairs["action"] == worst["action"]) & (p > 0.5) & (y == 0)
 
@@ -118,7 +123,7 @@ def breakdown(pairs: dict[str, np.ndarray]) -> dict[str, Any]:
              "moved_before_m_p10_p50_p90": quantiles(pairs["moved_before"][sel]),
              "moved_during_m_p10_p50_p90": quantiles(pairs["moved_during"][sel]),
              "loc_error_m_p10_p50_p90": quantiles(pairs["loc_error"][sel])}
-    return {"pairs": total, "ece": float(rb["ece"]), "bins": bins, "groups": groups, "worst_group_wrong": wrong}
+    return {"pairs": total, "ece": M.ece_from_bin_sums(count, sum_p, sum_y), "bins": bins, "groups": groups, "worst_group_wrong": wrong}
 
 
 def markdown(res: dict[str, Any], runs: list[str], method: str, params_name: str) -> str:

@@ -43,7 +43,7 @@ def _loop_ece(p, y, n_bins=10):
     return total / len(p)
 
 
-def test_breakdown_matches_a_plain_loop_and_its_shares_add_up(run_folder, tmp_path):
+def test_breakdown_matches_a_plain_loop_and_its_shares_add_up(run_folder):
     folders = CB.replicate_folders(run_folder)
     assert [f.name for f in folders] == ["seed_3", "seed_4"]
     per = [CB.folder_pairs(f, "exact_detection", "em") for f in folders]
