@@ -30,7 +30,8 @@ from typing import Any
 import numpy as np
 
 from experiments import metrics as M
-from experiments.methods import METHODS, evaluation_cases
+from experiments.methods import METHODS, Calibrated, evaluation_cases
+from hhmm_jax.calibration import load_calibration
 from hhmm_jax.fileio import FileFormatError, atomic_write_json, atomic_write_text
 from hhmm_jax.params import load_params
 from hhmm_jax.traces import load_traces
@@ -57,7 +58,11 @@ def folder_pairs(folder: Path, method: str, params_name: str) -> dict[str, np.nd
     each pair its case's true causes, object displacement before / during the action and localisation error
     (NaN where the traces lack the simulator's state)."""
     traces, spec, _ = load_traces(folder / "traces_heldout.npz")
-    params = load_params(folder / f"params_{params_name}.json")[0]
+    if params_name == "em_calibrated":   # EM's parameters and the run's Platt map of their posterior
+        params = Calibrated(load_params(folder / "params_em.json")[0],
+                            load_calibration(folder / "calibration_em.json")[0])
+    else:
+        params = load_params(folder / f"params_{params_name}.json")[0]
     cases = evaluation_cases(traces, spec)
     out = METHODS[method].apply(traces, cases, spec, params)
     cand = np.asarray(out.candidates)
@@ -154,7 +159,8 @@ def main(argv=None) -> int:
     ap.add_argument("--method", default="exact_detection", choices=HHMM_METHODS,
                     help="the isolation method (default exact_detection)")
     ap.add_argument("--params", help="which params_<NAME>.json of the folders (default: the method's own set, "
-                    "e.g. em for exact_detection, hand for exact_hand)")
+                    "e.g. em_calibrated for exact_detection: params_em.json and calibration_em.json; hand "
+                    "for exact_hand)")
     ap.add_argument("--out", required=True, help="output path without suffix (.json and .md are written)")
     a = ap.parse_args(argv)
     a.params = a.params or METHODS[a.method].params

@@ -107,6 +107,10 @@ BASES = ("hand", "counted", "em_from_counted")
 """Always measured: the hand-set and counted CPTs, and EM started from the counted CPTs."""
 
 METRIC_METHODS = ("exact", "exact_detection")
+"""The posteriors measured, by their keys in the results: the plain filter and the failure-conditioned
+posterior before the main job's Platt map (the registry's ``exact_detection_raw``: these runs compare
+the EM settings, not the recalibration fitted after them)."""
+REGISTRY_NAME = {"exact": "exact", "exact_detection": "exact_detection_raw"}
 UNLABELLED = tuple(s.name for s in SETTINGS if s.fraction == 0)
 """Settings that learn from unlabelled plans only: the candidates for the default."""
 
@@ -180,7 +184,7 @@ def case_hits(traces: Traces, spec, params: HHMMParams, method: str) -> dict[str
     candidate pairs (:func:`experiments.metrics.reliability_bin_sums`, as the main job's ECE).
     """
     cases = evaluation_cases(traces, spec, at="first")
-    res = METHODS[method].apply(traces, cases, spec, params)
+    res = METHODS[REGISTRY_NAME[method]].apply(traces, cases, spec, params)
     truth = cases.truth & res.candidates
     hits = M.topk_hits(res.scores, res.candidates, truth, 1, "expected")
     sq = np.where(res.candidates, (np.asarray(res.scores) - truth) ** 2, 0.0)

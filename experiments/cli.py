@@ -7,6 +7,7 @@ Subcommands (each with ``--help``):
 - ``import``    your robot's log (CSV or Parquet) and a spec file to a trace file
 - ``learn``     parameters from a trace file (EM, supervised counting, or gradient)
 - ``isolate``   ranked causes for every failed plan of a trace file
+- ``calibrate`` the Platt map of a parameter file's posterior, fitted on labelled traces
 - ``evaluate``  metrics of the isolation methods on a trace file
 - ``paper``     the paper's scenarios (Figure 3) and Table 2
 - ``uci``       the real-data study on the UCI robot execution failures
@@ -160,6 +161,32 @@ def _params_or_default(path: Path | None, spec, option: str):
     except UnicodeDecodeError:
         raise CLIError(f"{option} {path}: not a parameter file (not UTF-8 JSON text); give a .json file "
                        "written by 'hhmm-fi learn'") from None
+
+
+def _calibration(path: Path, option: str = "--calibration"):
+    """The Platt map of the calibration file given as ``option``."""
+    from hhmm_jax.calibration import load_calibration
+    try:
+        return load_calibration(_input_file(path, option))[0]
+    except UnicodeDecodeError:
+        raise CLIError(f"{option} {path}: not a calibration file (not UTF-8 JSON text); give a .json file "
+                       "written by 'hhmm-fi calibrate'") from None
+
+
+def _labelled_cases(traces, spec, path: Path, at: str, command: str):
+    """The evaluation cases of labelled ``traces``; :class:`CLIError` if none failed or labels are missing."""
+    import numpy as np
+
+    from experiments.methods import evaluation_cases
+    cases = evaluation_cases(traces, spec, at=at)
+    if len(cases.plan) == 0:
+        raise CLIError(f"--traces {path}: no plan has a failed action, so there is nothing to {command}")
+    unknown = cases.candidates & (np.asarray(traces.labels.u_action)[cases.plan, cases.action] < 0)
+    if unknown.any():
+        raise CLIError(f"--traces {path}: {command} needs ground-truth labels (the truly faulty models), and "
+                       f"{int(unknown.any(1).sum())} of {len(cases.plan)} failed plans have none; to rank the "
+                       "causes of unlabelled traces use 'hhmm-fi isolate'")
+    return cases
 
 
 def _has_labels(traces) -> bool:
@@ -392,6 +419,11 @@ def _add_isolate(sub):
     p.add_argument("--mode", choices=["exact", "paper"], default="exact", help="inference mode (default exact)")
     p.add_argument("--at", choices=["first", "last", "every"], default="first", help="which failed action (default first)")
     p.add_argument("--theta", type=_unit_float, default=0.5, help="threshold (default 0.5)")
+    p.add_argument("--calibration", type=Path, default=None,
+                   help="calibration file of --params (from 'hhmm-fi calibrate' or a run folder's "
+                        "calibration_em.json): the failure-conditioned posterior goes through its Platt map "
+                        "(the raw value is kept as posterior_raw; the order is unchanged). Exact mode, "
+                        "--at first or last")
     p.add_argument("--out", type=Path, default=None, help="write JSON records here (default: print them)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
 
@@ -404,10 +436,14 @@ def _cmd_isolate(a) -> int:
     from hhmm_jax.inference import filter_exact
     from hhmm_jax.isolation import condition_on_action, isolation_records, rank_candidates
     from hhmm_jax.paper import paper_posterior
+    if a.calibration is not None and (a.mode != "exact" or a.at == "every"):
+        raise CLIError("--calibration maps the failure-conditioned posterior, which needs --mode exact and "
+                       "--at first or last")
     if a.out:
         check_output_path(a.out, a.overwrite)
     traces, spec, prov = _load_traces(a.traces)
     params = _params_or_default(a.params, spec, "--params")
+    cal = _calibration(a.calibration) if a.calibration is not None else None
     b = traces.batch
     probs = (filter_exact(params, b).p_up_action_end if a.mode == "exact"
              else paper_posterior(params, b).action_upper_faulty)
@@ -417,6 +453,10 @@ def _cmd_isolate(a) -> int:
         posterior = condition_on_action(probs, b, params, at=a.at)
     names, objects = model_display_names(spec, b, traces.object_names)
     records = isolation_records(ranking, names=names, objects=objects, posterior=posterior)
+    if cal is not None:         # the Platt map is increasing: the order below is the raw posterior's
+        from hhmm_jax.calibration import apply_platt
+        records = [[{**r, "posterior": float(apply_platt(cal, r["posterior"])), "posterior_raw": r["posterior"]}
+                    for r in recs] for recs in records]
     if posterior is not None:   # lead with the failure-conditioned posterior; ties keep the filter's order
         records = [[{"posterior": r["posterior"], **r, "rank": i + 1}
                     for i, r in enumerate(sorted(recs, key=lambda r: -r["posterior"]))] for recs in records]
@@ -424,6 +464,7 @@ def _cmd_isolate(a) -> int:
     real = np.asarray(b.action_mask).any(1)            # padded plans (no actions) are not plans
     ids = prov.get("plan_ids")
     out = {"traces": str(a.traces), "mode": a.mode, "at": a.at, "theta": a.theta,
+           **({"calibration": {"file": str(a.calibration), **cal._asdict()}} if cal is not None else {}),
            "plans": [{"plan": i, **({"id": ids[i]} if ids else {}),
                       "found": bool(np.asarray(ranking.found)[i].any()), "causes": r}
                      for i, r in enumerate(records) if real[i]],
@@ -447,6 +488,9 @@ def _add_evaluate(sub):
     p.add_argument("--counted-params", type=Path, default=None,
                    help="parameters learned by counting (learn --method count) for the methods that use "
                         "counted CPTs, e.g. the reference row exact_counted (default: those are left out)")
+    p.add_argument("--calibration", type=Path, default=None,
+                   help="calibration file of --params (from 'hhmm-fi calibrate'): the headline exact_detection "
+                        "goes through its Platt map (default: none, exact_detection equals exact_detection_raw)")
     p.add_argument("--theta", type=_unit_float, default=0.5, help="threshold (default 0.5)")
     p.add_argument("--at", choices=["first", "last"], default="first", help="which failed action (default first)")
     p.add_argument("--seed", type=_seed, default=0, help="bootstrap seed (default 0)")
@@ -455,9 +499,6 @@ def _add_evaluate(sub):
 
 
 def _cmd_evaluate(a) -> int:
-    import numpy as np
-
-    from experiments.methods import evaluation_cases
     from experiments.pipeline import evaluate, write_evaluation
     from hhmm_jax.params import default_params
     check_output_path(a.out, a.overwrite, "folder")
@@ -465,19 +506,48 @@ def _cmd_evaluate(a) -> int:
     params = {"hand": default_params(spec), "em": _params_or_default(a.params, spec, "--params")}
     if a.counted_params is not None:
         params["counted"] = _params_or_default(a.counted_params, spec, "--counted-params")
-    cases = evaluation_cases(traces, spec, at=a.at)
-    if len(cases.plan) == 0:
-        raise CLIError(f"--traces {a.traces}: no plan has a failed action, so there is nothing to evaluate")
-    unknown = cases.candidates & (np.asarray(traces.labels.u_action)[cases.plan, cases.action] < 0)
-    if unknown.any():
-        raise CLIError(f"--traces {a.traces}: evaluate needs ground-truth labels (the truly faulty models), and "
-                       f"{int(unknown.any(1).sum())} of {len(cases.plan)} failed plans have none; to rank the "
-                       "causes of unlabelled traces use 'hhmm-fi isolate'")
+    if a.calibration is not None:
+        from experiments.methods import Calibrated
+        params["em_calibrated"] = Calibrated(params["em"], _calibration(a.calibration))
+    cases = _labelled_cases(traces, spec, a.traces, a.at, "evaluate")
     ev, records = evaluate(traces, cases, spec, params, a.theta, a.seed)
     a.out.mkdir(parents=True, exist_ok=True)
     write_evaluation(a.out, ev, records)
     for r in ev.summary:
         print(f"{r['method']:<16} top-1 {_num(r['top1'])}  F1 {_num(r['f1_micro'])}")
+    return 0
+
+
+def _add_calibrate(sub):
+    p = sub.add_parser("calibrate", help="fit the Platt map of a parameter file's posterior on labelled traces",
+                       description="Isolates every failed plan of a labelled trace file with the failure-conditioned "
+                                   "exact posterior of --params and fits logit p' = a + b logit p to the "
+                                   "candidates' truth (hhmm_jax.calibration; b > 0, so rankings are unchanged). "
+                                   "Writes a calibration file for 'isolate --calibration' and 'evaluate "
+                                   "--calibration'. Fit it on labelled plans that the evaluation does not use.")
+    p.add_argument("--traces", type=Path, required=True, help="labelled trace file (.npz)")
+    p.add_argument("--params", type=Path, default=None, help="parameter file (default: hand-set CPTs)")
+    p.add_argument("--at", choices=["first", "last"], default="first", help="which failed action (default first)")
+    p.add_argument("--out", type=Path, required=True, help="calibration file to write (.json)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing calibration file")
+
+
+def _cmd_calibrate(a) -> int:
+    from experiments.methods import calibration_pairs
+    from hhmm_jax.calibration import fit_platt, save_calibration
+    check_output_path(a.out, a.overwrite)
+    traces, spec, _ = _load_traces(a.traces)
+    params = _params_or_default(a.params, spec, "--params")
+    _labelled_cases(traces, spec, a.traces, a.at, "calibrate")
+    p, y = calibration_pairs(traces, spec, params, at=a.at)
+    try:
+        cal = fit_platt(p, y)
+    except ValueError as e:
+        raise CLIError(f"--traces {a.traces}: {e}") from None
+    save_calibration(a.out, cal, provenance={"method": "platt", "params": str(a.params) if a.params else "hand-set",
+                                             "data": str(a.traces), "at": a.at})
+    print(f"wrote {a.out} (logit p' = {cal.intercept:+.3f} + {cal.slope:.3f} logit p, fitted on {cal.pairs} "
+          f"labelled candidates, {cal.positives} faulty)")
     return 0
 
 
@@ -546,6 +616,7 @@ def _cmd_import(a) -> int:
 COMMANDS = {"run": (_add_run, _cmd_run), "simulate": (_add_simulate, _cmd_simulate),
             "import": (_add_import, _cmd_import),
             "learn": (_add_learn, _cmd_learn), "isolate": (_add_isolate, _cmd_isolate),
+            "calibrate": (_add_calibrate, _cmd_calibrate),
             "evaluate": (_add_evaluate, _cmd_evaluate), "paper": (_add_paper, _cmd_paper),
             "uci": (_add_uci, _cmd_uci)}
 

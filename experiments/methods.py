@@ -14,7 +14,10 @@ report and the plots read it; a new method is one entry.
 The headline method, :data:`MAIN_METHOD`, is ``exact_detection``: exact
 filtering with EM-learned CPTs, then the noisy-OR posterior conditioned on the
 failure of ``k*`` (the plain filter's ``P(u = faulty)`` is not conditioned on
-the failure, so on failure cases it runs low). The baselines a reviewer asks
+the failure, so on failure cases it runs low), then a Platt map fitted on the
+labelled fleet (:mod:`hhmm_jax.calibration`; the identity without labelled
+failures). The map is increasing, so it moves the probabilities and never the
+ranking; ``exact_detection_raw`` is the same posterior without it. The baselines a reviewer asks
 for sit beside it: the paper's Algorithm 1, the same posterior with hand-set
 CPTs, a model without the relation table that reads every sensor, symptom
 counting, and classifiers trained on the labelled fleet's symptom features
@@ -38,6 +41,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from hhmm_jax.batch import derive_masks
+from hhmm_jax.calibration import PlattMap, apply_platt
 from hhmm_jax.inference import filter_exact
 from hhmm_jax.isolation import condition_on_action, select_action
 from hhmm_jax.paper import paper_posterior
@@ -160,6 +164,33 @@ def exact_detection(traces: Traces, cases: Cases, spec: Spec, params: HHMMParams
     post = condition_on_action(f.p_up_action_end, traces.batch, params, at=at)
     return MethodOutput(np.asarray(post.marginal)[cases.plan], None, np.asarray(f.p_up)[cases.plan],
                         np.asarray(post.map_set)[cases.plan])
+
+
+class Calibrated(NamedTuple):
+    """The parameter set ``"em_calibrated"``: EM-learned parameters and the Platt map of their
+    failure-conditioned posterior (:func:`calibration_pairs`), fitted on the labelled fleet."""
+
+    params: HHMMParams
+    calibration: PlattMap
+
+
+def exact_detection_calibrated(traces: Traces, cases: Cases, spec: Spec, cal: Calibrated) -> MethodOutput:
+    """:func:`exact_detection`, its posterior through the Platt map (same ranking and MAP set)."""
+    if not isinstance(cal, Calibrated):
+        raise TypeError(f"cal: a calibrated method needs a Calibrated parameter set, got {type(cal).__name__}")
+    out = exact_detection(traces, cases, spec, cal.params)
+    return out._replace(scores=apply_platt(cal.calibration, out.scores))
+
+
+def calibration_pairs(traces: Traces, spec: Spec, params: HHMMParams, at: str = "first") -> tuple[np.ndarray, np.ndarray]:
+    """``(p [N], y [N] bool)``: :func:`exact_detection`'s posterior and the truth of every candidate of every
+    failed plan of labelled ``traces`` (what :func:`hhmm_jax.calibration.fit_platt` fits on)."""
+    cases = evaluation_cases(traces, spec, at=at)
+    cand = np.asarray(cases.candidates, bool) & np.asarray(cases.model_mask, bool)
+    if not len(cases.plan):
+        return np.zeros(0), np.zeros(0, bool)
+    scores = np.asarray(exact_detection(traces, cases, spec, params).scores, np.float64)
+    return scores[cand], np.asarray(cases.truth, bool)[cand]
 
 
 def without_relations(traces: Traces, cases: Cases, spec: Spec, params: HHMMParams) -> MethodOutput:
@@ -335,10 +366,11 @@ CANDIDATE_RULES: dict[str, Callable[[Cases], np.ndarray]] = {
 }
 """Named candidate rules: ``Cases -> [n, M]`` bool, the models a method ranks."""
 
-PARAMETER_SETS = ("hand", "em", "counted", "truth", "labelled")
-"""The parameter sets a method can use: hand-set CPTs, EM-learned, learned by supervised counting, the
-generating parameters (a model-source fleet's; the Bayes ceiling), or the labelled fleet itself
-(a :class:`Labelled`, for methods trained on it)."""
+PARAMETER_SETS = ("hand", "em", "em_calibrated", "counted", "truth", "labelled")
+"""The parameter sets a method can use: hand-set CPTs, EM-learned, EM-learned with the Platt map of
+their posterior (a :class:`Calibrated`), learned by supervised counting, the generating parameters
+(a model-source fleet's; the Bayes ceiling), or the labelled fleet itself (a :class:`Labelled`, for
+methods trained on it)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -381,7 +413,9 @@ class Method:
 
 
 METHODS: dict[str, Method] = {m.name: m for m in (
-    Method("exact_detection", exact_detection, "em", "EM-HHMM: exact, conditioned on the failure"),
+    Method("exact_detection", exact_detection_calibrated, "em_calibrated",
+           "EM-HHMM: exact, conditioned on the failure, Platt-calibrated"),
+    Method("exact_detection_raw", exact_detection, "em", "EM-HHMM: exact, conditioned on the failure, uncalibrated"),
     Method("exact", exact_mode, "em", "EM-HHMM: exact filter, not conditioned"),
     Method("exact_hand", exact_detection, "hand", "exact, failure-conditioned, hand-set CPTs"),
     Method("paper_mode", paper_mode, "hand", "paper mode, hand-set CPTs"),
@@ -395,7 +429,7 @@ METHODS: dict[str, Method] = {m.name: m for m in (
 """The methods in report order: name -> :class:`Method`. A new method is one entry here."""
 
 MAIN_METHOD = "exact_detection"
-"""The headline method (EM-HHMM, failure-conditioned), which the paired comparisons (``metrics.json``
+"""The headline method (EM-HHMM, failure-conditioned, calibrated on the labelled fleet), which the paired comparisons (``metrics.json``
 ``paired``) set against every other."""
 
 REFERENCE_METHODS = ("exact_counted", "exact_truth")

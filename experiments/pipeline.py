@@ -4,10 +4,12 @@
 
 1. simulate a training fleet, a held-out fleet and a labelled fleet (different seeds);
 2. learn CPTs by EM on the unlabelled training traces, and by supervised
-   counting on the labelled fleet (a reference for the model class);
+   counting on the labelled fleet (a reference for the model class); fit the
+   Platt map of the EM posterior on the labelled fleet's failures
+   (``calibration_em.json``, :func:`fit_calibration`);
 3. isolate every held-out failure with the methods of
    :data:`experiments.methods.METHODS` (the headline: exact mode with EM-learned
-   CPTs conditioned on the failure; the same without the conditioning and
+   CPTs conditioned on the failure, through the Platt map; the same uncalibrated, the same without the conditioning and
    with hand-set CPTs, paper mode, a model without the relation table that
    reads every sensor, symptom counting, classifiers trained on the labelled
    fleet and, for reference, the headline posterior with counted CPTs and,
@@ -47,8 +49,9 @@ import numpy as np
 
 from experiments import metrics as M
 from experiments import plots
-from experiments.methods import MAIN_METHOD, METHODS, Cases, Labelled, evaluation_cases
+from experiments.methods import MAIN_METHOD, METHODS, Calibrated, Cases, Labelled, calibration_pairs, evaluation_cases
 from experiments.runfolder import RunFolder
+from hhmm_jax.calibration import IDENTITY, PlattMap, fit_platt, load_calibration, save_calibration
 from hhmm_jax.params import CPT_FIELDS, HHMMParams, default_params, load_params, save_params
 from hhmm_jax.spec import Spec, paper_spec
 from hhmm_jax.traces import Traces, load_traces, save_traces
@@ -353,8 +356,12 @@ def _true_onsets(cases: Cases) -> np.ndarray:
 def run_methods(traces: Traces, cases: Cases, spec: Spec, params: dict[str, HHMMParams | Labelled],
                 theta: float) -> dict[str, MethodResult]:
     """Every method of :data:`~experiments.methods.METHODS` whose parameter set is in ``params``
-    (``"hand"``, ``"em"``, optionally ``"counted"``, ``"truth"`` and ``"labelled"``), in registry order."""
+    (``"hand"``, ``"em"``, optionally ``"em_calibrated"``, ``"counted"``, ``"truth"`` and ``"labelled"``),
+    in registry order. Without ``"em_calibrated"`` the calibrated methods use ``"em"`` with the
+    identity map (uncalibrated)."""
     from tqdm.auto import tqdm
+    if "em" in params and "em_calibrated" not in params:
+        params = {**params, "em_calibrated": Calibrated(params["em"], IDENTITY)}
     out = {}
     todo = [(name, method) for name, method in METHODS.items() if method.params in params]
     for name, method in tqdm(todo, desc="isolation methods", unit="method"):
@@ -362,6 +369,23 @@ def run_methods(traces: Traces, cases: Cases, spec: Spec, params: dict[str, HHMM
         iso = None if res.per_step is None else M.first_crossing_step(res.per_step, _true_onsets(cases), theta)
         out[name] = MethodResult(res.scores, res.candidates, res.predicted_set, iso)
     return out
+
+
+def fit_calibration(em: HHMMParams, labelled: Labelled | None, spec: Spec, at: str = "first") -> tuple[PlattMap, dict]:
+    """The Platt map of ``em``'s failure-conditioned posterior on a labelled fleet, and what to record of it.
+
+    Without a labelled fleet, without a labelled failure, or where the fit is refused (a slope <= 0:
+    the posterior does not rank the labelled candidates), the map is the identity and the dict's
+    ``"skipped"`` says why."""
+    if labelled is None:
+        return IDENTITY, {"skipped": "no labelled fleet (imported traces without u labels on their candidates)"}
+    p, y = calibration_pairs(labelled.traces, spec, em, at=at)
+    if p.size == 0:
+        return IDENTITY, {"skipped": "the labelled fleet has no failed plan"}
+    try:
+        return fit_platt(p, y), {}
+    except ValueError as e:
+        return IDENTITY, {"skipped": f"Platt fit refused: {e}"}
 
 
 def u_labelled(traces: Traces, spec: Spec, at: str = "first") -> bool:
@@ -572,8 +596,24 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
         train = load(seed, "train")
         return Labelled(train, config.at) if u_labelled(train, spec, config.at) else None
 
+    def calibrate_step(seed):
+        em = load_params(run.file(name(seed, "params_em.json")), spec)[0]
+        lab = labelled_fleet(seed)
+        data = name(seed, "traces_labelled.npz" if parts is None else "traces_train.npz")
+        cal, info = fit_calibration(em, lab, spec, config.at)
+        if parts is not None and lab is not None:
+            info["note"] = "fitted on the imported training part, which EM also learned from (in-sample)"
+        save_calibration(run.file(name(seed, "calibration_em.json")), cal,
+                         provenance={"method": "platt", "params": name(seed, "params_em.json"),
+                                     "data": data if lab is not None else None, **info})
+        if "skipped" in info:
+            log(f"[calibrate] identity map: {info['skipped']}")
+        return {**cal._asdict(), **info}
+    for seed in seeds:
+        run.step(step(seed, "calibrate"), lambda seed=seed: calibrate_step(seed), log)
+
     def evaluate_step():
-        replicas, per_seed, records, n_heldout, cpt_error = [], [], [], 0, []
+        replicas, per_seed, records, n_heldout, cpt_error, maps = [], [], [], 0, [], []
         for seed in seeds:
             held = load(seed, "heldout")
             cases = evaluation_cases(held, spec, at=config.at)
@@ -582,6 +622,9 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
             if truth is not None:
                 cpt_error.append({"seed": seed, **{p: cpt_l1_errors(params[p], truth, spec) for p in params}})
                 params["truth"] = truth
+            cal, cal_prov = load_calibration(run.file(name(seed, "calibration_em.json")))
+            params["em_calibrated"] = Calibrated(params["em"], cal)
+            maps.append({"seed": seed, **cal._asdict(), **({"skipped": cal_prov["skipped"]} if "skipped" in cal_prov else {})})
             lab = labelled_fleet(seed)
             if lab is not None:
                 params["labelled"] = lab
@@ -597,6 +640,7 @@ def run_pipeline(config: RunConfig, out: str | Path, *, overwrite: bool = False,
         cases, results = pool_cases(replicas) if multi else replicas[0]
         ev = assess(cases, results, spec, config.theta, config.seed)
         extra = {"seeds": list(seeds), "per_seed": per_seed} if multi else {}
+        extra["calibration_maps"] = maps
         if cpt_error:
             extra["cpt_error"] = cpt_error
         write_evaluation(run.path, ev, records,
@@ -667,4 +711,4 @@ def _evaluation_plots(run: RunFolder, metrics: dict[str, Any], theta: float) -> 
 
 __all__ = ["RunConfig", "run_pipeline", "simulate_traces", "learn", "LEARN_METHODS", "run_methods", "assess",
            "evaluate", "pool_cases", "paired_rows", "write_evaluation", "Evaluation", "MethodResult", "SCALES",
-           "cpt_l1_errors", "u_labelled"]
+           "cpt_l1_errors", "u_labelled", "fit_calibration"]

@@ -37,7 +37,11 @@ EXPLAIN = {
              "detection-conditioned method also its most probable cause set). Precision, recall and F1 "
              "are micro-averaged over models; the macro figure averages per case."),
     "calibration": ("A calibrated method's points lie on the diagonal: of all models given probability "
-                    "about p, a fraction p is truly faulty. The heuristic's scores are not probabilities."),
+                    "about p, a fraction p is truly faulty. The heuristic's scores are not probabilities. "
+                    "The headline posterior goes through a Platt map, logit p' = a + b logit p, fitted on "
+                    "the labelled fleet's failures (b > 0: the ranking is unchanged); a slope b below 1 "
+                    "says the model counted its evidence more than once. exact_detection_raw is the "
+                    "posterior before the map."),
     "threshold": "Exact-match accuracy of the isolated set as the threshold theta varies (the dotted line is the theta used).",
     "delay": ("Steps from the true fault's onset to the first step at which the method's per-step belief "
               "in the true cause reached theta (only faults it did isolate)."),
@@ -91,6 +95,7 @@ FILE_NOTES = {
     "params_em.json": "CPTs learned by EM (parameter file)",
     "params_counted.json": "CPTs from supervised counting (parameter file)",
     "params_hand.json": "the hand-set CPTs (parameter file)",
+    "calibration_em.json": "the Platt map of the EM posterior, fitted on the labelled fleet (calibration file)",
     "traces_train.npz": "unlabelled training fleet (trace file)",
     "traces_labelled.npz": "labelled training fleet (trace file)",
     "traces_heldout.npz": "held-out evaluation fleet (trace file)",
@@ -105,9 +110,9 @@ def _img(run: Path, name: str, caption: str = "", alt: str = "") -> list:
     return [Image(p, caption=caption, alt=alt or ALT.get(name, ""))] if p.exists() else []
 
 
-def _fmt_ci(lo, hi) -> str:
-    """``[lo, hi]`` to two decimals; ``-`` where the interval is undefined (``None`` or NaN in metrics.json)."""
-    return f"[{lo:.2f}, {hi:.2f}]" if _finite(lo) and _finite(hi) else "-"
+def _fmt_ci(lo, hi, digits: int = 2) -> str:
+    """``[lo, hi]`` to ``digits`` decimals; ``-`` where the interval is undefined (``None`` or NaN in metrics.json)."""
+    return f"[{lo:.{digits}f}, {hi:.{digits}f}]" if _finite(lo) and _finite(hi) else "-"
 
 
 def paired_verdict(row: dict) -> str:
@@ -136,12 +141,19 @@ def ece_statement(metrics: dict) -> str:
     ece, ci = calib["ece"], calib.get("ece_ci") or {}
     lo, hi = ci.get("low"), ci.get("high")
     met = ece <= ECE_TARGET
-    text = (f"Calibration: the headline posterior's ECE is {ece:.3f} {_fmt_ci(lo, hi)} over "
+    text = (f"Calibration: the headline posterior's ECE is {ece:.3f} {_fmt_ci(lo, hi, 3)} over "
             f"{calib.get('n_pairs', '?')} candidate probabilities, so the target ECE <= {ECE_TARGET} is "
             f"{'met' if met else 'not met'}")
     if met and _finite(hi) and hi > ECE_TARGET:
         text += f" by the estimate, though the interval reaches {hi:.3f}"
     return text + "."
+
+
+def calibration_map_rows(maps: list[dict]) -> list[dict]:
+    """One row per seed's Platt map (``metrics.json`` ``calibration_maps``)."""
+    return [{"seed": m.get("seed"), "intercept a": m["intercept"], "slope b": m["slope"],
+             "labelled pairs": m["pairs"], "of them faulty": m["positives"],
+             "note": m.get("skipped", "")} for m in maps]
 
 
 def main_verdict(metrics: dict) -> str:
@@ -289,10 +301,13 @@ def write_main_report(run: Path, config, learned: dict, evaluation: dict, scen: 
         c = m.get("calibration")
         if c:
             ci = c.get("ece_ci") or {}
-            cal_rows.append({"method": name, "ECE": c.get("ece"), "95% CI": _fmt_ci(ci.get("low"), ci.get("high")),
+            cal_rows.append({"method": name, "ECE": c.get("ece"), "95% CI": _fmt_ci(ci.get("low"), ci.get("high"), 3),
                              f"ECE <= {ECE_TARGET}": _finite(c.get("ece")) and c["ece"] <= ECE_TARGET})
     sections.append(Section("Calibration", EXPLAIN["calibration"],
-                            [ece_statement(metrics)] + _img(run, "reliability.png") + [Table(cal_rows)]))
+                            [ece_statement(metrics)] + _img(run, "reliability.png") + [Table(cal_rows)]
+                            + ([Table(calibration_map_rows(metrics["calibration_maps"]),
+                                      caption="The headline's Platt map per seed (fitted on the labelled fleet)")]
+                               if metrics.get("calibration_maps") else [])))
     sections.append(Section("Accuracy against the threshold", EXPLAIN["threshold"], _img(run, "threshold.png")))
     delay_rows = []
     for name, m in methods.items():

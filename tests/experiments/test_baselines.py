@@ -234,6 +234,9 @@ def test_the_report_shows_the_paired_table_with_verdicts_and_the_ece_target(tmp_
     doc["methods"][methods.MAIN_METHOD] = doc["methods"]["exact"]
     doc["summary"].append({**doc["summary"][1], "method": methods.MAIN_METHOD, "description": "headline"})
     doc["paired"] = paired
+    doc["calibration_maps"] = [{"seed": 7, "intercept": -0.663, "slope": 0.4703, "pairs": 403, "positives": 146,
+                                "eps": 1e-12}, {"seed": 11, "intercept": 0.0, "slope": 1.0, "pairs": 0,
+                                                "positives": 0, "eps": 1e-12, "skipped": "no labelled fleet"}]
     (run / "metrics.json").write_text(json.dumps(doc))
     page = write_main_report(run, None, LEARNED, {}, None, None).read_text()
     section = page[page.index('id="paired-comparisons"'):]
@@ -247,4 +250,8 @@ def test_the_report_shows_the_paired_table_with_verdicts_and_the_ece_target(tmp_
     calm = {"methods": {methods.MAIN_METHOD: {"calibration": {"ece": 0.02, "ece_ci": {"low": 0.01, "high": 0.04},
                                                               "n_pairs": 100}}}}
     assert "target ECE <= 0.03 is met by the estimate, though the interval reaches 0.040" in ece_statement(calm)
+    assert "ECE is 0.020 [0.010, 0.040]" in ece_statement(calm)
+    calibration = page[page.index('id="calibration"'):]
+    calibration = calibration[:calibration.index("</section>")]
+    assert "Platt map per seed" in calibration and "0.47" in calibration and "no labelled fleet" in calibration
     assert "reached theta" in page

@@ -39,7 +39,7 @@ def test_pipeline_outputs(tiny_run):
     manifest = json.loads((tiny_run / "manifest.json").read_text())
     assert manifest["complete"] is True
     for name in ("metrics.json", "metrics.csv", "cases.csv", "report.html", "params_em.json",
-                 "traces_heldout.npz", "accuracy.png", "threshold.png"):
+                 "calibration_em.json", "traces_heldout.npz", "accuracy.png", "threshold.png"):
         assert (tiny_run / name).stat().st_size > 0, name
     metrics = json.loads((tiny_run / "metrics.json").read_text())
     from experiments.methods import METHODS
@@ -105,6 +105,38 @@ def test_learn_isolate_evaluate_subcommands(tiny_run, tmp_path, capsys):
     held = tiny_run / "traces_heldout.npz"
     assert _run(["evaluate", "--traces", held, "--params", params, "--out", tmp_path / "ev"]) == 0
     assert (tmp_path / "ev" / "metrics.json").exists()
+
+
+def test_calibrate_then_isolate_and_evaluate_through_the_map(tiny_run, tmp_path, capsys):
+    """The run's map is the one `calibrate` fits on the labelled fleet; the map moves posteriors, never the order."""
+    from hhmm_jax.calibration import load_calibration
+    cal = tmp_path / "cal.json"
+    assert _run(["calibrate", "--traces", tiny_run / "traces_labelled.npz", "--params", tiny_run / "params_em.json",
+                 "--out", cal]) == 0
+    assert "labelled candidates" in capsys.readouterr().out
+    mine, run_map = load_calibration(cal)[0], load_calibration(tiny_run / "calibration_em.json")[0]
+    assert mine == run_map and mine.pairs > 0 and mine.slope > 0
+    held = tiny_run / "traces_heldout.npz"
+    raw, mapped = tmp_path / "raw.json", tmp_path / "mapped.json"
+    assert _run(["isolate", "--traces", held, "--params", tiny_run / "params_em.json", "--out", raw]) == 0
+    assert _run(["isolate", "--traces", held, "--params", tiny_run / "params_em.json", "--calibration", cal,
+                 "--out", mapped]) == 0
+    a, b = json.loads(raw.read_text()), json.loads(mapped.read_text())
+    assert b["calibration"]["slope"] == mine.slope and "calibration" not in a
+    from hhmm_jax.calibration import apply_platt
+    for pa, pb in zip(a["plans"], b["plans"]):
+        assert [c["model"] for c in pa["causes"]] == [c["model"] for c in pb["causes"]]       # same order
+        for ca, cb in zip(pa["causes"], pb["causes"]):
+            assert cb["posterior_raw"] == ca["posterior"]
+            assert cb["posterior"] == pytest.approx(float(apply_platt(mine, ca["posterior"])))
+    ev = tmp_path / "ev"
+    assert _run(["evaluate", "--traces", held, "--params", tiny_run / "params_em.json", "--calibration", cal,
+                 "--out", ev]) == 0
+    rows = {r["method"]: r for r in json.loads((ev / "metrics.json").read_text())["summary"]}
+    assert rows["exact_detection"]["top1"] == rows["exact_detection_raw"]["top1"]
+    assert rows["exact_detection"]["ece"] != rows["exact_detection_raw"]["ece"]
+    run_rows = {r["method"]: r for r in json.loads((tiny_run / "metrics.json").read_text())["summary"]}
+    assert rows["exact_detection"]["ece"] == pytest.approx(run_rows["exact_detection"]["ece"])
 
 
 @pytest.mark.parametrize("damage", ["missing", "empty", "truncated", "wrong_version"])

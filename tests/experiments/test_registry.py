@@ -46,14 +46,16 @@ def held():
 # ---- the registry ---------------------------------------------------------------------------------
 
 def test_registry_holds_every_method_once_with_its_parameter_set_title_and_rule():
-    assert list(METHODS) == ["exact_detection", "exact", "exact_hand", "paper_mode", "no_relations", "symptom_count",
-                             "supervised_lr", "supervised_gb", "exact_counted", "exact_truth"]
+    assert list(METHODS) == ["exact_detection", "exact_detection_raw", "exact", "exact_hand", "paper_mode",
+                             "no_relations", "symptom_count", "supervised_lr", "supervised_gb", "exact_counted",
+                             "exact_truth"]
     for name, m in METHODS.items():
         assert m.name == name and m.title and m.params in methods.PARAMETER_SETS
     assert METHODS["no_relations"].candidates == "all" and METHODS["exact"].candidates == "related"
     for ref, params in (("exact_hand", "hand"), ("exact_counted", "counted"), ("exact_truth", "truth")):
-        assert METHODS[ref].run is METHODS["exact_detection"].run and METHODS[ref].params == params  # same posterior
-    assert methods.MAIN_METHOD == "exact_detection" and METHODS["exact_detection"].params == "em"
+        assert METHODS[ref].run is METHODS["exact_detection_raw"].run and METHODS[ref].params == params  # same posterior
+    assert methods.MAIN_METHOD == "exact_detection" and METHODS["exact_detection"].params == "em_calibrated"
+    assert METHODS["exact_detection_raw"].params == "em"
     assert set(methods.REFERENCE_METHODS) == {"exact_counted", "exact_truth"}
 
 
