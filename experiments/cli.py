@@ -297,20 +297,26 @@ def _cmd_run(a) -> int:
                     labelled=a.labelled, seeds=a.seeds if a.seeds and len(a.seeds) > 1 else None,
                     uci_repeats=a.uci_repeats, uci=not a.no_uci)
     report = run_pipeline(cfg, a.out, overwrite=a.overwrite, resume=a.resume)
-    doc = json.loads((a.out / "metrics.json").read_text())
+    print_headline(json.loads((a.out / "metrics.json").read_text()), len(cfg.replicates))
+    print(f"\nreport: {report}")
+    return 0
+
+
+def print_headline(doc: dict, n_seeds: int = 1) -> None:
+    """The headline figures of a run's ``metrics.json``: each method's top-1, interval and ECE, then
+    the paired differences (what ``hhmm-fi run`` prints at the end)."""
     summary = doc["summary"]
-    pooled = f" of {len(cfg.replicates)} seeds, pooled" if len(cfg.replicates) > 1 else ""
+    width = max([len(r["method"]) for r in summary] + [16])
+    pooled = f" of {n_seeds} seeds, pooled" if n_seeds > 1 else ""
     print(f"\nIsolation on {summary[0]['cases'] if summary else 0} held-out failures{pooled} "
           "(top-1 accuracy, 95% CI; ECE):")
     for r in summary:
-        print(f"  {r['method']:<16} {_num(r['top1'])}  {_ci(r['top1_ci'])}  {_num(r['ece'])}  {r['description']}")
+        print(f"  {r['method']:<{width}} {_num(r['top1'])}  {_ci(r['top1_ci'])}  {_num(r['ece'])}  {r['description']}")
     if doc.get("paired"):
         print("\nTop-1 difference, paired on the same cases (95% bootstrap CI):")
         for r in doc["paired"]:
-            print(f"  {r['method_a']} - {r['method_b']:<16} {_num(r['difference'], '+.3f')}  {_ci(r['ci'])}  "
+            print(f"  {r['method_a']} - {r['method_b']:<{width}} {_num(r['difference'], '+.3f')}  {_ci(r['ci'])}  "
                   f"({r['cases']} cases)")
-    print(f"\nreport: {report}")
-    return 0
 
 
 def _num(v, fmt: str = ".3f") -> str:

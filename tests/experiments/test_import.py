@@ -65,6 +65,9 @@ def test_readme_walkthrough_runs(tmp_path, monkeypatch, capsys):
     manifest = json.loads((run / "manifest.json").read_text())
     assert manifest["complete"] and "paper_scenarios" not in manifest["steps"]
     assert "skipped" in manifest["steps"]["learn"]["result"]["counting"]
+    cal = manifest["steps"]["calibrate"]["result"]        # the u labels of the training part, EM's own plans
+    assert ("in-sample" in cal["note"] and cal["pairs"] > 0) if "skipped" not in cal else cal["pairs"] == 0
+    assert metrics["calibration_maps"][0]["slope"] == cal["slope"]
     held, _, prov = load_traces(run / "traces_heldout.npz")
     assert len(prov["plan_ids"]) == 6 and held.object_names is not None
     assert "Isolation accuracy" in (run / "report.html").read_text()
