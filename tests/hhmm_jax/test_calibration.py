@@ -29,7 +29,7 @@ def test_the_maximum_likelihood_fit_is_scikit_learns_logistic_regression():
     p, y = _labels(np.random.default_rng(0), 800, 0.6, -0.4)
     cal = fit_platt(p, y, prior_precision=0)
     import inspect
-    unpenalised = {"alpha": 0.0} if "alpha" in inspect.signature(LogisticRegression).parameters else {"C": np.inf}
+    unpenalised = {"alpha": 0.0} if "alpha" in inspect.signature(LogisticRegression).parameters else {"penalty": None}
     lr = LogisticRegression(**unpenalised, tol=1e-12, max_iter=10_000).fit(_logit(p)[:, None], y)
     np.testing.assert_allclose([cal.intercept, cal.slope], [lr.intercept_[0], lr.coef_[0, 0]], rtol=1e-5, atol=1e-6)
     assert cal.pairs == 800 and cal.positives == int(y.sum())
