@@ -281,7 +281,7 @@ def write_main_report(run: Path, config, learned: dict, evaluation: dict, scen: 
         sections.append(Section("Per seed", EXPLAIN["per_seed"], _per_seed_blocks(metrics["per_seed"], titles)))
     if metrics.get("cpt_error"):
         sections.append(Section("CPT errors against the truth", EXPLAIN["cpt_error"],
-                                [Table(cpt_error_rows(metrics["cpt_error"]),
+                                [cpt_target_statement(metrics["cpt_error"]), Table(cpt_error_rows(metrics["cpt_error"]),
                                        caption="L1 distance of each CPT row to the generating parameters")]))
     sections.append(Section("Top-k accuracy", EXPLAIN["accuracy"],
                             _img(run, "accuracy.png") + _img(run, "accuracy_by_fault_type.png")))
@@ -355,6 +355,22 @@ def _per_seed_blocks(per_seed: list[dict], titles: dict) -> list:
     paired = [row for s in per_seed for row in _paired_table(s.get("paired", []), titles, "", seed=s["seed"]).data]
     return [Table(rows, caption="Top-1 accuracy (95% Wilson interval) and ECE per seed and method"),
             Table(paired, caption="Paired top-1 differences per seed (95% paired-bootstrap interval)")]
+
+
+CPT_TARGETS = {"counted": 0.02, "em": 0.04}
+"""The largest L1 error of a CPT row against the truth that issue 16 allows, per parameter set (model source)."""
+
+
+def cpt_target_statement(cpt_error: list[dict]) -> str:
+    """Whether each parameter set of :data:`CPT_TARGETS` keeps every CPT row within its target, as measured."""
+    parts = []
+    for p, target in CPT_TARGETS.items():
+        worst = [(v["max"], t) for e in cpt_error for t, v in e.get(p, {}).items() if v.get("rows")]
+        if worst:
+            err, table = max(worst)
+            parts.append(f"{p}: worst row {err:.4f} ({table}) against {target}, "
+                         f"{'met' if err <= target else 'not met'}")
+    return ("CPT rows against the truth: " + "; ".join(parts) + ".") if parts else ""
 
 
 def cpt_error_rows(cpt_error: list[dict]) -> list[dict]:

@@ -255,3 +255,15 @@ def test_the_report_shows_the_paired_table_with_verdicts_and_the_ece_target(tmp_
     calibration = calibration[:calibration.index("</section>")]
     assert "Platt map per seed" in calibration and "0.47" in calibration and "no labelled fleet" in calibration
     assert "reached theta" in page
+
+
+def test_the_report_says_whether_the_cpt_row_targets_are_met():
+    from experiments.report_main import cpt_target_statement
+    errors = [{"seed": 0, "em": {"emission": {"rows": 4, "mean": 0.01, "max": 0.036}, "leak": {"rows": 1, "mean": 0,
+                                                                                                 "max": 0.0}},
+               "counted": {"pi_low": {"rows": 8, "mean": 0.005, "max": 0.021}}},
+              {"seed": 1, "em": {"A_low": {"rows": 8, "mean": 0.02, "max": 0.041}}, "counted": {}}]
+    text = cpt_target_statement(errors)
+    assert "counted: worst row 0.0210 (pi_low) against 0.02, not met" in text
+    assert "em: worst row 0.0410 (A_low) against 0.04, not met" in text
+    assert cpt_target_statement([{"seed": 0, "hand": {"pi_up": {"rows": 2, "mean": 0, "max": 0}}}]) == ""

@@ -47,6 +47,7 @@ def test_pipeline_outputs(tiny_run):
     html = (tiny_run / "report.html").read_text()
     assert "Isolation accuracy" in html and "data:image/png;base64," in html
     assert "UCI data: not found at" in html
+    assert "CPT rows against the truth: counted: worst row" in html      # the model source: the CPT targets
 
 
 def test_same_seed_same_numbers(tiny_run, tmp_path, monkeypatch):
