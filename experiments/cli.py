@@ -544,8 +544,7 @@ def _cmd_calibrate(a) -> int:
     check_output_path(a.out, a.overwrite)
     traces, spec, _ = _load_traces(a.traces)
     params = _params_or_default(a.params, spec, "--params")
-    _labelled_cases(traces, spec, a.traces, a.at, "calibrate")
-    p, y = calibration_pairs(traces, spec, params, at=a.at)
+    p, y = calibration_pairs(traces, _labelled_cases(traces, spec, a.traces, a.at, "calibrate"), spec, params)
     try:
         cal = fit_platt(p, y)
     except ValueError as e:

@@ -182,13 +182,12 @@ def exact_detection_calibrated(traces: Traces, cases: Cases, spec: Spec, cal: Ca
     return out._replace(scores=apply_platt(cal.calibration, out.scores))
 
 
-def calibration_pairs(traces: Traces, spec: Spec, params: HHMMParams, at: str = "first") -> tuple[np.ndarray, np.ndarray]:
-    """``(p [N], y [N] bool)``: :func:`exact_detection`'s posterior and the truth of every candidate of every
-    failed plan of labelled ``traces`` (what :func:`hhmm_jax.calibration.fit_platt` fits on)."""
-    cases = evaluation_cases(traces, spec, at=at)
-    cand = np.asarray(cases.candidates, bool) & np.asarray(cases.model_mask, bool)
+def calibration_pairs(traces: Traces, cases: Cases, spec: Spec, params: HHMMParams) -> tuple[np.ndarray, np.ndarray]:
+    """``(p [N], y [N] bool)``: :func:`exact_detection`'s posterior and the truth of every candidate of the
+    ``cases`` of labelled ``traces`` (what :func:`hhmm_jax.calibration.fit_platt` fits on)."""
     if not len(cases.plan):
         return np.zeros(0), np.zeros(0, bool)
+    cand = np.asarray(cases.candidates, bool) & np.asarray(cases.model_mask, bool)
     scores = np.asarray(exact_detection(traces, cases, spec, params).scores, np.float64)
     return scores[cand], np.asarray(cases.truth, bool)[cand]
 

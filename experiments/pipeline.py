@@ -379,7 +379,7 @@ def fit_calibration(em: HHMMParams, labelled: Labelled | None, spec: Spec, at: s
     ``"skipped"`` says why."""
     if labelled is None:
         return IDENTITY, {"skipped": "no labelled fleet (imported traces without u labels on their candidates)"}
-    p, y = calibration_pairs(labelled.traces, spec, em, at=at)
+    p, y = calibration_pairs(labelled.traces, evaluation_cases(labelled.traces, spec, at=at), spec, em)
     if p.size == 0:
         return IDENTITY, {"skipped": "the labelled fleet has no failed plan"}
     try:

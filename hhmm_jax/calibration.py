@@ -118,9 +118,11 @@ def fit_platt(p, y, *, eps: float = EPS, prior_precision: float = PRIOR_PRECISIO
         hess = (x * (q * (1 - q))[:, None]).T @ x + prior_precision * np.eye(2)
         step = np.linalg.lstsq(hess, grad, rcond=None)[0]
         t = 1.0                       # backtracking: a full Newton step overshoots where q saturates
-        while t > 1e-10 and objective(w - t * step) > f - 1e-4 * t * float(grad @ step):
+        f_new = objective(w - step)
+        while t > 1e-10 and f_new > f - 1e-4 * t * float(grad @ step):
             t *= 0.5
-        w, f = w - t * step, objective(w - t * step)
+            f_new = objective(w - t * step)
+        w, f = w - t * step, f_new
         if np.max(np.abs(t * step)) < tol:
             break
     if not np.isfinite(w).all():
